@@ -1,0 +1,117 @@
+"""The ``warp-touch`` command line (contract in DESIGN.md: keep it stable, extend compatibly).
+
+Each sub-command is defined here and implemented by a ``run(args)`` function in its module,
+imported only when the command runs so that ``--help`` stays fast. Exit codes: 0 success,
+2 bad input (one line on stderr), 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from warp_touch.errors import InputError
+
+
+def _add_object_args(p: argparse.ArgumentParser, multiple: bool = False) -> None:
+    action = "append" if multiple else "store"
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--object", action=action, metavar="NAME", help="a built-in primitive (see `warp-touch objects`)")
+    g.add_argument("--mesh", action=action, metavar="PATH", help="a mesh file trimesh reads (OBJ, PLY, STL, GLB), metres")
+    p.add_argument("--scale", type=float, default=1.0, help="multiply mesh coordinates by S (0.001 for millimetres)")
+
+
+def _add_device_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0" (default: Warp\'s default)')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="warp-touch", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="explore a built-in object, estimate its pose, print metrics, write a picture")
+    p.add_argument("--out", default="warp_touch_demo.png", help="picture to write (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_device_arg(p)
+    p.set_defaults(target="warp_touch.demo:run")
+
+    p = sub.add_parser("objects", help="list the built-in primitive objects")
+    p.set_defaults(target="warp_touch.objects:run_list")
+
+    p = sub.add_parser("explore", help="explore one object and write the contact run file")
+    _add_object_args(p)
+    p.add_argument("--object-pose", default="random", help='"random" or "x y z qx qy qz qw" (object-to-world)')
+    p.add_argument("--explorer", choices=["grid", "random", "policy"], default="grid")
+    p.add_argument("--policy", metavar="CKPT", help="policy checkpoint for --explorer policy")
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hand-urdf", metavar="PATH", help="load an Ability Hand URDF instead of the built-in description")
+    p.add_argument("--out", required=True, metavar="RUN.npz")
+    p.add_argument("--plot", metavar="RUN.png")
+    _add_device_arg(p)
+    p.set_defaults(target="warp_touch.explore:run")
+
+    p = sub.add_parser("estimate-pose", help="estimate an object's pose from a saved contact cloud")
+    p.add_argument("run", metavar="RUN", help="run file (.npz) or point cloud with normals (.ply)")
+    p.add_argument("--mesh", required=True, metavar="PATH", help="the object's model mesh, metres")
+    p.add_argument("--scale", type=float, default=1.0, help="multiply mesh coordinates by S")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--out", metavar="POSE.json")
+    p.add_argument("--plot", metavar="PNG")
+    _add_device_arg(p)
+    p.set_defaults(target="warp_touch.pose.command:run_estimate_pose")
+
+    p = sub.add_parser("evaluate", help="explore + estimate per trial; IoU, ADD-S, AUC per trial and mean")
+    _add_object_args(p, multiple=True)
+    p.add_argument("--explorer", choices=["grid", "random", "policy"], default="grid")
+    p.add_argument("--policy", metavar="CKPT")
+    p.add_argument("--trials", type=int, default=4)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    _add_device_arg(p)
+    p.set_defaults(target="warp_touch.evaluate:run")
+
+    p = sub.add_parser("bench", help="benchmarks")
+    bsub = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    b = bsub.add_parser("sim", help="env-steps per second and peak memory over world counts")
+    b.add_argument("--worlds", default="1,16,64,256,1024", help="comma-separated world counts")
+    b.add_argument("--steps", type=int, default=20, help="timed steps per configuration")
+    b.add_argument("--json", action="store_true")
+    _add_device_arg(b)
+    b.set_defaults(target="warp_touch.bench_sim:run")
+    b = bsub.add_parser("pose", help="pose accuracy and time against Open3D registration baselines")
+    b.add_argument("--trials", type=int, default=3)
+    b.add_argument("--objects", default=None, help="comma-separated subset of objects")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--plot", metavar="PNG")
+    b.add_argument("--seed", type=int, default=0)
+    _add_device_arg(b)
+    b.set_defaults(target="warp_touch.pose.bench:run")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    module_name, func_name = args.target.split(":")
+    try:
+        func = getattr(importlib.import_module(module_name), func_name)
+        return int(func(args) or 0)
+    except InputError as e:
+        print(f"warp-touch: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("warp-touch: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # an internal error: one line, the traceback on request
+        if os.environ.get("WARP_TOUCH_DEBUG"):
+            raise
+        print(f"warp-touch: internal error: {type(e).__name__}: {e} (set WARP_TOUCH_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
