@@ -1,0 +1,386 @@
+"""Run files (.npz), point clouds with normals (.ply) and atomic writes.
+
+The ``.npz`` exploration run of DESIGN.md:
+
+- ``points`` (N, 3) float32, world frame, metres; ``normals`` (N, 3) float32 unit;
+  ``step`` (N,) int32; ``finger`` (N,) int8; ``region`` (N,) int8
+- ``wrist_poses`` (S, 7) float32, x y z qx qy qz qw (Warp's xyzw quaternion order) per step
+- optional: ``viewpoint_origin`` (3,) float32 (the explorer's start position),
+  ``object_pose`` (4, 4) float64 (ground-truth object-to-world), ``mesh`` str (the model's path),
+  ``free_space`` (M, 3) float32 (world points known to lie outside the object; an extension
+  used by synthetic clouds)
+- ``meta`` str, JSON (version, seed, explorer, object, config)
+
+Every write goes to a temporary file in the target's folder and is renamed over the target only
+when complete, so an error never leaves a half-written file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from warp_touch.errors import InputError
+
+UNIT_TOLERANCE = 1e-3
+"""Largest accepted | ||n|| - 1 | of a stored normal."""
+
+REQUIRED_RUN_KEYS = ("points", "normals", "step", "finger", "region", "wrist_poses")
+
+
+@dataclass
+class RunData:
+    """One exploration run (see the module docstring for the file layout).
+
+    Attributes:
+        points: (N, 3) float32 contact positions, world frame, metres.
+        normals: (N, 3) float32 unit contact normals, world frame.
+        step: (N,) int32 step at which each contact was recorded.
+        finger: (N,) int8 finger index (0 thumb .. 4 pinky; -1 unknown).
+        region: (N,) int8 FSR region index (-1 unknown).
+        wrist_poses: (S, 7) float32 wrist pose per step, x y z qx qy qz qw (xyzw quaternion).
+        viewpoint_origin: (3,) float32 explorer start position, or None.
+        object_pose: (4, 4) float64 ground-truth object-to-world, or None.
+        mesh: path of the object model, or None.
+        free_space: (M, 3) float32 world points known to be outside the object, or None.
+        meta: JSON-serialisable dict.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    step: np.ndarray
+    finger: np.ndarray
+    region: np.ndarray
+    wrist_poses: np.ndarray
+    viewpoint_origin: np.ndarray | None = None
+    object_pose: np.ndarray | None = None
+    mesh: str | None = None
+    free_space: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass
+class Cloud:
+    """A contact cloud read by :func:`read_cloud`: points (N, 3) float32, unit normals (N, 3)
+    float32, world frame, and whatever optional run-file entries the file held (else None)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    viewpoint_origin: np.ndarray | None = None
+    object_pose: np.ndarray | None = None
+    mesh: str | None = None
+    free_space: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+
+def atomic_write(path, writer_fn: Callable[[Path], None]) -> Path:
+    """Write ``path`` atomically: ``writer_fn(tmp_path)`` writes a temporary file in the same
+    folder (same suffix as ``path``), which then replaces ``path`` with ``os.replace``.
+
+    If ``writer_fn`` raises, the temporary file is removed and ``path`` is left untouched.
+    Returns ``path`` as a ``Path``.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise InputError(f"folder {path.parent} does not exist; create it or choose another output path")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        writer_fn(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def atomic_write_text(path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`atomic_write`)."""
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def _array(name: str, value, dtype, shape: tuple) -> np.ndarray:
+    """``value`` as ``dtype`` with ``shape`` (None = any length), finite; else InputError."""
+    a = np.asarray(value)
+    if a.dtype.kind not in "biuf" or a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+        raise InputError(f"'{name}' has shape {a.shape} and dtype {a.dtype}; it must be a numeric array of shape {want}")
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise InputError(f"'{name}' contains NaN or inf values; remove or fix those entries")
+    if np.dtype(dtype).kind in "iu" and a.dtype.kind == "f":
+        if not np.array_equal(a, np.round(a)):
+            raise InputError(f"'{name}' holds non-integer values; it must be {np.dtype(dtype).name}")
+    return a.astype(dtype)
+
+
+def _check_unit(name: str, normals: np.ndarray) -> None:
+    if len(normals) and np.max(np.abs(np.linalg.norm(normals.astype(np.float64), axis=1) - 1.0)) > UNIT_TOLERANCE:
+        raise InputError(f"'{name}' are not unit vectors (tolerance {UNIT_TOLERANCE}); normalise them before saving")
+
+
+def _check_pose(pose: np.ndarray) -> None:
+    r = pose[:3, :3]
+    if not (np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6) and np.allclose(r @ r.T, np.eye(3), atol=1e-4)
+            and np.linalg.det(r) > 0.0):
+        raise InputError("'object_pose' is not a rigid 4x4 transform (rotation + translation, last row 0 0 0 1); pass an object-to-world rigid pose")
+
+
+def _validated(run: RunData) -> RunData:
+    points = _array("points", run.points, np.float32, (None, 3))
+    n = len(points)
+    normals = _array("normals", run.normals, np.float32, (n, 3))
+    _check_unit("normals", normals)
+    step = _array("step", run.step, np.int32, (n,))
+    finger = _array("finger", run.finger, np.int8, (n,))
+    region = _array("region", run.region, np.int8, (n,))
+    wrist = _array("wrist_poses", run.wrist_poses, np.float32, (None, 7))
+    if len(wrist) and np.max(np.abs(np.linalg.norm(wrist[:, 3:].astype(np.float64), axis=1) - 1.0)) > UNIT_TOLERANCE:
+        raise InputError("'wrist_poses' quaternions (columns qx qy qz qw) are not unit; normalise them")
+    origin = None if run.viewpoint_origin is None else _array("viewpoint_origin", run.viewpoint_origin, np.float32, (3,))
+    pose = None if run.object_pose is None else _array("object_pose", run.object_pose, np.float64, (4, 4))
+    if pose is not None:
+        _check_pose(pose)
+    free = None if run.free_space is None else _array("free_space", run.free_space, np.float32, (None, 3))
+    if run.mesh is not None and not isinstance(run.mesh, (str, os.PathLike)):
+        raise InputError(f"'mesh' must be a path string, not {type(run.mesh).__name__}")
+    if not isinstance(run.meta, dict):
+        raise InputError(f"'meta' must be a dict (stored as JSON), not {type(run.meta).__name__}")
+    return RunData(points, normals, step, finger, region, wrist, origin, pose,
+                   None if run.mesh is None else str(run.mesh), free, dict(run.meta))
+
+
+def write_run(path, run: RunData) -> Path:
+    """Validate ``run`` and write it as the DESIGN.md ``.npz`` run file, atomically."""
+    run = _validated(run)
+    try:
+        meta = json.dumps(run.meta)
+    except TypeError as e:
+        raise InputError(f"'meta' is not JSON-serialisable ({e}); store only plain numbers, strings, lists and dicts") from None
+    arrays = {k: getattr(run, k) for k in REQUIRED_RUN_KEYS}
+    for k in ("viewpoint_origin", "object_pose", "free_space"):
+        if getattr(run, k) is not None:
+            arrays[k] = getattr(run, k)
+    if run.mesh is not None:
+        arrays["mesh"] = np.array(run.mesh)
+    arrays["meta"] = np.array(meta)
+
+    def writer(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+    return atomic_write(path, writer)
+
+
+def _load_npz(path: Path) -> dict:
+    if not path.is_file():
+        raise InputError(f"{path} does not exist; pass the path of a run file")
+    if not zipfile.is_zipfile(path):
+        raise InputError(f"{path} is not an .npz (zip) file; pass a run file written by `warp-touch explore` or np.savez")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (ValueError, OSError, zipfile.BadZipFile) as e:
+        raise InputError(f"{path} is not a readable .npz ({e}); rewrite it with np.savez without object arrays") from None
+
+
+def _string(data: dict, key: str) -> str | None:
+    if key not in data:
+        return None
+    value = data[key]
+    if value.dtype.kind not in "US" or value.ndim != 0:
+        raise InputError(f"'{key}' must be a string (0-d str array), not {value.dtype} of shape {value.shape}")
+    return str(value)
+
+
+def _meta(data: dict, path: Path) -> dict:
+    text = _string(data, "meta")
+    if text is None:
+        return {}
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"'meta' in {path} is not valid JSON ({e}); store json.dumps(dict)") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"'meta' in {path} is JSON but not an object; store json.dumps(dict)")
+    return meta
+
+
+def read_run(path) -> RunData:
+    """Read and validate a DESIGN.md ``.npz`` run file; InputError (one line) on any problem."""
+    path = Path(path)
+    data = _load_npz(path)
+    missing = [k for k in REQUIRED_RUN_KEYS if k not in data]
+    if missing:
+        raise InputError(f"{path} lacks the keys {', '.join(missing)}; a run file needs {', '.join(REQUIRED_RUN_KEYS)}")
+    run = RunData(**{k: data[k] for k in REQUIRED_RUN_KEYS},
+                  viewpoint_origin=data.get("viewpoint_origin"), object_pose=data.get("object_pose"),
+                  mesh=_string(data, "mesh"), free_space=data.get("free_space"), meta=_meta(data, path))
+    return _validated(run)
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+_PLY_NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
+              "f4": "float", "f8": "double"}
+
+
+def write_ply(path, points, normals, extras: dict | None = None, binary: bool = True) -> Path:
+    """Write a point cloud with normals as PLY (readable by Open3D and MeshLab), atomically.
+
+    Args:
+        path: output ``.ply`` path.
+        points: (N, 3) positions, metres (stored as float x y z).
+        normals: (N, 3) unit normals (stored as float nx ny nz).
+        extras: optional per-point scalar properties {name: (N,) integer or float array}, e.g.
+            ``step``, ``finger``, ``region``.
+        binary: binary little-endian (default) or ASCII.
+    """
+    points = _array("points", points, np.float32, (None, 3))
+    normals = _array("normals", normals, np.float32, (len(points), 3))
+    _check_unit("normals", normals)
+    columns = [("x", points[:, 0]), ("y", points[:, 1]), ("z", points[:, 2]),
+               ("nx", normals[:, 0]), ("ny", normals[:, 1]), ("nz", normals[:, 2])]
+    for name, value in (extras or {}).items():
+        value = np.asarray(value)
+        columns.append((name, _array(name, value, value.dtype.newbyteorder("<"), (len(points),))))
+    dtype = np.dtype([(name, col.dtype.newbyteorder("<")) for name, col in columns])
+    table = np.empty(len(points), dtype=dtype)
+    for name, col in columns:
+        table[name] = col
+    header = ["ply", f"format {'binary_little_endian' if binary else 'ascii'} 1.0", f"element vertex {len(points)}"]
+    header += [f"property {_PLY_NAMES[dtype[name].str[1:]]} {name}" for name, _ in columns]
+    header = ("\n".join(header + ["end_header"]) + "\n").encode("ascii")
+
+    def writer(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            f.write(header)
+            if binary:
+                f.write(table.tobytes())
+            else:
+                fmt = ["%d" if dtype[name].kind in "iu" else "%.9g" for name, _ in columns]
+                np.savetxt(f, np.column_stack([table[name].astype(np.float64) for name, _ in columns]), fmt=fmt)
+
+    return atomic_write(path, writer)
+
+
+def _ply_header(f, path: Path) -> tuple[str, list[tuple[str, int, list]]]:
+    if f.readline().strip() != b"ply":
+        raise InputError(f"{path} is not a PLY file (no 'ply' magic line); pass a .ply point cloud with normals")
+    fmt, elements = None, []
+    while True:
+        line = f.readline()
+        if not line:
+            raise InputError(f"{path} has no 'end_header' line; the PLY header is truncated")
+        words = line.decode("ascii", errors="replace").split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "end_header":
+            break
+        if words[0] == "format" and len(words) >= 2:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3:
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property" and elements:
+            if words[1] == "list":
+                elements[-1][2].append((words[-1], None))
+            elif words[1] in _PLY_TYPES:
+                elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+            else:
+                raise InputError(f"{path} has an unknown PLY property type '{words[1]}'")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"{path} has PLY format '{fmt}'; only ascii and binary PLY are supported")
+    return fmt, elements
+
+
+def read_ply(path) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Read the vertex element of a PLY point cloud.
+
+    Returns points (N, 3) float32, unit normals (N, 3) float32 and a dict of the other scalar
+    vertex properties (name -> (N,) array). InputError when the file is not a PLY, lacks
+    x y z or nx ny nz, or holds non-finite values or non-unit normals.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path} does not exist; pass the path of a .ply point cloud")
+    with open(path, "rb") as f:
+        fmt, elements = _ply_header(f, path)
+        table = None
+        for name, count, props in elements:
+            if any(t is None for _, t in props):
+                if name == "vertex":
+                    raise InputError(f"{path} has list properties in its vertex element; store scalar properties only")
+                if fmt != "ascii":
+                    break
+            order = ">" if fmt == "binary_big_endian" else "<"
+            dtype = np.dtype([(p, order + t) for p, t in props]) if all(t for _, t in props) else None
+            if name == "vertex":
+                if fmt == "ascii":
+                    rows = [f.readline().split() for _ in range(count)]
+                    try:
+                        values = np.array(rows, dtype=np.float64).reshape(count, len(props))
+                    except ValueError:
+                        raise InputError(f"{path} has malformed ASCII vertex rows; rewrite the file") from None
+                    table = {p: values[:, i].astype(t) for i, (p, t) in enumerate(props)}
+                else:
+                    raw = f.read(dtype.itemsize * count)
+                    if len(raw) != dtype.itemsize * count:
+                        raise InputError(f"{path} is truncated: the vertex data is shorter than the header says")
+                    data = np.frombuffer(raw, dtype=dtype)
+                    table = {p: data[p].astype(data[p].dtype.newbyteorder("=")) for p in data.dtype.names}
+                break
+            if fmt == "ascii":
+                for _ in range(count):
+                    f.readline()
+            else:
+                f.seek(dtype.itemsize * count, os.SEEK_CUR)
+    if table is None:
+        raise InputError(f"{path} has no readable 'vertex' element; write the points as PLY vertices")
+    for need in (("x", "y", "z"), ("nx", "ny", "nz")):
+        if not all(k in table for k in need):
+            raise InputError(f"{path} lacks the vertex properties {' '.join(need)}; save the cloud with normals")
+    points = _array("points", np.column_stack([table.pop(k) for k in ("x", "y", "z")]), np.float32, (None, 3))
+    normals = _array("normals", np.column_stack([table.pop(k) for k in ("nx", "ny", "nz")]), np.float32, (None, 3))
+    _check_unit("normals", normals)
+    return points, normals, table
+
+
+def read_cloud(path) -> Cloud:
+    """Read a contact cloud with normals from a run ``.npz`` (only ``points`` and ``normals``
+    are required there; the optional run entries are passed on) or a ``.ply``; InputError on
+    any problem, including an empty cloud."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".ply":
+        points, normals, _ = read_ply(path)
+        cloud = Cloud(points, normals)
+    elif suffix == ".npz":
+        data = _load_npz(path)
+        missing = [k for k in ("points", "normals") if k not in data]
+        if missing:
+            raise InputError(f"{path} lacks the keys {', '.join(missing)}; a cloud file needs points (N, 3) and normals (N, 3)")
+        points = _array("points", data["points"], np.float32, (None, 3))
+        normals = _array("normals", data["normals"], np.float32, (len(points), 3))
+        _check_unit("normals", normals)
+        origin = data.get("viewpoint_origin")
+        pose = data.get("object_pose")
+        if pose is not None:
+            pose = _array("object_pose", pose, np.float64, (4, 4))
+            _check_pose(pose)
+        free = data.get("free_space")
+        cloud = Cloud(points, normals,
+                      None if origin is None else _array("viewpoint_origin", origin, np.float32, (3,)), pose,
+                      _string(data, "mesh"), None if free is None else _array("free_space", free, np.float32, (None, 3)),
+                      _meta(data, path))
+    else:
+        raise InputError(f"{path} has suffix '{path.suffix}'; pass a run file (.npz) or a point cloud with normals (.ply)")
+    if len(cloud.points) == 0:
+        raise InputError(f"{path} holds no contact points; explore longer or pass a non-empty cloud")
+    return cloud
