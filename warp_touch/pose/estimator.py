@@ -1,0 +1,481 @@
+"""Pose estimation from a tactile contact cloud and the object's model mesh.
+
+Pipeline (paper, Sec. Pose Estimation, with our own refinement in place of FoundationPose):
+
+1. Reconstruct: ball-pivoting surface through the contacts, resampled densely (``reconstruct``).
+2. Render: depth images of that surface from ``n_views`` pinhole viewpoints around the explorer's
+   start position (``viewpoint_origin``), facing the cloud centre (``kernels/render.py``). Each
+   front-most pixel becomes an observed depth ray.
+3. Hypotheses: a rotation grid (``grid_viewpoints`` directions on a Fibonacci sphere x
+   ``grid_inplane`` in-plane angles, rotated by a seeded random rotation), each with a translation
+   that puts the model's explorer-facing side onto the cloud.
+4. Refine all hypotheses in one batch by damped Gauss-Newton (Levenberg-Marquardt with
+   per-hypothesis accept/reject) on an SE(3) twist, with analytic Jacobians
+   (``kernels/pose_loss.py``): coarse stages on a baked signed-distance grid, pruning to the best,
+   then the full loss with exact mesh distances and the render-and-compare depth rays.
+5. Select the lowest loss, refine it further, return it with a ranked list.
+
+Poses are 4x4 object-to-world matrices (float64) at this interface; Warp transforms (quaternion
+xyzw) inside. ``free_space`` marks space the hand swept through without touching: an (M, 3)
+array of points known to lie outside the object (each the centre of a ball of radius
+``config.free_space_radius`` free of the object) or an (M, 4) array (x, y, z, radius).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+from scipy.spatial.transform import Rotation
+
+from warp_touch.errors import InputError
+from warp_touch.kernels import pose_loss, render
+from warp_touch.pose.reconstruct import reconstruct_surface
+
+MIN_POINTS = 8
+MAX_MESH_EXTENT_M = 2.0
+MIN_MESH_EXTENT_M = 1.0e-3
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One refinement stage: how many hypotheses enter, iterations, residual scales, which model."""
+
+    keep: int
+    iterations: int
+    sigma_point: float
+    sigma_normal: float
+    exact: bool
+    all_points: bool
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Settings of ``estimate`` (lengths in metres, angles in degrees where named so)."""
+
+    grid_viewpoints: int = 42
+    grid_inplane: int = 12
+    n_views: int = 4
+    view_spread_deg: float = 25.0
+    image_size: int = 48
+    n_surface_samples: int = 1500
+    max_rays: int = 256
+    coarse_points: int = 48
+    model_samples: int = 256
+    sdf_nodes: int = 48
+    sdf_margin: float = 0.03
+    exact_max_dist: float = 0.05
+    free_space_radius: float = 0.005
+    sigma_free: float = 0.003
+    sigma_depth: float = 0.004
+    weight_point: float = 1.0
+    weight_normal: float = 0.3
+    weight_free: float = 1.0
+    weight_depth: float = 0.3
+    stages: tuple = field(
+        default_factory=lambda: (
+            Stage(keep=0, iterations=5, sigma_point=0.010, sigma_normal=0.5, exact=False, all_points=False),
+            Stage(keep=48, iterations=6, sigma_point=0.004, sigma_normal=0.35, exact=False, all_points=True),
+            Stage(keep=6, iterations=6, sigma_point=0.002, sigma_normal=0.25, exact=True, all_points=True),
+            Stage(keep=1, iterations=8, sigma_point=0.0015, sigma_normal=0.25, exact=True, all_points=True),
+        )
+    )
+
+
+@dataclass
+class PoseEstimate:
+    """Result of ``estimate``.
+
+    pose: (4, 4) float64 object-to-world; score: exp(-loss) of the final loss, in (0, 1], higher is
+    better; ranked: [(pose (4, 4), score), ...] best first (the final stage's hypotheses, the best
+    one refined further); time_s: wall time of the estimate, seconds; loss_terms: the best pose's
+    weighted loss per term {"point", "normal", "free", "depth"}; surface: reconstruction method.
+    """
+
+    pose: np.ndarray
+    score: float
+    ranked: list
+    time_s: float
+    loss_terms: dict
+    surface: str
+
+
+@dataclass
+class PoseModel:
+    """A model prepared for estimation: Warp mesh, baked distance grid, surface samples (object frame)."""
+
+    mesh: wp.Mesh
+    sdf: wp.array
+    sdf_normal: wp.array
+    lower: np.ndarray
+    cell: float
+    samples: np.ndarray
+    sample_normals: np.ndarray
+    extent: float
+
+
+_MODEL_CACHE: dict = {}
+_MODEL_CACHE_SIZE = 8
+
+
+def validate_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
+    """Check a contact cloud; return float64 (N, 3) points and unit normals or raise InputError."""
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    if points.ndim != 2 or points.shape[-1] != 3 or normals.shape != points.shape:
+        raise InputError(f"points {points.shape} and normals {normals.shape} must both be (N, 3): pass one normal per contact point")
+    if len(points) == 0:
+        raise InputError("the contact cloud is empty: explore longer or pass a file with contacts")
+    if len(points) < MIN_POINTS:
+        raise InputError(f"the contact cloud has {len(points)} points, pose estimation needs at least {MIN_POINTS}: collect more contacts")
+    if not (np.isfinite(points).all() and np.isfinite(normals).all()):
+        raise InputError("the contact cloud holds NaN or infinite values: remove those contacts")
+    centred = points - points.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[1] < 1e-4 * max(sv[0], 1e-12) or sv[1] / np.sqrt(len(points)) < 1e-5:
+        raise InputError("all contact points lie on one line: a pose needs contacts that span a surface patch")
+    length = np.linalg.norm(normals, axis=1)
+    if np.any(np.abs(length - 1.0) > 0.05):
+        raise InputError("contact normals are not unit vectors (|n| off by more than 5 %): normalise them before estimating")
+    return points, normals / length[:, None]
+
+
+def validate_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    """Check a model mesh; return float64 (V, 3) vertices and int32 (F, 3) faces or raise InputError."""
+    if vertices is None or faces is None:
+        raise InputError("the model mesh is missing: pass the object's mesh (--mesh PATH)")
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[-1] != 3 or len(vertices) < 4 or faces.ndim != 2 or faces.shape[-1] != 3 or len(faces) < 4:
+        raise InputError("the model mesh is empty or malformed (need (V, 3) vertices and (F, 3) triangles): pass a closed triangle mesh")
+    if not np.isfinite(vertices).all():
+        raise InputError("the model mesh has NaN or infinite vertices: repair the mesh")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise InputError("the model mesh's faces index missing vertices: repair the mesh")
+    extent = float(np.max(vertices.max(axis=0) - vertices.min(axis=0)))
+    if extent > MAX_MESH_EXTENT_M:
+        raise InputError(f"the model mesh is {extent:.1f} units across, more than {MAX_MESH_EXTENT_M} m: it is probably in millimetres, pass --scale 0.001")
+    if extent < MIN_MESH_EXTENT_M:
+        raise InputError(f"the model mesh is only {extent:.2g} m across: pass its size in metres (--scale)")
+    return vertices, faces.astype(np.int32)
+
+
+def prepare_model(vertices: np.ndarray, faces: np.ndarray, config: PoseConfig | None = None, device=None) -> PoseModel:
+    """Build the Warp mesh, bake the distance grid and sample the surface; cached per mesh and device."""
+    config = config or PoseConfig()
+    vertices, faces = validate_mesh(vertices, faces)
+    device = wp.get_device(device)
+    key = (hashlib.sha1(vertices.tobytes() + faces.tobytes()).hexdigest(), str(device), config.sdf_nodes, config.sdf_margin, config.model_samples)
+    if key in _MODEL_CACHE:
+        return _MODEL_CACHE[key]
+    mesh = wp.Mesh(
+        points=wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
+        indices=wp.array(faces.reshape(-1), dtype=wp.int32, device=device),
+    )
+    lo = vertices.min(axis=0) - config.sdf_margin
+    hi = vertices.max(axis=0) + config.sdf_margin
+    cell = float(np.max(hi - lo) / (config.sdf_nodes - 1))
+    shape = tuple(int(np.ceil((hi[a] - lo[a]) / cell)) + 1 for a in range(3))
+    max_dist = float(np.linalg.norm(hi - lo))
+    sdf, sdf_normal = pose_loss.bake_sdf(mesh, lo, cell, shape, max_dist, device=device)
+    samples, sample_normals = _sample_mesh(vertices, faces, config.model_samples)
+    model = PoseModel(mesh, sdf, sdf_normal, lo, cell, samples, sample_normals, float(np.max(hi - lo) - 2 * config.sdf_margin))
+    if len(_MODEL_CACHE) >= _MODEL_CACHE_SIZE:
+        _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
+    _MODEL_CACHE[key] = model
+    return model
+
+
+def _sample_mesh(vertices, faces, n):
+    """n area-uniform surface samples (fixed seed) and their face normals, object frame."""
+    rng = np.random.default_rng(0)
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    cross = np.cross(b - a, c - a)
+    area = np.linalg.norm(cross, axis=1)
+    tri = rng.choice(len(faces), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1.0
+    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
+    pts = a[tri] + u[:, None] * (b[tri] - a[tri]) + v[:, None] * (c[tri] - a[tri])
+    return pts, cross[tri] / np.maximum(area[tri], 1e-18)[:, None]
+
+
+def rotation_grid(n_viewpoints: int, n_inplane: int, seed: int) -> np.ndarray:
+    """(n_viewpoints * n_inplane, 3, 3) rotations: Fibonacci-sphere z axes x in-plane angles, seeded offset."""
+    k = np.arange(n_viewpoints) + 0.5
+    z = 1.0 - 2.0 * k / n_viewpoints
+    phi = np.pi * (1.0 + 5.0**0.5) * k
+    r = np.sqrt(1.0 - z * z)
+    dirs = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    helper = np.where(np.abs(dirs[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    ax = np.cross(helper, dirs)
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    ay = np.cross(dirs, ax)
+    frames = np.stack([ax, ay, dirs], axis=2)
+    spins = Rotation.from_euler("z", (np.arange(n_inplane) * 2.0 * np.pi / n_inplane)[:, None]).as_matrix()
+    grid = np.einsum("vij,sjk->vsik", frames, spins).reshape(-1, 3, 3)
+    offset = Rotation.random(random_state=np.random.default_rng(seed)).as_matrix()
+    return np.einsum("ij,njk->nik", offset, grid)
+
+
+def look_at_views(origin: np.ndarray, centre: np.ndarray, n_views: int, spread_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera (R (V,3,3), t (V,3)) of n_views cameras facing ``centre``.
+
+    The first camera sits at ``origin``; the others on a cone of half-angle ``spread_deg`` about
+    the centre-origin axis, same distance, evenly spaced in azimuth. OpenCV axes (z forward).
+    """
+    axis = origin - centre
+    dist = np.linalg.norm(axis)
+    axis = axis / dist
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    a = np.radians(spread_deg)
+    eyes = [origin]
+    for k in range(n_views - 1):
+        phi = 2.0 * np.pi * k / max(n_views - 1, 1)
+        d = np.cos(a) * axis + np.sin(a) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+        eyes.append(centre + dist * d)
+    rots, trans = [], []
+    for eye in eyes:
+        zc = (centre - eye) / np.linalg.norm(centre - eye)
+        up = np.array([0.0, 0.0, 1.0]) if abs(zc[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        xc = np.cross(zc, up)
+        xc /= np.linalg.norm(xc)
+        yc = np.cross(zc, xc)
+        r_wc = np.stack([xc, yc, zc])
+        rots.append(r_wc)
+        trans.append(-r_wc @ eye)
+    return np.array(rots), np.array(trans)
+
+
+def to_transforms(rot: np.ndarray, trans: np.ndarray, device=None) -> wp.array:
+    """(H,) wp.transform array (p, q xyzw) from rotations (H,3,3) and translations (H,3)."""
+    q = Rotation.from_matrix(rot).as_quat()
+    return wp.array(np.concatenate([trans, q], axis=1).astype(np.float32), dtype=wp.transform, device=device)
+
+
+def apply_twist(rot, trans, xi, pivot):
+    """Left twist update about a world pivot: R' = Rot(w) R, t' = c + Rot(w) (t - c) + v; xi (H, 6) = (v, w)."""
+    dr = Rotation.from_rotvec(xi[:, 3:]).as_matrix()
+    return np.einsum("hij,hjk->hik", dr, rot), pivot + np.einsum("hij,hj->hi", dr, trans - pivot) + xi[:, :3]
+
+
+def _farthest_points(points, k, rng):
+    """Indices of k farthest-point samples (seeded start)."""
+    if len(points) <= k:
+        return np.arange(len(points))
+    idx = [int(rng.integers(len(points)))]
+    dist = np.linalg.norm(points - points[idx[0]], axis=1)
+    for _ in range(k - 1):
+        idx.append(int(np.argmax(dist)))
+        dist = np.minimum(dist, np.linalg.norm(points - points[idx[-1]], axis=1))
+    return np.array(idx)
+
+
+class _Problem:
+    """The Warp arrays of one estimate and the batched Levenberg-Marquardt refinement."""
+
+    def __init__(self, model, config, points, normals, free, rays, device):
+        self.model, self.config, self.device = model, config, device
+        self.pivot = points.mean(axis=0)
+        vec3 = lambda a: wp.array(np.asarray(a, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
+        self.points_all, self.normals_all = vec3(points), vec3(normals)
+        idx = _farthest_points(points, config.coarse_points, np.random.default_rng(0))
+        self.points_coarse, self.normals_coarse = vec3(points[idx]), vec3(normals[idx])
+        self.counts = {"all": len(points), "coarse": len(idx)}
+        self.free = wp.array(free.astype(np.float32), dtype=wp.vec4, device=device)
+        self.n_free = len(free)
+        self.ray_origin, self.ray_target = vec3(rays[0]), vec3(rays[1])
+        self.empty_rays = vec3(np.zeros((0, 3)))
+        self.n_rays = len(rays[0])
+
+    def evaluate(self, rot, trans, stage):
+        """Per-hypothesis loss per term (H, 4), gradient (H, 4, 6) and Gauss-Newton matrix (H, 6, 6)."""
+        c, m, h = self.config, self.model, len(rot)
+        pts, nrm, n = (self.points_all, self.normals_all, self.counts["all"]) if stage.all_points else (self.points_coarse, self.normals_coarse, self.counts["coarse"])
+        rays = (self.ray_origin, self.ray_target) if stage.exact and self.n_rays else (self.empty_rays, self.empty_rays)
+        n_rays = self.n_rays if stage.exact else 0
+        weight = (
+            c.weight_point / n,
+            c.weight_normal / n,
+            c.weight_free / max(self.n_free, 1),
+            c.weight_depth / max(n_rays, 1),
+        )
+        sigma = (stage.sigma_point, stage.sigma_normal, c.sigma_free, c.sigma_depth)
+        loss = wp.zeros((h, pose_loss.NUM_TERMS), dtype=float, device=self.device)
+        grad = wp.zeros((h, pose_loss.NUM_TERMS), dtype=wp.spatial_vector, device=self.device)
+        jtj = wp.zeros(h, dtype=wp.spatial_matrix, device=self.device)
+        pose_loss.pose_system(
+            m.mesh, m.sdf, m.sdf_normal, m.lower, m.cell, stage.exact, c.exact_max_dist,
+            to_transforms(rot, trans, self.device), self.pivot, pts, nrm, self.free, rays[0], rays[1],
+            sigma, weight, loss, grad, jtj, device=self.device,
+        )
+        return loss.numpy().astype(np.float64), grad.numpy().astype(np.float64), jtj.numpy().astype(np.float64)
+
+    def refine(self, rot, trans, stage):
+        """``stage.iterations`` damped Gauss-Newton steps on every hypothesis; returns rot, trans, loss (H, 4)."""
+        loss, grad, jtj = self.evaluate(rot, trans, stage)
+        lam = np.full(len(rot), 1e-3)
+        eye = np.eye(6)
+        for _ in range(stage.iterations):
+            diag = np.einsum("hii->hi", jtj)
+            a = jtj + (lam[:, None] * diag + 1e-9 + 1e-6 * diag.mean(axis=1, keepdims=True))[:, :, None] * eye
+            xi = -np.linalg.solve(a, grad.sum(axis=1)[:, :, None])[:, :, 0]
+            rot_new, trans_new = apply_twist(rot, trans, xi, self.pivot)
+            loss_new, grad_new, jtj_new = self.evaluate(rot_new, trans_new, stage)
+            ok = loss_new.sum(axis=1) < loss.sum(axis=1)
+            rot, trans = np.where(ok[:, None, None], rot_new, rot), np.where(ok[:, None], trans_new, trans)
+            loss = np.where(ok[:, None], loss_new, loss)
+            grad = np.where(ok[:, None, None], grad_new, grad)
+            jtj = np.where(ok[:, None, None], jtj_new, jtj)
+            lam = np.where(ok, lam * 0.3, lam * 8.0)
+        return rot, trans, loss
+
+
+def _free_balls(free_space, radius) -> np.ndarray:
+    """(M, 4) float64 free-space balls from an (M, 3) or (M, 4) array (see the module docstring)."""
+    if free_space is None:
+        return np.zeros((0, 4))
+    free = np.asarray(free_space, dtype=np.float64)
+    if free.ndim != 2 or free.shape[1] not in (3, 4) or not np.isfinite(free).all():
+        raise InputError("free_space must be a finite (M, 3) array of points outside the object or (M, 4) with radii: fix the run file")
+    if free.shape[1] == 3:
+        free = np.concatenate([free, np.full((len(free), 1), radius)], axis=1)
+    return free
+
+
+def _initial_translations(rot, model, points, normals):
+    """Per rotation, the translation that puts the model's cloud-facing side onto the cloud."""
+    mean_n = normals.sum(axis=0)
+    mean_n = mean_n / np.linalg.norm(mean_n) if np.linalg.norm(mean_n) > 1e-6 else np.array([0.0, 0.0, 1.0])
+    samples = np.einsum("hij,sj->hsi", rot, model.samples)
+    facing = np.einsum("hij,sj->hsi", rot, model.sample_normals) @ mean_n > 0.0
+    w = facing.astype(np.float64) + 1e-3
+    centre = (samples * w[..., None]).sum(axis=1) / w.sum(axis=1, keepdims=True)
+    lateral = points.mean(axis=0) - centre
+    support = (samples @ mean_n).max(axis=1)
+    along = (points @ mean_n).max() - support
+    lateral -= (lateral @ mean_n)[:, None] * mean_n
+    return lateral + along[:, None] * mean_n
+
+
+def _observed_rays(surface, viewpoint_origin, config, device):
+    """Front-most pixels of the reconstructed surface seen from the viewpoints, as (origins, targets)."""
+    centre = surface.points.mean(axis=0)
+    radius = float(np.max(np.linalg.norm(surface.points - centre, axis=1))) + 1e-3
+    rot, trans = look_at_views(viewpoint_origin, centre, config.n_views, config.view_spread_deg)
+    dist = np.linalg.norm(viewpoint_origin - centre)
+    f = 0.5 * config.image_size * max(dist - radius, radius) / (1.1 * radius)
+    intr = (f, f, 0.5 * config.image_size, 0.5 * config.image_size)
+    vec3 = lambda a: wp.array(a.astype(np.float32), dtype=wp.vec3, device=device)
+    identity = to_transforms(np.eye(3)[None], np.zeros((1, 3)), device)
+    _, owner = render.render_depth(
+        vec3(surface.points), vec3(surface.normals), identity, to_transforms(rot, trans, device),
+        intr, config.image_size, config.image_size, device=device, owners=True,
+    )
+    owner = owner.numpy()[0].reshape(config.n_views, -1)
+    eyes = -np.einsum("vji,vj->vi", rot, trans)
+    view_idx, pix = np.nonzero(owner >= 0)
+    origins, targets = eyes[view_idx], surface.points[owner[view_idx, pix]]
+    if len(origins) > config.max_rays:
+        keep = np.linspace(0, len(origins) - 1, config.max_rays).astype(np.int64)
+        origins, targets = origins[keep], targets[keep]
+    return origins, targets
+
+
+def default_viewpoint(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """A viewpoint on the side the normals face, 4 cloud radii (at least 0.3 m) from the centre."""
+    centre = points.mean(axis=0)
+    mean_n = normals.sum(axis=0)
+    mean_n = mean_n / np.linalg.norm(mean_n) if np.linalg.norm(mean_n) > 1e-6 else np.array([0.0, 0.0, 1.0])
+    radius = float(np.max(np.linalg.norm(points - centre, axis=1)))
+    return centre + mean_n * max(0.3, 4.0 * radius)
+
+
+def estimate(
+    points,
+    normals,
+    vertices,
+    faces,
+    viewpoint_origin=None,
+    free_space=None,
+    seed: int = 0,
+    device=None,
+    config: PoseConfig | None = None,
+) -> PoseEstimate:
+    """Estimate the object-to-world pose of a model mesh from a contact cloud.
+
+    Args:
+        points: (N, 3) contact points, world frame, metres (N >= ``MIN_POINTS``).
+        normals: (N, 3) unit outward surface normals at the contacts (from the hand's kinematics).
+        vertices: (V, 3) model vertices, object frame, metres; faces: (F, 3) triangle indices.
+        viewpoint_origin: (3,) explorer start position, world, metres; None derives one from the
+            side the normals face (``default_viewpoint``).
+        free_space: None, (M, 3) points known to be outside the object (balls of
+            ``config.free_space_radius``), or (M, 4) balls (x, y, z, radius), world, metres.
+        seed: seeds the rotation grid and the resampling; the same seed gives the same result.
+        device: Warp device (None: Warp's default).
+        config: ``PoseConfig`` (None: defaults).
+
+    Returns:
+        ``PoseEstimate`` (pose (4, 4) float64 object-to-world, score, ranked, time_s, ...).
+
+    Raises:
+        InputError: empty, too small, non-finite, collinear cloud; non-unit normals; missing,
+        malformed or millimetre mesh; malformed viewpoint or free space.
+    """
+    start = time.perf_counter()
+    config = config or PoseConfig()
+    device = wp.get_device(device)
+    points, normals = validate_cloud(points, normals)
+    model = prepare_model(vertices, faces, config, device)
+    free = _free_balls(free_space, config.free_space_radius)
+    if viewpoint_origin is None:
+        viewpoint_origin = default_viewpoint(points, normals)
+    viewpoint_origin = np.asarray(viewpoint_origin, dtype=np.float64).reshape(-1)
+    if viewpoint_origin.shape != (3,) or not np.isfinite(viewpoint_origin).all():
+        raise InputError("viewpoint_origin must be a finite (3,) position in metres: fix the run file or omit it")
+    if np.linalg.norm(viewpoint_origin - points.mean(axis=0)) < 1e-3:
+        raise InputError("viewpoint_origin coincides with the cloud centre: pass the explorer's start position")
+
+    surface = reconstruct_surface(points, normals, config.n_surface_samples, seed)
+    rays = _observed_rays(surface, viewpoint_origin, config, device)
+    problem = _Problem(model, config, points, normals, free, rays, device)
+
+    rot = rotation_grid(config.grid_viewpoints, config.grid_inplane, seed)
+    trans = _initial_translations(rot, model, points, normals)
+    *search, final = config.stages
+    loss = None
+    for stage in search:
+        if loss is not None:
+            order = np.argsort(loss.sum(axis=1), kind="stable")[: stage.keep]
+            rot, trans = rot[order], trans[order]
+        rot, trans, loss = problem.refine(rot, trans, stage)
+
+    # refine the best further; rank it among the other finalists under the final stage's loss
+    best = int(np.argmin(loss.sum(axis=1)))
+    rot_best, trans_best, loss_best = problem.refine(rot[best : best + 1], trans[best : best + 1], final)
+    others = np.delete(np.arange(len(rot)), best)
+    loss_others = problem.evaluate(rot[others], trans[others], final)[0]
+    rot_all = np.concatenate([rot_best, rot[others]])
+    trans_all = np.concatenate([trans_best, trans[others]])
+    terms = np.concatenate([loss_best, loss_others])
+    total = terms.sum(axis=1)
+    order = np.argsort(total, kind="stable")
+    poses = np.tile(np.eye(4), (len(order), 1, 1))
+    poses[:, :3, :3], poses[:, :3, 3] = rot_all[order], trans_all[order]
+    scores = np.exp(-total[order])
+    best_terms = terms[order[0]]
+    return PoseEstimate(
+        pose=poses[0],
+        score=float(scores[0]),
+        ranked=[(poses[i], float(scores[i])) for i in range(len(order))],
+        time_s=time.perf_counter() - start,
+        loss_terms=dict(zip(("point", "normal", "free", "depth"), map(float, best_terms))),
+        surface=surface.method,
+    )
