@@ -226,8 +226,8 @@ def load_mesh(path, scale: float = 1.0, name: str | None = None) -> ObjectMesh:
         )
     tm = _repair(trimesh.Trimesh(vertices, tm.faces, process=False))
     obj = ObjectMesh(name or path.stem, tm.vertices, tm.faces, str(path), watertight=bool(tm.is_watertight))
-    volume = obj.volume if obj.watertight else tm.convex_hull.volume if len(tm.vertices) >= 4 else 0.0
-    if len(obj.faces) == 0 or extent.min() < 1e-6 or abs(volume) < 1e-9:
+    flat = len(obj.faces) == 0 or extent.min() < 1e-6
+    if flat or abs(obj.volume if obj.watertight else tm.convex_hull.volume) < 1e-9:
         raise InputError(f"mesh {path} encloses no volume (flat or degenerate): pass a closed solid mesh")
     if not obj.watertight:
         warnings.warn(
