@@ -1,0 +1,229 @@
+"""Signed-distance models of objects: baked grids (cached on disk) plus exact mesh refinement.
+
+``ObjectSDF.build(meshes)`` bakes one regular grid per object with the project's own Warp kernel
+(Newton's SDF builder needs CUDA) and packs everything into ``ObjectSDF.data``, a
+``kernels.sdf.ObjectSDFData`` struct to pass to kernels that call ``sdf.object_distance`` (see
+``warp_touch/kernels/sdf.py`` for the layout and the query's guarantees).
+
+Grid parameters: node spacing ``DEFAULT_SPACING`` (2 mm); the grid covers the mesh's bounding box
+plus ``DEFAULT_PADDING`` (3 cm) on every side, since the hand's proxy points query several
+centimetres away; the spacing grows when an axis would need more than ``MAX_NODES_PER_AXIS``
+nodes. Queries are exact within ``DEFAULT_BAND`` (5 mm) of the surface.
+
+Cache: baked grids are stored as ``<cache>/sdf/<key>.npz``, the key hashing the mesh's vertices and
+faces, its sign mode and the grid parameters. ``<cache>`` is ``$WARP_TOUCH_CACHE`` if set, else
+``~/.cache/warp_touch``. Files are written to a temporary name and renamed into place.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from warp_touch.kernels import sdf as sdf_kernels
+from warp_touch.objects import ObjectMesh
+
+DEFAULT_SPACING = 0.002
+DEFAULT_PADDING = 0.03
+DEFAULT_BAND = 0.005
+MAX_NODES_PER_AXIS = 256
+CACHE_ENV = "WARP_TOUCH_CACHE"
+_CACHE_FORMAT = 1
+
+
+def cache_dir() -> Path:
+    """Directory of cached grids: ``$WARP_TOUCH_CACHE/sdf`` or ``~/.cache/warp_touch/sdf``."""
+    return Path(os.environ.get(CACHE_ENV) or "~/.cache/warp_touch").expanduser() / "sdf"
+
+
+@dataclass
+class SDFGrid:
+    """A baked signed-distance grid of one object.
+
+    values: (nx, ny, nz) float32, metres, negative inside; node (i, j, k) at origin + spacing * (i, j, k).
+    origin: (3,) float64, object frame, metres. spacing: metres.
+    """
+
+    values: np.ndarray
+    origin: np.ndarray
+    spacing: float
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.values.nbytes)
+
+
+def grid_layout(mesh: ObjectMesh, spacing: float = DEFAULT_SPACING, padding: float = DEFAULT_PADDING):
+    """Origin (3,) float64, spacing (metres) and node counts (3,) int of the grid covering the
+    mesh's bounding box plus ``padding``, centred on the box."""
+    lo, hi = mesh.bounds
+    size = hi - lo + 2.0 * padding
+    spacing = max(float(spacing), float(size.max()) / (MAX_NODES_PER_AXIS - 1))
+    dims = np.ceil(size / spacing).astype(np.int64) + 1
+    origin = 0.5 * (lo + hi) - 0.5 * spacing * (dims - 1)
+    return origin, spacing, dims
+
+
+def grid_key(mesh: ObjectMesh, spacing: float = DEFAULT_SPACING, padding: float = DEFAULT_PADDING) -> str:
+    """Cache key of a mesh's grid: a hash of the mesh bytes, its sign mode and the grid parameters."""
+    text = f"{_CACHE_FORMAT}|{mesh.sha}|{int(mesh.watertight)}|{float(spacing)!r}|{float(padding)!r}|{MAX_NODES_PER_AXIS}"
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def make_wp_mesh(mesh: ObjectMesh, device=None) -> wp.Mesh:
+    """The object's ``wp.Mesh`` (float32 points, object frame); winding-number support if open."""
+    return wp.Mesh(
+        points=wp.array(mesh.vertices.astype(np.float32), dtype=wp.vec3, device=device),
+        indices=wp.array(mesh.faces.reshape(-1), dtype=wp.int32, device=device),
+        support_winding_number=not mesh.watertight,
+    )
+
+
+def _write_atomic(path: Path, **arrays) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _read_cached(path: Path) -> SDFGrid | None:
+    try:
+        with np.load(path) as f:
+            return SDFGrid(f["values"].astype(np.float32), f["origin"].astype(np.float64), float(f["spacing"]))
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def bake_grid(
+    mesh: ObjectMesh,
+    spacing: float = DEFAULT_SPACING,
+    padding: float = DEFAULT_PADDING,
+    device=None,
+    cache: bool = True,
+    wp_mesh: wp.Mesh | None = None,
+) -> SDFGrid:
+    """Bake (or read from the cache) the signed-distance grid of one mesh.
+
+    Every node gets the exact signed distance (one mesh query per node, searched up to the
+    grid's diagonal). ``wp_mesh`` reuses an existing ``wp.Mesh`` of this mesh.
+    """
+    path = cache_dir() / f"{grid_key(mesh, spacing, padding)}.npz"
+    if cache and path.is_file():
+        grid = _read_cached(path)
+        if grid is not None:
+            return grid
+    origin, step, dims = grid_layout(mesh, spacing, padding)
+    if wp_mesh is None:
+        wp_mesh = make_wp_mesh(mesh, device)
+    max_dist = float(step * np.linalg.norm(dims - 1)) + 1e-3
+    values = sdf_kernels.bake_grid(wp_mesh, 0 if mesh.watertight else 1, origin, step, dims, max_dist)
+    grid = SDFGrid(values.numpy(), origin, step)
+    if cache:
+        _write_atomic(path, values=grid.values, origin=grid.origin, spacing=np.float64(grid.spacing))
+    return grid
+
+
+class ObjectSDF:
+    """Signed distance to O objects at once; each world picks its object by index.
+
+    Attributes (Warp arrays on ``device``, fields of ``data``): ``mesh_id`` (O,) uint64,
+    ``winding`` (O,) int32, ``grid`` (G,) float32, ``grid_start`` (O,) int32, ``grid_dims`` (O,)
+    vec3i, ``grid_origin`` (O,) vec3, ``grid_spacing`` (O,) float32, ``band`` (metres).
+    ``meshes`` (the ``ObjectMesh`` list), ``wp_meshes`` (kept alive here: ``mesh_id`` refers to
+    them) and ``grids`` (the ``SDFGrid`` list) are kept too.
+    """
+
+    def __init__(self, meshes: list[ObjectMesh], wp_meshes: list[wp.Mesh], grids: list[SDFGrid], band: float, device=None):
+        self.meshes = list(meshes)
+        self.wp_meshes = list(wp_meshes)
+        self.grids = list(grids)
+        self.band = float(band)
+        self.device = wp.get_device(device)
+        sizes = [g.values.size for g in grids]
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        if sum(sizes) >= 2**31:
+            raise ValueError(f"{sum(sizes)} grid nodes in all: more than int32 offsets hold; use a coarser spacing")
+        d = self.device
+        self.mesh_id = wp.array([m.id for m in wp_meshes], dtype=wp.uint64, device=d)
+        self.winding = wp.array([0 if m.watertight else 1 for m in meshes], dtype=wp.int32, device=d)
+        self.grid = wp.array(np.concatenate([g.values.reshape(-1) for g in grids]), dtype=wp.float32, device=d)
+        self.grid_start = wp.array(starts, dtype=wp.int32, device=d)
+        self.grid_dims = wp.array(np.array([g.values.shape for g in grids]), dtype=wp.vec3i, device=d)
+        self.grid_origin = wp.array(np.array([g.origin for g in grids]), dtype=wp.vec3, device=d)
+        self.grid_spacing = wp.array([g.spacing for g in grids], dtype=wp.float32, device=d)
+        data = sdf_kernels.ObjectSDFData()
+        data.mesh_id = self.mesh_id
+        data.winding = self.winding
+        data.grid = self.grid
+        data.grid_start = self.grid_start
+        data.grid_dims = self.grid_dims
+        data.grid_origin = self.grid_origin
+        data.grid_spacing = self.grid_spacing
+        data.band = self.band
+        self.data = data
+
+    @classmethod
+    def build(
+        cls,
+        meshes: list[ObjectMesh],
+        spacing: float = DEFAULT_SPACING,
+        padding: float = DEFAULT_PADDING,
+        band: float = DEFAULT_BAND,
+        device=None,
+        cache: bool = True,
+    ) -> ObjectSDF:
+        """Bake (or read cached) grids for ``meshes`` and pack them; ``band`` in metres."""
+        if not meshes:
+            raise ValueError("ObjectSDF.build needs at least one mesh")
+        if not 0.0 <= band < padding:
+            raise ValueError(f"band ({band} m) must be in [0, padding = {padding} m)")
+        wp_meshes = [make_wp_mesh(m, device) for m in meshes]
+        grids = [bake_grid(m, spacing, padding, device, cache, wm) for m, wm in zip(meshes, wp_meshes)]
+        return cls(meshes, wp_meshes, grids, band, device)
+
+    @property
+    def num_objects(self) -> int:
+        return len(self.meshes)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the concatenated grids."""
+        return int(sum(g.nbytes for g in self.grids))
+
+    def _inputs(self, object_index, points) -> tuple[wp.array, wp.array]:
+        points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        index = np.broadcast_to(np.asarray(object_index, dtype=np.int32), (points.shape[0],))
+        if index.size and (index.min() < 0 or index.max() >= self.num_objects):
+            raise ValueError(f"object indices must lie in [0, {self.num_objects})")
+        return (
+            wp.array(np.ascontiguousarray(index), dtype=wp.int32, device=self.device),
+            wp.array(points, dtype=wp.vec3, device=self.device),
+        )
+
+    def query_distance(self, object_index, points) -> np.ndarray:
+        """Signed distances (N,) float32, metres, of points (N, 3) (object frames) to objects
+        ``object_index`` (N,) or one int; NumPy in and out."""
+        index, pts = self._inputs(object_index, points)
+        return sdf_kernels.query_distance(self.data, index, pts).numpy()
+
+    def query_distance_grad(self, object_index, points) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distances (N,) float32 and outward unit gradients (N, 3) float32."""
+        index, pts = self._inputs(object_index, points)
+        distance, grad = sdf_kernels.query_distance_grad(self.data, index, pts)
+        return distance.numpy(), grad.numpy()
+
+
+def query_distance(sdf: ObjectSDF, object_index, points) -> np.ndarray:
+    """Signed distances (N,) float32 of points (N, 3) to objects ``object_index`` (N,); see ``ObjectSDF``."""
+    return sdf.query_distance(object_index, points)
