@@ -1,0 +1,489 @@
+"""The batched touch step: wrist moves clipped against the object and the workspace, fingers
+bending until an FSR region touches, contact recording, episode reset with the approach.
+
+One thread owns one world (``w = world_start + tid``), so a CPU launch can be sharded over
+Python threads by ``world_start`` and the launch dimension. Quasi-static: the object is held
+still and nothing is integrated in time; motions are swept by conservative advancement on the
+object's signed distance, so no hand proxy point crosses ``move_margin`` (moves) or
+``contact_tol`` (finger bends).
+
+Frames: the wrist is the hand's base link; ``HandData.axes`` are the action axes (right, up,
+forward = palm normal; right-handed: right x up = forward) in the wrist frame. Transforms are Warp's (p, q) with q = (x, y, z, w).
+"""
+
+import warp as wp
+
+from warp_touch.kernels.hand import finger_link_transforms
+from warp_touch.kernels.memory import NUM_FINGERS, voxel_clear, voxel_insert
+from warp_touch.kernels.observe import boundary_distance
+from warp_touch.kernels.sdf import ObjectSDFData, object_distance
+
+NUM_REGIONS = wp.constant(4)
+NUM_ACTIONS = wp.constant(12)
+_BIG = wp.constant(1.0e6)
+
+# stop reasons of a finger (``finger_stop`` array)
+STOP_CONTACT = wp.constant(1)
+STOP_THRESHOLD = wp.constant(2)
+STOP_BLOCKED = wp.constant(3)
+STOP_ITERATIONS = wp.constant(4)
+
+
+@wp.struct
+class HandData:
+    """Static hand arrays for the touch kernels (one hand shared by all worlds).
+
+    Proxies are surface samples of the link collision geometry; palm proxies first, finger f's
+    in [finger_start[f], finger_start[f + 1]).
+    """
+
+    proxy_pos: wp.array(dtype=wp.vec3)  # (P,) in the proxy's link frame [m]
+    proxy_normal: wp.array(dtype=wp.vec3)  # (P,) outward unit normal, link frame
+    proxy_link: wp.array(dtype=wp.int32)  # (P,) 0 palm (wrist frame), 1 finger link 1, 2 finger link 2
+    proxy_region: wp.array(dtype=wp.int32)  # (P,) -1 no FSR, 0 tip, 1 bottom, 2 left, 3 right
+    proxy_open: wp.array(dtype=wp.vec3)  # (P,) position in the wrist frame with the fingers open [m]
+    proxy_lever: wp.array(dtype=float)  # (P,) |proxy_open - palm_center| [m]
+    proxy_reach: wp.array(dtype=float)  # (P,) bound of |dp/ds| over the finger's range [m/rad]
+    finger_start: wp.array(dtype=wp.int32)  # (6,)
+    finger_X_j1: wp.array(dtype=wp.transform)  # (5,) joint-1 frame in the wrist frame
+    finger_axis_j1: wp.array(dtype=wp.vec3)  # (5,)
+    finger_X_j2: wp.array(dtype=wp.transform)  # (5,) joint-2 frame in the link-1 frame
+    finger_axis_j2: wp.array(dtype=wp.vec3)  # (5,)
+    finger_j1_offset: wp.array(dtype=float)  # (5,) q_j1 = offset + rate * s [rad]
+    finger_j1_rate: wp.array(dtype=float)
+    finger_j2_offset: wp.array(dtype=float)
+    finger_j2_rate: wp.array(dtype=float)
+    finger_s_open: wp.array(dtype=float)  # (5,) bend with the finger open [rad]
+    finger_s_threshold: wp.array(dtype=float)  # (5,) bend threshold [rad]
+    link_sphere_center: wp.array(dtype=wp.vec3)  # (10,) finger f link l in [1, 2] at 2 f + l - 1, link frame
+    link_sphere_radius: wp.array(dtype=float)  # (10,)
+    finger_reach: wp.array(dtype=float)  # (5,) max of proxy_reach over the finger [m/rad]
+    hand_sphere_center: wp.vec3  # bounding sphere of all proxies with the fingers open, wrist frame
+    hand_sphere_radius: float
+    axes: wp.array(dtype=wp.vec3)  # (3,) right, up, forward in the wrist frame
+    palm_center: wp.vec3  # centre of rotation of the rotation actions, wrist frame [m]
+
+
+@wp.struct
+class TouchParams:
+    """Scalar settings (``warp_touch.env.TouchConfig`` documents the defaults)."""
+
+    step_translate: float  # [m]
+    step_rotate: float  # [rad]
+    contact_tol: float  # an FSR region fires within this distance of the surface [m]
+    move_margin: float  # wrist moves keep every proxy this far from the surface [m]
+    converge_tol: float  # bend search stops this close above contact_tol [m]
+    max_iterations: int  # conservative-advancement iterations per sweep
+    voxel_size: float  # memory voxel edge [m]
+    max_rotation: float  # orientation limit relative to the episode start [rad]
+    max_steps: int  # episode horizon
+    no_contact_limit: int  # terminate after more steps than this without a touch
+    approach_distance: float  # longest approach move at reset [m]
+    start_clearance: float  # start gap between the palm centre and the object's bounding sphere [m]
+    start_cone_cos: float  # cos of the half-angle of the start directions around explorer_side
+    explorer_side: wp.vec3  # world direction of the explorer's side of the object
+    seed: int
+
+
+@wp.func
+def _distance(sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, p_world: wp.vec3) -> float:
+    return object_distance(sdf, obj, wp.transform_point(X_obj_inv, p_world))
+
+
+@wp.func
+def _interp_pose(X: wp.transform, delta: wp.vec3, axis: wp.vec3, angle: float, pivot: wp.vec3, alpha: float) -> wp.transform:
+    """Wrist pose after fraction ``alpha`` of a move: translate by alpha * delta and rotate by
+    alpha * angle about the world ``axis`` through the world point ``pivot`` (both at X)."""
+    q = wp.quat_from_axis_angle(axis, alpha * angle)
+    p = wp.transform_get_translation(X)
+    p_new = pivot + wp.quat_rotate(q, p - pivot) + alpha * delta
+    return wp.transform(p_new, q * wp.transform_get_rotation(X))
+
+
+@wp.func
+def _sweep_wrist(
+    hand: HandData,
+    sdf: ObjectSDFData,
+    obj: int,
+    X_obj_inv: wp.transform,
+    X: wp.transform,
+    delta: wp.vec3,
+    axis: wp.vec3,
+    angle: float,
+    alpha_max: float,
+    params: TouchParams,
+) -> float:
+    """Largest fraction in [0, alpha_max] of the move for which every proxy (fingers open)
+    stays at least ``move_margin`` from the surface (conservative advancement)."""
+    pivot = wp.transform_point(X, hand.palm_center)
+    move = wp.length(delta)
+    turn = wp.abs(angle)
+    alpha = float(0.0)
+    for _it in range(params.max_iterations):
+        Xa = _interp_pose(X, delta, axis, angle, pivot, alpha)
+        # broad phase: the bounding sphere of the open hand
+        c = wp.transform_point(Xa, hand.hand_sphere_center)
+        lever_c = wp.length(hand.hand_sphere_center - hand.palm_center) + hand.hand_sphere_radius
+        gap = _distance(sdf, obj, X_obj_inv, c) - hand.hand_sphere_radius - params.move_margin
+        step = gap / (move + turn * lever_c + 1.0e-9)
+        if step < alpha_max - alpha:
+            step = float(_BIG)
+            for i in range(hand.proxy_open.shape[0]):
+                d = _distance(sdf, obj, X_obj_inv, wp.transform_point(Xa, hand.proxy_open[i]))
+                step = wp.min(step, (d - params.move_margin) / (move + turn * hand.proxy_lever[i] + 1.0e-9))
+        if step <= 1.0e-4:
+            return alpha
+        alpha = wp.min(alpha + step, alpha_max)
+        if alpha >= alpha_max:
+            return alpha_max
+    return alpha
+
+
+@wp.func
+def _finger_min_distance(
+    hand: HandData,
+    sdf: ObjectSDFData,
+    obj: int,
+    X_obj_inv: wp.transform,
+    X1: wp.transform,
+    X2: wp.transform,
+    f: int,
+    params: TouchParams,
+):
+    """(min gap to the surface over finger f's proxies [m], safe bend step [rad])."""
+    dmin = float(_BIG)
+    step = float(_BIG)
+    for i in range(hand.finger_start[f], hand.finger_start[f + 1]):
+        X = X1
+        if hand.proxy_link[i] == 2:
+            X = X2
+        d = _distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_pos[i]))
+        dmin = wp.min(dmin, d)
+        step = wp.min(step, (d - params.contact_tol) / hand.proxy_reach[i])
+    return dmin, step
+
+
+@wp.func
+def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
+    q1 = hand.finger_j1_offset[f] + hand.finger_j1_rate[f] * s
+    q2 = hand.finger_j2_offset[f] + hand.finger_j2_rate[f] * s
+    return finger_link_transforms(
+        X_wrist, hand.finger_X_j1[f], hand.finger_axis_j1[f], hand.finger_X_j2[f], hand.finger_axis_j2[f], q1, q2
+    )
+
+
+@wp.func
+def _close_finger(
+    hand: HandData,
+    sdf: ObjectSDFData,
+    obj: int,
+    X_obj_inv: wp.transform,
+    X_wrist: wp.transform,
+    f: int,
+    params: TouchParams,
+):
+    """Bend finger f from open until it comes within ``contact_tol`` of the surface or reaches its
+    threshold. Returns (bend s [rad], stop reason)."""
+    s = hand.finger_s_open[f]
+    s_max = hand.finger_s_threshold[f]
+    for _it in range(params.max_iterations):
+        X1, X2 = _finger_links(hand, X_wrist, f, s)
+        gap = float(_BIG)
+        for link in range(2):
+            X = X1
+            if link == 1:
+                X = X2
+            k = 2 * f + link
+            c = wp.transform_point(X, hand.link_sphere_center[k])
+            gap = wp.min(gap, _distance(sdf, obj, X_obj_inv, c) - hand.link_sphere_radius[k])
+        step = (gap - params.contact_tol) / hand.finger_reach[f]
+        if gap < params.contact_tol + 4.0 * params.converge_tol:
+            dmin, step = _finger_min_distance(hand, sdf, obj, X_obj_inv, X1, X2, f, params)
+            if dmin <= params.contact_tol + params.converge_tol:
+                return s, STOP_CONTACT
+        if s >= s_max:
+            return s_max, STOP_THRESHOLD
+        s = wp.min(s + wp.max(step, 0.0), s_max)
+    return s, STOP_ITERATIONS
+
+
+@wp.func
+def _touch_finger(
+    w: int,
+    hand: HandData,
+    sdf: ObjectSDFData,
+    obj: int,
+    X_obj_inv: wp.transform,
+    X_wrist: wp.transform,
+    f: int,
+    step_index: int,
+    params: TouchParams,
+    voxel_origin: wp.vec3,
+    finger_bend_out: wp.array2d(dtype=float),
+    finger_stop_out: wp.array2d(dtype=wp.int32),
+    touch_out: wp.array2d(dtype=float),
+    visits_out: wp.array2d(dtype=wp.int32),
+    contact_point_io: wp.array2d(dtype=wp.vec3),
+    contact_normal_io: wp.array2d(dtype=wp.vec3),
+    contact_step_io: wp.array2d(dtype=wp.int32),
+    contact_finger_io: wp.array2d(dtype=wp.int32),
+    contact_region_io: wp.array2d(dtype=wp.int32),
+    contact_count_io: wp.array(dtype=wp.int32),
+    contact_dropped_io: wp.array(dtype=wp.int32),
+    voxel_key_io: wp.array2d(dtype=wp.int64),
+    voxel_sum_io: wp.array2d(dtype=wp.vec3),
+    voxel_count_io: wp.array2d(dtype=wp.int32),
+    voxel_visits_io: wp.array2d(dtype=wp.int32),
+    voxel_list_io: wp.array2d(dtype=wp.int32),
+    voxel_used_io: wp.array(dtype=wp.int32),
+) -> int:
+    """Close finger f, record its touch states and one contact per firing region, reopen.
+    Returns 1 when a region fired."""
+    s, stop = _close_finger(hand, sdf, obj, X_obj_inv, X_wrist, f, params)
+    for r in range(NUM_REGIONS):
+        touch_out[w, f * NUM_REGIONS + r] = 0.0
+    visits_out[w, f] = 0
+    finger_bend_out[w, f] = s
+    fired = int(0)
+    if stop == STOP_CONTACT:
+        X1, X2 = _finger_links(hand, X_wrist, f, s)
+        best_d = wp.vec4(_BIG)
+        best_i = wp.vec4i(-1)
+        for i in range(hand.finger_start[f], hand.finger_start[f + 1]):
+            r = hand.proxy_region[i]
+            if r >= 0:
+                X = X1
+                if hand.proxy_link[i] == 2:
+                    X = X2
+                d = _distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_pos[i]))
+                if d <= params.contact_tol + params.converge_tol and d < best_d[r]:
+                    best_d[r] = d
+                    best_i[r] = i
+        first_point = wp.vec3(0.0)
+        for r in range(NUM_REGIONS):
+            i = best_i[r]
+            if i >= 0:
+                X = X1
+                if hand.proxy_link[i] == 2:
+                    X = X2
+                p = wp.transform_point(X, hand.proxy_pos[i])
+                n = -wp.transform_vector(X, hand.proxy_normal[i])
+                touch_out[w, f * NUM_REGIONS + r] = 1.0
+                if fired == 0:
+                    first_point = p
+                fired = 1
+                c = contact_count_io[w]
+                if c < contact_point_io.shape[1]:
+                    contact_point_io[w, c] = p
+                    contact_normal_io[w, c] = n
+                    contact_step_io[w, c] = step_index
+                    contact_finger_io[w, c] = f
+                    contact_region_io[w, c] = r
+                    contact_count_io[w] = c + 1
+                else:
+                    contact_dropped_io[w] = contact_dropped_io[w] + 1
+        if fired == 1:
+            visits_out[w, f] = voxel_insert(
+                w, first_point, f, voxel_origin, params.voxel_size,
+                voxel_key_io, voxel_sum_io, voxel_count_io, voxel_visits_io, voxel_list_io, voxel_used_io,
+            )
+        else:
+            stop = STOP_BLOCKED
+    finger_stop_out[w, f] = stop
+    return fired
+
+
+@wp.func
+def _random_quat(state: wp.uint32) -> wp.quat:
+    """Uniform random rotation (Shoemake), xyzw."""
+    u1 = wp.randf(state)
+    u2 = wp.randf(state) * 2.0 * wp.pi
+    u3 = wp.randf(state) * 2.0 * wp.pi
+    a = wp.sqrt(1.0 - u1)
+    b = wp.sqrt(u1)
+    return wp.quat(a * wp.sin(u2), a * wp.cos(u2), b * wp.sin(u3), b * wp.cos(u3))
+
+
+@wp.func
+def _start_wrist(hand: HandData, center: wp.vec3, radius: float, state: wp.uint32, params: TouchParams) -> wp.transform:
+    """A random wrist pose on the explorer's side whose palm faces the object's centre."""
+    side = wp.normalize(params.explorer_side)
+    helper = wp.vec3(0.0, 0.0, 1.0)
+    if wp.abs(side[2]) > 0.9:
+        helper = wp.vec3(0.0, 1.0, 0.0)
+    e1 = wp.normalize(wp.cross(side, helper))
+    e2 = wp.cross(side, e1)
+    cos_t = 1.0 - wp.randf(state) * (1.0 - params.start_cone_cos)
+    sin_t = wp.sqrt(wp.max(1.0 - cos_t * cos_t, 0.0))
+    phi = wp.randf(state) * 2.0 * wp.pi
+    u = cos_t * side + sin_t * (wp.cos(phi) * e1 + wp.sin(phi) * e2)
+    forward = -u
+    roll = wp.randf(state) * 2.0 * wp.pi
+    h2 = wp.vec3(0.0, 0.0, 1.0)
+    if wp.abs(forward[2]) > 0.9:
+        h2 = wp.vec3(1.0, 0.0, 0.0)
+    r0 = wp.normalize(wp.cross(forward, h2))
+    u0 = wp.cross(r0, forward)
+    right = wp.cos(roll) * r0 + wp.sin(roll) * u0
+    up = wp.cross(forward, right)
+    world = wp.matrix_from_cols(right, up, forward)
+    local = wp.matrix_from_cols(hand.axes[0], hand.axes[1], hand.axes[2])
+    q = wp.normalize(wp.quat_from_matrix(world * wp.transpose(local)))
+    palm = center + u * (radius + params.start_clearance)
+    return wp.transform(palm - wp.quat_rotate(q, hand.palm_center), q)
+
+
+@wp.func
+def _inside(p: wp.vec3, w: int, planes: wp.array2d(dtype=wp.vec4)) -> bool:
+    for i in range(planes.shape[1]):
+        pl = planes[w, i]
+        if wp.dot(wp.vec3(pl[0], pl[1], pl[2]), p) + pl[3] < -1.0e-6:
+            return False
+    return True
+
+
+@wp.kernel
+def touch_step_kernel(
+    # model
+    hand: HandData,
+    sdf: ObjectSDFData,
+    params: TouchParams,
+    world_start: int,
+    object_index: wp.array(dtype=wp.int32),
+    object_centroid: wp.array(dtype=wp.vec3),
+    object_center: wp.array(dtype=wp.vec3),
+    object_radius: wp.array(dtype=float),
+    planes: wp.array2d(dtype=wp.vec4),
+    voxel_origin: wp.array(dtype=wp.vec3),
+    # data in
+    action_in: wp.array(dtype=wp.int32),
+    reset_in: wp.array(dtype=wp.int32),
+    fixed_pose_in: wp.array(dtype=wp.int32),
+    # data in / out (state)
+    episode_io: wp.array(dtype=wp.int32),
+    step_io: wp.array(dtype=wp.int32),
+    no_contact_io: wp.array(dtype=wp.int32),
+    object_pose_io: wp.array(dtype=wp.transform),
+    wrist_io: wp.array(dtype=wp.transform),
+    wrist_start_io: wp.array(dtype=wp.transform),
+    contact_point_io: wp.array2d(dtype=wp.vec3),
+    contact_normal_io: wp.array2d(dtype=wp.vec3),
+    contact_step_io: wp.array2d(dtype=wp.int32),
+    contact_finger_io: wp.array2d(dtype=wp.int32),
+    contact_region_io: wp.array2d(dtype=wp.int32),
+    contact_count_io: wp.array(dtype=wp.int32),
+    contact_dropped_io: wp.array(dtype=wp.int32),
+    voxel_key_io: wp.array2d(dtype=wp.int64),
+    voxel_sum_io: wp.array2d(dtype=wp.vec3),
+    voxel_count_io: wp.array2d(dtype=wp.int32),
+    voxel_visits_io: wp.array2d(dtype=wp.int32),
+    voxel_list_io: wp.array2d(dtype=wp.int32),
+    voxel_used_io: wp.array(dtype=wp.int32),
+    # data out
+    move_fraction_out: wp.array(dtype=float),
+    finger_bend_out: wp.array2d(dtype=float),
+    finger_stop_out: wp.array2d(dtype=wp.int32),
+    touch_out: wp.array2d(dtype=float),
+    visits_out: wp.array2d(dtype=wp.int32),
+    done_out: wp.array(dtype=wp.int32),
+):
+    """One touch step of world ``w = world_start + tid``.
+
+    ``object_index`` (W,) picks the object of each world; ``object_centroid`` (O,) is each
+    object's centroid in its own frame, ``object_center`` (W,) the world point it is placed at
+    and ``object_radius`` (W,) its bounding radius about the centroid [m].
+
+    With ``reset_in[w] != 0`` the world starts a new episode instead of acting: a random object
+    rotation about ``object_center[w]`` (stored in ``object_pose_io``; kept as given there when
+    ``fixed_pose_in[w] != 0``), a random wrist pose on the
+    explorer's side facing the object, cleared buffers, and the approach: the wrist moves forward
+    (palm normal) up to ``approach_distance`` until the hand meets the object. Otherwise action
+    ``action_in[w]`` in [0, 12) moves the wrist: 0..5 translate by ``step_translate`` along
+    +right, -right, +up, -up, +forward, -forward; 6..11 rotate by ``step_rotate`` about the same
+    axes (through the palm centre), clipped to the largest safe fraction (object and workspace).
+    Then every finger bends until an FSR region fires or it reaches its threshold, contacts are
+    recorded, and the termination is evaluated into ``done_out`` (orientation limit, leaving the
+    workspace, more than ``no_contact_limit`` steps without a touch, ``max_steps``).
+
+    Shapes: W worlds, C contact capacity, H voxel slots; ``planes`` (W, 6) vec4; ``touch_out``
+    (W, 20) in {0, 1}, finger-major (tip, bottom, left, right per finger); ``finger_bend_out``,
+    ``finger_stop_out``, ``visits_out`` (W, 5); the contact and voxel arrays as in
+    ``warp_touch.kernels.memory``.
+    """
+    w = world_start + wp.tid()
+    obj = object_index[w]
+    X_wrist = wrist_io[w]
+    step_index = step_io[w]
+    X_obj_inv = wp.transform_inverse(object_pose_io[w])
+    if reset_in[w] != 0:
+        episode = episode_io[w] + 1
+        episode_io[w] = episode
+        state = wp.rand_init(params.seed, w + episode * object_index.shape[0])
+        q_obj = _random_quat(state)
+        X_obj = wp.transform(object_center[w] - wp.quat_rotate(q_obj, object_centroid[obj]), q_obj)
+        if fixed_pose_in[w] != 0:
+            X_obj = object_pose_io[w]
+        object_pose_io[w] = X_obj
+        X_wrist = _start_wrist(hand, object_center[w], object_radius[w], state, params)
+        for i in range(contact_count_io[w]):
+            contact_point_io[w, i] = wp.vec3(0.0)
+        contact_count_io[w] = 0
+        contact_dropped_io[w] = 0
+        voxel_clear(w, voxel_key_io, voxel_sum_io, voxel_count_io, voxel_visits_io, voxel_used_io, voxel_list_io)
+        forward = wp.transform_vector(X_wrist, hand.axes[2])
+        delta = forward * params.approach_distance
+        X_obj_inv = wp.transform_inverse(X_obj)
+        alpha = _sweep_wrist(hand, sdf, obj, X_obj_inv, X_wrist, delta, forward, 0.0, 1.0, params)
+        X_wrist = _interp_pose(X_wrist, delta, forward, 0.0, wp.vec3(0.0), alpha)
+        wrist_start_io[w] = X_wrist
+        step_index = 0
+        no_contact_io[w] = 0
+        move_fraction_out[w] = alpha
+    else:
+        a = action_in[w]
+        axis = wp.transform_vector(X_wrist, hand.axes[(a % 6) // 2])
+        sign = 1.0
+        if a % 2 == 1:
+            sign = -1.0
+        delta = wp.vec3(0.0)
+        angle = float(0.0)
+        alpha_max = float(1.0)
+        if a < 6:
+            delta = axis * (sign * params.step_translate)
+            room = boundary_distance(wp.transform_get_translation(X_wrist), axis * sign, w, planes, _BIG)
+            alpha_max = wp.min(1.0, room / params.step_translate)
+        else:
+            angle = sign * params.step_rotate
+        alpha = _sweep_wrist(hand, sdf, obj, X_obj_inv, X_wrist, delta, axis, angle, alpha_max, params)
+        X_wrist = _interp_pose(X_wrist, delta, axis, angle, wp.transform_point(X_wrist, hand.palm_center), alpha)
+        step_index = step_index + 1
+        move_fraction_out[w] = alpha
+    wrist_io[w] = X_wrist
+    step_io[w] = step_index
+
+    touched = int(0)
+    for f in range(NUM_FINGERS):
+        touched += _touch_finger(
+            w, hand, sdf, obj, X_obj_inv, X_wrist, f, step_index, params, voxel_origin[w],
+            finger_bend_out, finger_stop_out, touch_out, visits_out,
+            contact_point_io, contact_normal_io, contact_step_io, contact_finger_io, contact_region_io,
+            contact_count_io, contact_dropped_io,
+            voxel_key_io, voxel_sum_io, voxel_count_io, voxel_visits_io, voxel_list_io, voxel_used_io,
+        )
+    if touched > 0:
+        no_contact_io[w] = 0
+    else:
+        no_contact_io[w] = no_contact_io[w] + 1
+
+    q_rel = wp.quat_inverse(wp.transform_get_rotation(wrist_start_io[w])) * wp.transform_get_rotation(X_wrist)
+    axis_rel, angle_rel = wp.quat_to_axis_angle(q_rel)
+    done = int(0)
+    if wp.abs(angle_rel) > params.max_rotation:
+        done = 1
+    if no_contact_io[w] > params.no_contact_limit:
+        done = 1
+    if step_index >= params.max_steps:
+        done = 1
+    if not _inside(wp.transform_get_translation(X_wrist), w, planes):
+        done = 1
+    done_out[w] = done

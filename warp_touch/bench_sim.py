@@ -1,0 +1,114 @@
+"""``warp-touch bench sim``: env-steps per second and memory over world counts and meshes.
+
+Objects: the demo primitive, a 16k-triangle YCB mesh from ``../shared/assets/ycb_dev`` (when
+present beside the checkout or under ``$WARP_TOUCH_YCB_DEV``), and that mesh decimated to about
+1k triangles and subdivided to about 100k, to show how the cost per step depends on the
+triangle count. Each configuration runs random actions with auto-reset, after a warm-up step
+that compiles the kernels and bakes (or loads) the signed-distance grids.
+
+``steps_per_s`` counts env steps (one touch step of one world each); ``peak_mem_mb`` is the
+process's peak resident memory so far (configurations run in increasing world count per object),
+``state_mb`` the env's own arrays.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import trimesh
+import warp as wp
+from tqdm import tqdm
+
+from warp_touch.env import TouchEnv
+from warp_touch.errors import InputError
+from warp_touch.explorers import RandomExplorer
+from warp_touch.objects import DEMO_OBJECT, ObjectMesh, load_mesh, load_object
+
+YCB_MESH = "003_cracker_box.obj"
+
+
+def _ycb_dev_dir() -> Path | None:
+    env = os.environ.get("WARP_TOUCH_YCB_DEV")
+    candidates = [Path(env)] if env else []
+    candidates.append(Path(__file__).resolve().parents[2] / "shared" / "assets" / "ycb_dev")
+    candidates.append(Path.cwd().parent / "shared" / "assets" / "ycb_dev")
+    return next((c for c in candidates if (c / YCB_MESH).exists()), None)
+
+
+def _decimated(mesh: ObjectMesh, triangles: int) -> ObjectMesh:
+    o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+    o3 = o3.simplify_quadric_decimation(triangles)
+    return ObjectMesh(f"{mesh.name}_{len(o3.triangles)}", np.asarray(o3.vertices), np.asarray(o3.triangles), mesh.source, watertight=False)
+
+
+def _subdivided(mesh: ObjectMesh, triangles: int) -> ObjectMesh:
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    while len(tm.faces) < triangles:
+        tm = tm.subdivide()
+    return ObjectMesh(f"{mesh.name}_{len(tm.faces)}", tm.vertices, tm.faces, mesh.source, watertight=mesh.watertight)
+
+
+def _state_mb(env: TouchEnv) -> float:
+    return sum(a.capacity for a in vars(env.state).values()) / 2**20
+
+
+def bench_one(obj: ObjectMesh, worlds: int, steps: int, device=None, seed: int = 0) -> dict:
+    env = TouchEnv([obj], worlds, seed=seed, device=device)
+    try:
+        agent = RandomExplorer(env, seed=seed)
+        env.reset()
+        env.step(agent.act())
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            env.step(agent.act())
+        wp.synchronize_device(env.device)
+        dt = time.perf_counter() - t0
+        return {
+            "bench": "sim",
+            "object": obj.name,
+            "triangles": int(len(obj.faces)),
+            "worlds": worlds,
+            "steps_per_s": worlds * steps / dt,
+            "peak_mem_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            "state_mb": _state_mb(env),
+            "threads": len(env._shards),
+        }
+    finally:
+        env.close()
+
+
+def run(args) -> int:
+    try:
+        worlds = [int(w) for w in args.worlds.split(",")]
+    except ValueError:
+        raise InputError(f"--worlds {args.worlds!r} must be comma-separated integers") from None
+    if not worlds or min(worlds) < 1 or args.steps < 1:
+        raise InputError("--worlds must be positive integers and --steps at least 1")
+    objects = [load_object(DEMO_OBJECT)]
+    ycb = _ycb_dev_dir()
+    if ycb is None:
+        print("bench sim: ../shared/assets/ycb_dev not found; only the primitive is measured", file=sys.stderr)
+        extra = []
+    else:
+        mesh = load_mesh(ycb / YCB_MESH)
+        objects.append(mesh)
+        extra = [_decimated(mesh, 1000), _subdivided(mesh, 100_000)]
+    configs = [(o, w) for o in objects for w in worlds] + [(o, 256) for o in extra]
+    rows = []
+    for obj, w in tqdm(configs, desc="bench sim", unit="config", file=sys.stderr):
+        rows.append(bench_one(obj, w, args.steps, device=args.device))
+    if args.json:
+        print(json.dumps({"rows": rows}))
+    else:
+        print(f"{'object':28s} {'triangles':>9s} {'worlds':>6s} {'steps/s':>10s} {'peak MB':>8s} {'state MB':>8s}")
+        for r in rows:
+            print(f"{r['object']:28s} {r['triangles']:9d} {r['worlds']:6d} {r['steps_per_s']:10.0f} "
+                  f"{r['peak_mem_mb']:8.0f} {r['state_mb']:8.1f}")
+    return 0

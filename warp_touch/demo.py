@@ -1,0 +1,26 @@
+"""``warp-touch demo``: the main job on embedded defaults (no downloads, nothing from ../shared).
+
+Explores the built-in demo primitive with the grid-search explorer, estimates its pose from
+the contact cloud, prints IoU, ADD-S, AUC of ADD-S and ADD, and writes a picture of the run.
+"""
+
+from __future__ import annotations
+
+import json
+
+from warp_touch.evaluate import evaluate_run
+from warp_touch.explore import explore, plot_run
+from warp_touch.objects import DEMO_OBJECT, load_object
+
+DEMO_STEPS = 100
+
+
+def run(args) -> int:
+    obj = load_object(DEMO_OBJECT)
+    run_data = explore(obj, "grid", DEMO_STEPS, args.seed, device=args.device)
+    row = evaluate_run(run_data, obj, seed=args.seed, device=args.device)
+    plot_run(run_data, obj, args.out)
+    shown = {k: row[k] for k in ("object", "steps", "contacts", "iou", "voxel_iou", "add_s_m", "auc_add_s", "add_m", "pose_s", "error")}
+    print(json.dumps(shown, indent=1))
+    print(f"picture -> {args.out}")
+    return 0

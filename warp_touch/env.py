@@ -1,0 +1,458 @@
+"""The batched touch-exploration environment: many worlds, each one right Ability Hand (the
+explorer) touching one still object.
+
+Layout follows Newton: a static :class:`TouchModel` (hand, objects, workspace planes, config),
+a changing :class:`TouchState` (wrist poses, contact buffers, voxel memory, observation
+buffers), and :class:`TouchEnv`, which launches the kernels of ``warp_touch.kernels.touch`` and
+``warp_touch.kernels.observe``. All arrays are world-major with fixed per-world capacities.
+
+Quasi-static simulation: the object is held still (the holding hand's grasp is assumed rigid),
+nothing is integrated in time, and each step is: move the wrist (clipped to the largest safe
+fraction), bend every finger until one of its FSR regions fires or it reaches its threshold,
+record finger angles F, touch states T, contact points P and normals N, reopen the fingers.
+Contact normals come from the hand's kinematics (the firing proxy's surface normal, negated),
+never from the object's mesh.
+
+On the CPU the worlds are sharded over Python threads (Warp runs one CPU launch on one thread
+and releases the GIL while it runs), ``TouchConfig.threads`` of them.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from warp_touch.errors import InputError
+from warp_touch.hand import HandModel
+from warp_touch.kernels import observe as observe_kernels
+from warp_touch.kernels import touch as touch_kernels
+from warp_touch.objects import ObjectMesh
+from warp_touch.sdf import ObjectSDF
+from warp_touch.transforms import matrix_to_transform, transform_to_matrix
+
+NUM_FINGERS = 5
+NUM_REGIONS = 4
+NUM_ACTIONS = 12
+ACTION_NAMES = (
+    "+right", "-right", "+up", "-up", "+forward", "-forward",
+    "rot+right", "rot-right", "rot+up", "rot-up", "rot+forward", "rot-forward",
+)
+FINGER_NAMES = ("thumb", "index", "middle", "ring", "little")
+REGION_NAMES = ("tip", "bottom", "left", "right")
+
+
+@dataclass
+class TouchConfig:
+    """Settings of the touch simulation (units: metres, radians)."""
+
+    step_translate: float = 0.01
+    """Translation of one translation action [m]."""
+    step_rotate: float = 0.1
+    """Rotation of one rotation action about the palm centre [rad] (about 5.7 degrees)."""
+    contact_tol: float = 0.0015
+    """An FSR region fires when a proxy of it comes within this distance of the surface [m]."""
+    move_margin: float = 0.001
+    """Wrist moves stop this far from the surface (closest proxy, fingers open) [m]."""
+    converge_tol: float = 0.0001
+    """The finger bend search stops within this distance above ``contact_tol`` [m]."""
+    max_iterations: int = 64
+    """Conservative-advancement iterations per sweep (a finger still short of contact then
+    stops with reason ``STOP_ITERATIONS``)."""
+    voxel_size: float = 0.005
+    """Edge of the contact-memory voxels (M and the curiosity visit counts) [m]."""
+    memory_radius: float = 0.1
+    """Contacts within this distance of the wrist enter M [m]."""
+    max_rotation: float = 1.0
+    """Episode ends when the wrist has turned more than this from its start [rad]."""
+    max_steps: int = 400
+    no_contact_limit: int = 5
+    """Episode ends after more than this many consecutive steps without a touch."""
+    approach_distance: float = 0.3
+    start_clearance: float = 0.05
+    """Start gap between the palm centre and the object's bounding sphere [m]."""
+    start_cone_deg: float = 60.0
+    """Start directions lie within this angle of ``explorer_side`` [deg]."""
+    explorer_side: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    """World direction from the object to the explorer; the holder holds from the other side."""
+    workspace_margin: float = 0.2
+    """Workspace planes lie this far beyond the object's bounding sphere [m]."""
+    holder_plane_offset: float = 0.0
+    """The wrist stays on the explorer's side of the plane through the object centre, shifted
+    by this distance along ``explorer_side`` [m] (the holder's half of the workspace)."""
+    boundary_far: float = 1.0
+    """B value along a direction with no plane ahead [m]."""
+    contact_capacity: int = 4096
+    voxel_capacity: int = 4096
+    threads: int = 0
+    """CPU threads to shard the worlds over; 0 = one per core (capped by the world count)."""
+
+
+@dataclass
+class TouchModel:
+    """Static data of all worlds (device arrays). W worlds, O objects."""
+
+    hand: HandModel
+    hand_data: touch_kernels.HandData
+    sdf: ObjectSDF
+    params: touch_kernels.TouchParams
+    object_index: wp.array  # (W,) int32
+    object_centroid: wp.array  # (O,) vec3, object frame [m]
+    object_center: wp.array  # (W,) vec3, world [m]
+    object_radius: wp.array  # (W,) float32 [m]
+    planes: wp.array  # (W, 6) vec4 (n, h), inside: n . x + h >= 0
+    voxel_origin: wp.array  # (W,) vec3, world [m]
+    objects: list[ObjectMesh]
+    config: TouchConfig
+
+    @property
+    def num_worlds(self) -> int:
+        return self.object_index.shape[0]
+
+
+@dataclass
+class TouchState:
+    """Changing data of all worlds (device arrays), updated in place by :meth:`TouchEnv.step`."""
+
+    episode: wp.array  # (W,) int32, episodes started
+    step: wp.array  # (W,) int32, steps of the current episode
+    no_contact: wp.array  # (W,) int32, consecutive steps without a touch
+    object_pose: wp.array  # (W,) transform, object-to-world (xyzw)
+    wrist: wp.array  # (W,) transform, wrist (hand base) to world
+    wrist_start: wp.array  # (W,) transform, the wrist after the episode's approach
+    contact_point: wp.array  # (W, C) vec3 world [m]
+    contact_normal: wp.array  # (W, C) vec3 unit
+    contact_step: wp.array  # (W, C) int32
+    contact_finger: wp.array  # (W, C) int32
+    contact_region: wp.array  # (W, C) int32
+    contact_count: wp.array  # (W,) int32
+    contact_dropped: wp.array  # (W,) int32
+    voxel_key: wp.array  # (W, H) int64
+    voxel_sum: wp.array  # (W, H) vec3
+    voxel_count: wp.array  # (W, H) int32
+    voxel_visits: wp.array  # (W, H * 5) int32
+    voxel_list: wp.array  # (W, H) int32
+    voxel_used: wp.array  # (W,) int32
+    move_fraction: wp.array  # (W,) float32, executed fraction of the last move
+    finger_bend: wp.array  # (W, 5) float32, F [rad]
+    finger_stop: wp.array  # (W, 5) int32, touch_kernels.STOP_*
+    touch: wp.array  # (W, 20) float32, T in {0, 1}
+    visits: wp.array  # (W, 5) int32, N(f, T_t) after this step's visit (0: no touch)
+    rotation: wp.array  # (W, 3) float32, R [rad]
+    boundary: wp.array  # (W, 6) float32, B [m]
+    memory: wp.array  # (W, 4) float32, M [m]
+    done: wp.array  # (W,) int32
+
+
+def _hand_data(hand: HandModel, device) -> touch_kernels.HandData:
+    """Pack the hand model into the kernels' struct, adding the derived motion bounds."""
+    pos = hand.proxy_pos.numpy()
+    link = hand.proxy_link.numpy()
+    finger = hand.proxy_finger.numpy()
+    start = hand.finger_proxy_start.numpy()
+    open_pos = hand.proxy_positions_open()  # (P, 3) wrist frame, fingers open
+    palm_center = np.asarray(hand.palm_center, dtype=np.float64)
+    reach = hand.proxy_reach()  # (P,) m/rad
+    centers = np.zeros((2 * NUM_FINGERS, 3))
+    radii = np.zeros(2 * NUM_FINGERS)
+    for f in range(NUM_FINGERS):
+        for lk in (1, 2):
+            sel = (finger == f) & (link == lk)
+            if not sel.any():
+                raise InputError(f"hand description: finger {FINGER_NAMES[f]} has no proxies on link {lk}")
+            lo, hi = pos[sel].min(axis=0), pos[sel].max(axis=0)
+            c = 0.5 * (lo + hi)
+            centers[2 * f + lk - 1] = c
+            radii[2 * f + lk - 1] = np.linalg.norm(pos[sel] - c, axis=1).max()
+    lo, hi = open_pos.min(axis=0), open_pos.max(axis=0)
+    hand_center = 0.5 * (lo + hi)
+    finger_reach = np.array([reach[start[f]:start[f + 1]].max() for f in range(NUM_FINGERS)])
+
+    d = touch_kernels.HandData()
+    d.proxy_pos = hand.proxy_pos
+    d.proxy_normal = hand.proxy_normal
+    d.proxy_link = hand.proxy_link
+    d.proxy_region = hand.proxy_region
+    d.proxy_open = wp.array(open_pos, dtype=wp.vec3, device=device)
+    d.proxy_lever = wp.array(np.linalg.norm(open_pos - palm_center, axis=1), dtype=float, device=device)
+    d.proxy_reach = wp.array(np.maximum(reach, 1e-4), dtype=float, device=device)
+    d.finger_start = hand.finger_proxy_start
+    d.finger_X_j1 = hand.finger_X_j1
+    d.finger_axis_j1 = hand.finger_axis_j1
+    d.finger_X_j2 = hand.finger_X_j2
+    d.finger_axis_j2 = hand.finger_axis_j2
+    d.finger_j1_offset = hand.finger_j1_offset
+    d.finger_j1_rate = hand.finger_j1_rate
+    d.finger_j2_offset = hand.finger_j2_offset
+    d.finger_j2_rate = hand.finger_j2_rate
+    d.finger_s_open = hand.finger_s_min
+    d.finger_s_threshold = hand.finger_s_threshold
+    d.link_sphere_center = wp.array(centers, dtype=wp.vec3, device=device)
+    d.link_sphere_radius = wp.array(radii, dtype=float, device=device)
+    d.finger_reach = wp.array(np.maximum(finger_reach, 1e-4), dtype=float, device=device)
+    d.hand_sphere_center = wp.vec3(*hand_center)
+    d.hand_sphere_radius = float(np.linalg.norm(open_pos - hand_center, axis=1).max())
+    d.axes = wp.array(np.stack([hand.axis_right, hand.axis_up, hand.axis_forward]), dtype=wp.vec3, device=device)
+    d.palm_center = wp.vec3(*palm_center)
+    return d
+
+
+def workspace_planes(center: np.ndarray, radius: np.ndarray, config: TouchConfig) -> np.ndarray:
+    """(W, 6, 4) float32 workspace planes (n, h) with inward unit normals n: the wrist must
+    satisfy n . x + h >= 0 for all six. Planes: the holder plane through the object centre
+    (offset along ``explorer_side``), the far plane on the explorer's side and four side planes,
+    each ``radius + workspace_margin`` from the centre."""
+    s = np.asarray(config.explorer_side, dtype=np.float64)
+    s = s / np.linalg.norm(s)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(s[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(s, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(s, e1)
+    reach = radius + config.workspace_margin
+    planes = []
+    for n, h in (
+        (s, -(center @ s) - config.holder_plane_offset),
+        (-s, center @ s + reach),
+        (e1, -(center @ e1) + reach),
+        (-e1, center @ e1 + reach),
+        (e2, -(center @ e2) + reach),
+        (-e2, center @ e2 + reach),
+    ):
+        planes.append(np.concatenate([np.broadcast_to(n, (len(center), 3)), h[:, None]], axis=1))
+    return np.stack(planes, axis=1).astype(np.float32)
+
+
+class TouchEnv:
+    """Batched touch exploration of ``num_worlds`` worlds.
+
+    Args:
+        objects: the objects; world w holds ``objects[object_index[w]]`` (default ``w % O``).
+        num_worlds: number of parallel worlds W.
+        config: :class:`TouchConfig`.
+        seed: seeds every random start (object rotation, wrist pose); same seed, same run.
+        device: Warp device ("cpu", "cuda:0", ...; None = Warp's default).
+        hand: the explorer :class:`HandModel` (default: the built-in right hand).
+        object_index: optional (W,) ints.
+    """
+
+    def __init__(
+        self,
+        objects: list[ObjectMesh],
+        num_worlds: int,
+        config: TouchConfig | None = None,
+        seed: int = 0,
+        device=None,
+        hand: HandModel | None = None,
+        object_index=None,
+    ):
+        if num_worlds < 1:
+            raise InputError(f"num_worlds must be at least 1, got {num_worlds}")
+        if not objects:
+            raise InputError("no objects given: pass at least one object mesh")
+        self.device = wp.get_device(device)
+        self.config = config or TouchConfig()
+        cfg = self.config
+        if cfg.step_translate <= 0 or cfg.step_rotate <= 0:
+            raise InputError("step_translate and step_rotate must be positive")
+        if cfg.voxel_capacity & (cfg.voxel_capacity - 1):
+            raise InputError(f"voxel_capacity must be a power of two, got {cfg.voxel_capacity}")
+        hand = hand or HandModel.build("right", device=self.device)
+        if object_index is None:
+            object_index = np.arange(num_worlds) % len(objects)
+        object_index = np.asarray(object_index, dtype=np.int32)
+        if object_index.shape != (num_worlds,) or object_index.min() < 0 or object_index.max() >= len(objects):
+            raise InputError(f"object_index must hold {num_worlds} indices in [0, {len(objects)})")
+
+        centroids = np.stack([o.centroid for o in objects])
+        radii_o = np.array([np.linalg.norm(o.vertices - o.centroid, axis=1).max() for o in objects])
+        center = np.zeros((num_worlds, 3))
+        radius = radii_o[object_index]
+        planes = workspace_planes(center, radius, cfg)
+        voxel_origin = center - (radius + cfg.workspace_margin + 0.3)[:, None]
+
+        params = touch_kernels.TouchParams()
+        params.step_translate = cfg.step_translate
+        params.step_rotate = cfg.step_rotate
+        params.contact_tol = cfg.contact_tol
+        params.move_margin = cfg.move_margin
+        params.converge_tol = cfg.converge_tol
+        params.max_iterations = cfg.max_iterations
+        params.voxel_size = cfg.voxel_size
+        params.max_rotation = cfg.max_rotation
+        params.max_steps = cfg.max_steps
+        params.no_contact_limit = cfg.no_contact_limit
+        params.approach_distance = cfg.approach_distance
+        params.start_clearance = cfg.start_clearance
+        params.start_cone_cos = float(np.cos(np.radians(cfg.start_cone_deg)))
+        params.explorer_side = wp.vec3(*cfg.explorer_side)
+        params.seed = int(seed) & 0x7FFFFFFF
+
+        dev = self.device
+        self.model = TouchModel(
+            hand=hand,
+            hand_data=_hand_data(hand, dev),
+            sdf=ObjectSDF.build(objects, device=dev),
+            params=params,
+            object_index=wp.array(object_index, dtype=wp.int32, device=dev),
+            object_centroid=wp.array(centroids, dtype=wp.vec3, device=dev),
+            object_center=wp.array(center, dtype=wp.vec3, device=dev),
+            object_radius=wp.array(radius, dtype=float, device=dev),
+            planes=wp.array(planes, dtype=wp.vec4, device=dev),
+            voxel_origin=wp.array(voxel_origin, dtype=wp.vec3, device=dev),
+            objects=list(objects),
+            config=cfg,
+        )
+        self.state = self._make_state(num_worlds)
+        self.num_worlds = num_worlds
+        self._reset = wp.ones(num_worlds, dtype=wp.int32, device=dev)
+        self._actions = wp.zeros(num_worlds, dtype=wp.int32, device=dev)
+        self._fixed_pose = wp.zeros(num_worlds, dtype=wp.int32, device=dev)
+        threads = cfg.threads or (os.cpu_count() or 1)
+        self._shards = self._make_shards(num_worlds, threads if dev.is_cpu else 1)
+        self._pool = ThreadPoolExecutor(len(self._shards)) if len(self._shards) > 1 else None
+
+    def _make_state(self, W: int) -> TouchState:
+        cfg, dev = self.config, self.device
+        C, H = cfg.contact_capacity, cfg.voxel_capacity
+
+        def z(shape, dtype):
+            return wp.zeros(shape, dtype=dtype, device=dev)
+
+        return TouchState(
+            episode=z(W, wp.int32), step=z(W, wp.int32), no_contact=z(W, wp.int32),
+            object_pose=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
+            wrist=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
+            wrist_start=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
+            contact_point=z((W, C), wp.vec3), contact_normal=z((W, C), wp.vec3),
+            contact_step=z((W, C), wp.int32), contact_finger=z((W, C), wp.int32),
+            contact_region=z((W, C), wp.int32), contact_count=z(W, wp.int32), contact_dropped=z(W, wp.int32),
+            voxel_key=wp.full((W, H), -1, dtype=wp.int64, device=dev), voxel_sum=z((W, H), wp.vec3),
+            voxel_count=z((W, H), wp.int32), voxel_visits=z((W, H * NUM_FINGERS), wp.int32),
+            voxel_list=z((W, H), wp.int32), voxel_used=z(W, wp.int32),
+            move_fraction=z(W, float), finger_bend=z((W, NUM_FINGERS), float),
+            finger_stop=z((W, NUM_FINGERS), wp.int32), touch=z((W, NUM_FINGERS * NUM_REGIONS), float),
+            visits=z((W, NUM_FINGERS), wp.int32), rotation=z((W, 3), float), boundary=z((W, 6), float),
+            memory=z((W, 4), float), done=z(W, wp.int32),
+        )
+
+    @staticmethod
+    def _make_shards(W: int, threads: int) -> list[tuple[int, int]]:
+        n = max(1, min(threads, W))
+        edges = np.linspace(0, W, n + 1).astype(int)
+        return [(int(a), int(b - a)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+    def _launch_shard(self, start: int, count: int, reset: wp.array, actions: wp.array) -> None:
+        m, s = self.model, self.state
+        wp.launch(
+            touch_kernels.touch_step_kernel,
+            dim=count,
+            inputs=[
+                m.hand_data, m.sdf.data, m.params, start, m.object_index, m.object_centroid, m.object_center,
+                m.object_radius, m.planes, m.voxel_origin, actions, reset, self._fixed_pose,
+                s.episode, s.step, s.no_contact, s.object_pose, s.wrist, s.wrist_start,
+                s.contact_point, s.contact_normal, s.contact_step, s.contact_finger, s.contact_region,
+                s.contact_count, s.contact_dropped,
+                s.voxel_key, s.voxel_sum, s.voxel_count, s.voxel_visits, s.voxel_list, s.voxel_used,
+            ],
+            outputs=[s.move_fraction, s.finger_bend, s.finger_stop, s.touch, s.visits, s.done],
+            device=self.device,
+        )
+        wp.launch(
+            observe_kernels.observe_kernel,
+            dim=count,
+            inputs=[
+                m.hand_data.axes, m.planes, self.config.memory_radius, self.config.boundary_far, start,
+                s.wrist, s.wrist_start, s.voxel_sum, s.voxel_count, s.voxel_list, s.voxel_used,
+            ],
+            outputs=[s.rotation, s.boundary, s.memory],
+            device=self.device,
+        )
+
+    def _run(self, reset: wp.array, actions: wp.array) -> None:
+        if self._pool is None:
+            for start, count in self._shards:
+                self._launch_shard(start, count, reset, actions)
+        else:
+            futures = [self._pool.submit(self._launch_shard, a, n, reset, actions) for a, n in self._shards[1:]]
+            self._launch_shard(*self._shards[0], reset, actions)
+            for fut in futures:
+                fut.result()
+
+    def reset(self) -> None:
+        """Start a new episode in every world."""
+        self._reset.fill_(1)
+        self._run(self._reset, self._actions)
+        self._reset.zero_()
+
+    def step(self, actions, auto_reset: bool = True) -> wp.array:
+        """Apply one action per world; returns ``done`` (W,) int32.
+
+        ``actions``: (W,) integers in [0, 12) (a wp.array, NumPy array or torch tensor).
+        With ``auto_reset`` the worlds that were done after the previous step start a new
+        episode in this call instead of acting (their action is ignored).
+        """
+        actions = self._as_actions(actions)
+        if auto_reset:
+            wp.copy(self._reset, self.state.done)
+        else:
+            self._reset.zero_()
+        self._run(self._reset, actions)
+        return self.state.done
+
+    def _as_actions(self, actions) -> wp.array:
+        if isinstance(actions, wp.array):
+            a = actions
+            if a.dtype != wp.int32 or a.shape != (self.num_worlds,):
+                raise InputError(f"actions must be a ({self.num_worlds},) int32 array")
+            check = a.numpy() if self.device.is_cpu else None
+        else:
+            check = np.asarray(actions.cpu() if hasattr(actions, "cpu") else actions)
+            if check.shape != (self.num_worlds,) or not np.issubdtype(check.dtype, np.integer):
+                raise InputError(f"actions must be {self.num_worlds} integers, got shape {check.shape} {check.dtype}")
+            a = None
+        if check is not None and (check.min() < 0 or check.max() >= NUM_ACTIONS):
+            raise InputError(f"actions must lie in [0, {NUM_ACTIONS}), got {check.min()}..{check.max()}")
+        if a is None:
+            self._actions.assign(check.astype(np.int32))
+            return self._actions
+        return a
+
+    def contacts(self, world: int) -> dict[str, np.ndarray]:
+        """The contacts of world ``world`` so far this episode (NumPy copies)."""
+        s = self.state
+        n = int(s.contact_count.numpy()[world])
+        return {
+            "points": s.contact_point.numpy()[world, :n].astype(np.float32),
+            "normals": s.contact_normal.numpy()[world, :n].astype(np.float32),
+            "step": s.contact_step.numpy()[world, :n].astype(np.int32),
+            "finger": s.contact_finger.numpy()[world, :n].astype(np.int8),
+            "region": s.contact_region.numpy()[world, :n].astype(np.int8),
+        }
+
+    def set_object_poses(self, poses) -> None:
+        """Fix the object pose of every world for all later episodes: ``poses`` (W, 4, 4)
+        object-to-world matrices (rotation orthonormal), or None to go back to random poses."""
+        if poses is None:
+            self._fixed_pose.zero_()
+            return
+        poses = np.asarray(poses, dtype=np.float64)
+        if poses.shape != (self.num_worlds, 4, 4) or not np.isfinite(poses).all():
+            raise InputError(f"object poses must be finite ({self.num_worlds}, 4, 4) matrices")
+        rot = poses[:, :3, :3]
+        if np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max() > 1e-4:
+            raise InputError("object pose rotations must be orthonormal")
+        self.state.object_pose.assign(matrix_to_transform(poses))
+        self._fixed_pose.fill_(1)
+
+    def object_pose_matrix(self, world: int) -> np.ndarray:
+        """(4, 4) float64 object-to-world pose of ``world``."""
+        return transform_to_matrix(self.state.object_pose.numpy()[world])
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+

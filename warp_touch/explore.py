@@ -1,0 +1,125 @@
+"""Explore one object with one world and write the run file (``warp-touch explore``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from warp_touch import __version__
+from warp_touch.env import TouchConfig, TouchEnv
+from warp_touch.errors import InputError
+from warp_touch.explorers import make_explorer
+from warp_touch.hand import HandModel
+from warp_touch.io import RunData, write_ply, write_run
+from warp_touch.objects import ObjectMesh, objects_from_args
+from warp_touch.transforms import parse_pose
+
+
+def explore(
+    obj: ObjectMesh,
+    explorer: str = "grid",
+    steps: int = 100,
+    seed: int = 0,
+    object_pose: np.ndarray | None = None,
+    device=None,
+    hand: HandModel | None = None,
+    config: TouchConfig | None = None,
+    progress: bool = True,
+) -> RunData:
+    """Run one episode of up to ``steps`` actions on ``obj`` and return its contacts.
+
+    ``object_pose``: (4, 4) object-to-world, or None for a random rotation about the workspace
+    centre (seeded). The episode ends early when the env terminates it (orientation limit,
+    contact lost for more than ``no_contact_limit`` steps, horizon).
+    """
+    if steps < 1:
+        raise InputError(f"--steps must be at least 1, got {steps}")
+    if explorer == "policy":
+        raise InputError("--explorer policy is not available yet: use grid or random")
+    config = config or TouchConfig()
+    config.max_steps = max(config.max_steps, steps)
+    env = TouchEnv([obj], 1, config=config, seed=seed, device=device, hand=hand)
+    try:
+        if object_pose is not None:
+            env.set_object_poses(object_pose[None])
+        env.reset()
+        agent = make_explorer(explorer, env, seed=seed)
+        wrists = [env.state.wrist.numpy()[0].copy()]
+        ended = "steps"
+        for _ in tqdm(range(steps), desc=f"explore {obj.name}", unit="step", disable=not progress):
+            done = env.step(agent.act(), auto_reset=False).numpy()
+            wrists.append(env.state.wrist.numpy()[0].copy())
+            if done[0]:
+                ended = "terminated"
+                break
+        contacts = env.contacts(0)
+        meta = {
+            "version": __version__,
+            "seed": seed,
+            "explorer": explorer,
+            "object": obj.name,
+            "steps": len(wrists) - 1,
+            "ended": ended,
+            "config": {k: v for k, v in vars(config).items()},
+        }
+        return RunData(
+            points=contacts["points"],
+            normals=contacts["normals"],
+            step=contacts["step"],
+            finger=contacts["finger"],
+            region=contacts["region"],
+            wrist_poses=np.asarray(wrists, dtype=np.float32),
+            viewpoint_origin=env.state.wrist_start.numpy()[0][:3].astype(np.float32),
+            object_pose=env.object_pose_matrix(0),
+            mesh=obj.source,
+            meta=meta,
+        )
+    finally:
+        env.close()
+
+
+def run(args) -> int:
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise InputError(f"--out {out} must end in .npz")
+    obj = objects_from_args(args)[0]
+    pose = None
+    if args.object_pose != "random":
+        try:
+            pose = parse_pose(args.object_pose)
+        except ValueError as e:
+            raise InputError(f"--object-pose: {e}") from None
+    hand = HandModel.build("right", device=args.device, urdf_path=args.hand_urdf) if args.hand_urdf else None
+    run_data = explore(obj, args.explorer, args.steps, args.seed, pose, device=args.device, hand=hand)
+    write_run(out, run_data)
+    write_ply(out.with_suffix(".ply"), run_data.points, run_data.normals)
+    print(
+        f"explored {obj.name}: {run_data.meta['steps']} steps ({run_data.meta['ended']}), "
+        f"{len(run_data.points)} contacts -> {out} and {out.with_suffix('.ply')}"
+    )
+    if args.plot:
+        plot_run(run_data, obj, args.plot)
+        print(f"picture -> {args.plot}")
+    return 0
+
+
+def plot_run(run_data: RunData, obj: ObjectMesh, path) -> None:
+    """Picture of a run: the object at its pose, contacts coloured by step, the wrist path;
+    three views."""
+    from warp_touch.plotting import VIEWS, figure_3d, save_figure, scatter_3d, set_equal_3d
+
+    pose = run_data.object_pose if run_data.object_pose is not None else np.eye(4)
+    verts = obj.vertices @ pose[:3, :3].T + pose[:3, 3]
+    rng = np.random.default_rng(0)
+    surface = verts[rng.choice(len(verts), min(len(verts), 3000), replace=False)]
+    wrist = run_data.wrist_poses[:, :3]
+    fig, axes = figure_3d(len(VIEWS), title=f"{obj.name}: {len(run_data.points)} contacts, {len(wrist) - 1} steps")
+    for ax, view in zip(axes, VIEWS):
+        scatter_3d(ax, surface, size=0.5, color="0.75", alpha=0.4)
+        if len(run_data.points):
+            ax.scatter(*run_data.points.T, c=run_data.step, cmap="viridis", s=6, depthshade=False)
+        ax.plot(*wrist.T, color="tab:red", linewidth=1.0)
+        set_equal_3d(ax, np.concatenate([surface, wrist]), view)
+    save_figure(fig, path)

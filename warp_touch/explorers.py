@@ -1,0 +1,106 @@
+"""Batched explorers that choose one of the 12 actions per world from the env's observations.
+
+- :class:`RandomExplorer`: uniform random actions (seeded).
+- :class:`GridExplorer`: the paper's grid-search baseline. Each world sweeps a two-dimensional
+  grid in its wrist frame: up until the hand passes the top of the object (the touch is lost
+  after an up move) or meets the workspace boundary, one step right, down to the bottom, one step
+  right, up again, ...; with rule-based alignment to the surface: it turns about the up axis
+  when the fingers on one side must bend much further than those on the other (the surface is
+  farther on that side), and moves forward to regain contact when nothing touches.
+
+An explorer has ``reset(mask)`` (forget the worlds in the boolean (W,) mask; call it for the
+worlds that start a new episode) and ``act() -> (W,) int32`` actions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from warp_touch.env import NUM_ACTIONS, NUM_FINGERS, NUM_REGIONS, TouchEnv
+
+RIGHT, LEFT, UP, DOWN, FORWARD, BACK = 0, 1, 2, 3, 4, 5
+ROT_UP_POS, ROT_UP_NEG = 8, 9
+
+
+class RandomExplorer:
+    """Uniformly random actions from a seeded generator."""
+
+    def __init__(self, env: TouchEnv, seed: int = 0):
+        self.env = env
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, mask: np.ndarray) -> None:
+        pass
+
+    def act(self) -> np.ndarray:
+        return self.rng.integers(0, NUM_ACTIONS, self.env.num_worlds).astype(np.int32)
+
+
+class GridExplorer:
+    """The grid-search baseline (see the module docstring).
+
+    Args:
+        env: the environment.
+        align_threshold: mean bend difference between the two sides of the hand that triggers a
+            turn about the up axis [rad].
+    """
+
+    def __init__(self, env: TouchEnv, align_threshold: float = 0.35, seed: int = 0):
+        self.env = env
+        self.align_threshold = align_threshold
+        W = env.num_worlds
+        self.vertical = np.full(W, UP)
+        self.lateral = np.full(W, RIGHT)
+        self.lost = np.zeros(W, dtype=np.int64)
+        self.last = np.full(W, FORWARD)
+        # which of index..little lie on the +right side of the hand (wrist frame)
+        hand = env.model.hand
+        open_pos = hand.proxy_positions_open()
+        finger = hand.proxy_finger.numpy()
+        side = np.array([open_pos[finger == f] @ hand.axis_right for f in range(1, NUM_FINGERS)]).mean(axis=1)
+        self.right_fingers = 1 + np.flatnonzero(side > np.median(side))
+        self.left_fingers = 1 + np.flatnonzero(side <= np.median(side))
+
+    def reset(self, mask: np.ndarray) -> None:
+        self.vertical[mask] = UP
+        self.lateral[mask] = RIGHT
+        self.lost[mask] = 0
+        self.last[mask] = FORWARD
+
+    def act(self) -> np.ndarray:
+        s = self.env.state
+        touch = s.touch.numpy().reshape(-1, NUM_FINGERS, NUM_REGIONS).any(axis=2)
+        bend = s.finger_bend.numpy()
+        boundary = s.boundary.numpy()
+        step = self.env.config.step_translate
+        W = self.env.num_worlds
+        rows = np.arange(W)
+        action = np.full(W, FORWARD)
+
+        touching = touch.any(axis=1)
+        self.lost = np.where(touching, 0, self.lost + 1)
+        was_vertical = (self.last == UP) | (self.last == DOWN)
+        passed_edge = ~touching & (self.lost == 1) & was_vertical
+        at_boundary = touching & (boundary[rows, self.vertical] < step)
+        turn_row = passed_edge | at_boundary
+        lateral_blocked = boundary[rows, self.lateral] < step
+        self.lateral = np.where(turn_row & lateral_blocked, self.lateral ^ 1, self.lateral)
+        action = np.where(turn_row, self.lateral, action)
+        self.vertical = np.where(turn_row, self.vertical ^ 1, self.vertical)
+
+        imbalance = bend[:, self.right_fingers].mean(axis=1) - bend[:, self.left_fingers].mean(axis=1)
+        align = touching & ~turn_row & (np.abs(imbalance) > self.align_threshold) & (self.last < 6)
+        # the surface is farther on the side that bends more: turn that side forward
+        action = np.where(align, np.where(imbalance > 0, ROT_UP_NEG, ROT_UP_POS), action)
+        sweep = touching & ~turn_row & ~align
+        action = np.where(sweep, self.vertical, action)
+        self.last = action
+        return action.astype(np.int32)
+
+
+EXPLORERS = {"grid": GridExplorer, "random": RandomExplorer}
+
+
+def make_explorer(name: str, env: TouchEnv, seed: int = 0):
+    """An explorer by name ("grid", "random")."""
+    return EXPLORERS[name](env, seed=seed)
