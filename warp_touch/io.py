@@ -185,9 +185,13 @@ def _load_npz(path: Path) -> dict:
         raise InputError(f"{path} is not an .npz (zip) file; pass a run file written by `warp-touch explore` or np.savez")
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            data = {k: z[k] for k in z.files}
     except (ValueError, OSError, zipfile.BadZipFile) as e:
         raise InputError(f"{path} is not a readable .npz ({e}); rewrite it with np.savez without object arrays") from None
+    bad = [k for k, v in data.items() if not isinstance(v, np.ndarray)]
+    if bad:
+        raise InputError(f"{path} is not a readable .npz ({', '.join(bad)} not .npy arrays); rewrite it with np.savez")
+    return data
 
 
 def _string(data: dict, key: str) -> str | None:

@@ -12,7 +12,7 @@ The model of a short exploration:
   surface; 40 'local', all centres within ``LOCAL_RADIUS`` of one reachable anchor point), each
   an 8 mm disc (radius ``PATCH_RADIUS``) in the tangent plane at an area-uniform reachable
   centre, with 1 to 6 points drawn uniformly in the disc and moved to the closest point of the
-  true surface (points whose closest triangle is not reachable by the normal test are dropped).
+  true surface (points not reachable there, by their closest triangle's normal, are dropped).
 - Noise: positions + N(0, (1 mm)^2 I), each offset's length clipped to 3 mm; normals tilted by an
   angle |N(0, (5 deg)^2)| clipped to 15 deg, in a uniformly random tangent direction.
 - Free space: per patch ``FREE_PER_PATCH`` points on the approach, the patch centre + t n with
@@ -199,7 +199,7 @@ def make_cloud(vertices, faces, density: str = "sparse", seed: int = 0, object_p
     phi = rng.uniform(0.0, 2.0 * np.pi, len(patch))
     disc = centres[patch] + (r * np.cos(phi))[:, None] * u[patch] + (r * np.sin(phi))[:, None] * w[patch]
     points, normals = scene.closest(disc)
-    keep = normals @ EXPLORER_SIDE >= REACH_COS
+    keep = _reachable(scene, points, normals)
     points, normals, patch = points[keep], normals[keep], patch[keep]
 
     offset = rng.normal(0.0, POSITION_SIGMA, points.shape)
