@@ -162,21 +162,23 @@ def object_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3):
 def _bake_grid_kernel(
     # model
     mesh_id: wp.uint64,
-    winding: int,
     origin: wp.vec3,
     spacing: float,
     max_dist: float,
     # data out
     values_out: wp.array3d(dtype=wp.float32),
 ):
-    """Exact signed distance at every grid node.
+    """Exact signed distance at every grid node, signed by the winding number.
 
+    The winding number (mesh built with ``support_winding_number=True``) is used even for closed
+    meshes: the normal test returns the wrong sign where opposite faces are equidistant within
+    its tolerance, which happens on the symmetry planes of primitives, where grid nodes lie.
     values_out: (nx, ny, nz) float32, metres; node (i, j, k) at origin + spacing * (i, j, k).
     max_dist bounds the search (metres); nodes with no surface within it get +max_dist.
     """
     i, j, k = wp.tid()
     p = origin + spacing * wp.vec3(float(i), float(j), float(k))
-    found, d, n = mesh_signed_distance(mesh_id, winding, p, max_dist)
+    found, d, n = mesh_signed_distance(mesh_id, 1, p, max_dist)
     values_out[i, j, k] = d
 
 
@@ -220,13 +222,16 @@ def _query_distance_grad_kernel(
     grad_out[n] = g
 
 
-def bake_grid(mesh: wp.Mesh, winding: int, origin, spacing: float, dims, max_dist: float) -> wp.array:
-    """Launch ``_bake_grid_kernel`` on the mesh's device; returns the (nx, ny, nz) float32 grid."""
+def bake_grid(mesh: wp.Mesh, origin, spacing: float, dims, max_dist: float) -> wp.array:
+    """Launch ``_bake_grid_kernel`` on the mesh's device; returns the (nx, ny, nz) float32 grid.
+
+    ``mesh`` must have been built with ``support_winding_number=True``.
+    """
     values = wp.empty(tuple(int(n) for n in dims), dtype=wp.float32, device=mesh.device)
     wp.launch(
         _bake_grid_kernel,
         dim=values.shape,
-        inputs=[mesh.id, int(winding), wp.vec3(*origin), float(spacing), float(max_dist)],
+        inputs=[mesh.id, wp.vec3(*origin), float(spacing), float(max_dist)],
         outputs=[values],
         device=mesh.device,
     )

@@ -34,7 +34,7 @@ DEFAULT_PADDING = 0.03
 DEFAULT_BAND = 0.005
 MAX_NODES_PER_AXIS = 256
 CACHE_ENV = "WARP_TOUCH_CACHE"
-_CACHE_FORMAT = 1
+_CACHE_FORMAT = 2
 
 
 def cache_dir() -> Path:
@@ -77,11 +77,11 @@ def grid_key(mesh: ObjectMesh, spacing: float = DEFAULT_SPACING, padding: float 
 
 
 def make_wp_mesh(mesh: ObjectMesh, device=None) -> wp.Mesh:
-    """The object's ``wp.Mesh`` (float32 points, object frame); winding-number support if open."""
+    """The object's ``wp.Mesh`` (float32 points, object frame) with winding-number support (baking needs it)."""
     return wp.Mesh(
         points=wp.array(mesh.vertices.astype(np.float32), dtype=wp.vec3, device=device),
         indices=wp.array(mesh.faces.reshape(-1), dtype=wp.int32, device=device),
-        support_winding_number=not mesh.watertight,
+        support_winding_number=True,
     )
 
 
@@ -115,8 +115,8 @@ def bake_grid(
 ) -> SDFGrid:
     """Bake (or read from the cache) the signed-distance grid of one mesh.
 
-    Every node gets the exact signed distance (one mesh query per node, searched up to the
-    grid's diagonal). ``wp_mesh`` reuses an existing ``wp.Mesh`` of this mesh.
+    Every node gets the exact signed distance, signed by the winding number (one mesh query per
+    node, searched up to the grid's diagonal). ``wp_mesh`` reuses an existing ``wp.Mesh`` of this mesh.
     """
     path = cache_dir() / f"{grid_key(mesh, spacing, padding)}.npz"
     if cache and path.is_file():
@@ -127,7 +127,7 @@ def bake_grid(
     if wp_mesh is None:
         wp_mesh = make_wp_mesh(mesh, device)
     max_dist = float(step * np.linalg.norm(dims - 1)) + 1e-3
-    values = sdf_kernels.bake_grid(wp_mesh, 0 if mesh.watertight else 1, origin, step, dims, max_dist)
+    values = sdf_kernels.bake_grid(wp_mesh, origin, step, dims, max_dist)
     grid = SDFGrid(values.numpy(), origin, step)
     if cache:
         _write_atomic(path, values=grid.values, origin=grid.origin, spacing=np.float64(grid.spacing))

@@ -1,0 +1,221 @@
+import numpy as np
+import open3d as o3d
+import pytest
+import trimesh
+import warp as wp
+from conftest import YCB_DEV, require_shared
+
+from warp_touch import objects, sdf
+from warp_touch.kernels import sdf as sdf_kernels
+
+SPACING = 0.003
+GRID_ERROR = np.sqrt(3.0) * SPACING
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path, monkeypatch):
+    monkeypatch.setenv(sdf.CACHE_ENV, str(tmp_path / "cache"))
+
+
+def _box_sdf(p, half):
+    q = np.abs(p) - half
+    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+
+def _grid_box_distance(p, grid):
+    lo = grid.origin
+    hi = lo + grid.spacing * (np.array(grid.values.shape) - 1)
+    return np.linalg.norm(p - np.clip(p, lo, hi), axis=1)
+
+
+def _sample_categories(rng, half, pad, n=4000):
+    """Points inside, outside (in the grid), within 4 mm of the surface, and outside the grid."""
+    inside = rng.uniform(-half, half, (n, 3)) * 0.95
+    outside = rng.uniform(-half - pad, half + pad, (n, 3))
+    surface = rng.uniform(-half, half, (n, 3))
+    axis = rng.integers(3, size=n)
+    surface[np.arange(n), axis] = np.sign(rng.standard_normal(n)) * half[axis]
+    near = surface + rng.uniform(-0.004, 0.004, (n, 3))
+    far = rng.standard_normal((n, 3))
+    far = far / np.linalg.norm(far, axis=1, keepdims=True) * rng.uniform(0.2, 0.5, (n, 1))
+    return {"inside": inside, "outside": outside, "near": near, "far": far}
+
+
+def test_box_matches_analytic_distance(device):
+    size = np.array([0.09, 0.06, 0.12])
+    half = size / 2
+    mesh = objects.make_primitive("cuboid", size)
+    model = sdf.ObjectSDF.build([mesh], spacing=SPACING, device=device)
+    grid = model.grids[0]
+    rng = np.random.default_rng(1)
+    for name, p in _sample_categories(rng, half, sdf.DEFAULT_PADDING).items():
+        d = model.query_distance(0, p)
+        ref = _box_sdf(p, half)
+        exact = np.abs(ref) < model.band
+        np.testing.assert_allclose(d[exact], ref[exact], atol=2e-6, err_msg=name)
+        np.testing.assert_array_equal(np.sign(d[np.abs(ref) > 1e-5]), np.sign(ref[np.abs(ref) > 1e-5]), err_msg=name)
+        outside_grid = _grid_box_distance(p, grid)
+        bound = GRID_ERROR + outside_grid + 1e-6
+        assert np.all(np.abs(d - ref) <= bound), name
+        assert np.all(d[outside_grid > 0] >= ref[outside_grid > 0] - GRID_ERROR), name
+    assert name == "far" and np.all(outside_grid > 0)
+
+
+def test_sphere_matches_analytic_distance_and_normal(device):
+    radius = 0.045
+    tm = trimesh.creation.icosphere(subdivisions=5, radius=radius)
+    mesh = objects.ObjectMesh("fine_sphere", tm.vertices, tm.faces, "test")
+    facet_error = radius - np.abs(np.einsum("ij,ij->i", tm.face_normals, tm.triangles_center)).min()
+    model = sdf.ObjectSDF.build([mesh], spacing=SPACING, device=device)
+    rng = np.random.default_rng(2)
+    directions = rng.standard_normal((6000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    r = np.concatenate([rng.uniform(0.0, 0.04, 2000), rng.uniform(0.041, 0.049, 2000), rng.uniform(0.05, 0.1, 2000)])
+    p = directions * r[:, None]
+    ref = r - radius
+    d, g = model.query_distance_grad(0, p)
+    exact = np.abs(ref) < model.band - facet_error
+    assert exact.sum() > 1500
+    assert np.abs(d[exact] - ref[exact]).max() <= facet_error + 1e-6
+    assert np.abs(d - ref).max() <= GRID_ERROR + facet_error + 1e-6
+    np.testing.assert_array_equal(np.sign(d[np.abs(ref) > facet_error]), np.sign(ref[np.abs(ref) > facet_error]))
+    np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-4)
+    cos = np.einsum("ij,ij->i", g, directions)
+    assert cos[exact].min() > np.cos(0.05)
+    away_from_centre = r > 4 * SPACING
+    assert cos[away_from_centre].min() > np.cos(0.5)
+
+
+def test_gradient_matches_finite_differences_of_distance(device):
+    mesh = objects.make_primitive("cylinder", (0.04, 0.1))
+    model = sdf.ObjectSDF.build([mesh], spacing=SPACING, device=device)
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-0.08, 0.08, (2000, 3))
+    d, g = model.query_distance_grad(0, p)
+    h = 2e-4
+    fd = np.stack(
+        [
+            (model.query_distance(0, p + h * e).astype(np.float64) - model.query_distance(0, p - h * e)) / (2 * h)
+            for e in np.eye(3)
+        ],
+        axis=1,
+    )
+    fd_norm = np.linalg.norm(fd, axis=1)
+    # stencils straddling the exact band's edge or the medial axis see a jump or a kink
+    smooth = (fd_norm > 0.9) & (fd_norm < 1.1)
+    assert smooth.sum() > 1000
+    cos = np.einsum("ij,ij->i", g[smooth], fd[smooth] / fd_norm[smooth, None])
+    assert np.quantile(cos, 0.02) > 0.99
+
+
+def _open3d_signed_distance(mesh, points):
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    return scene.compute_signed_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+def _brute_force_distance(mesh, points):
+    """Unsigned distance to every triangle (trimesh's closest-point formula), minimum per point."""
+    tri = mesh.vertices[mesh.faces]
+    out = np.empty(len(points))
+    for i, p in enumerate(points):
+        cp = trimesh.triangles.closest_point(tri, np.broadcast_to(p, (len(tri), 3)))
+        out[i] = np.linalg.norm(cp - p, axis=1).min()
+    return out
+
+
+def test_ycb_mesh_matches_reference_near_surface(device):
+    mesh = objects.load_mesh(require_shared(YCB_DEV) / "035_power_drill.obj")
+    model = sdf.ObjectSDF.build([mesh], device=device)
+    tm = mesh.to_trimesh()
+    rng = np.random.default_rng(4)
+    surface, face = trimesh.sample.sample_surface(tm, 20000, seed=4)
+    offset = rng.uniform(-model.band, model.band, 20000)
+    p = surface + offset[:, None] * tm.face_normals[face]
+    d, g = model.query_distance_grad(0, p)
+    ref = _open3d_signed_distance(mesh, p)
+    exact = np.abs(ref) < model.band
+    assert exact.mean() > 0.95
+    assert np.abs(d[exact] - ref[exact]).max() < 2e-4
+    clear = np.abs(ref) > 1e-4
+    np.testing.assert_array_equal(np.sign(d[clear]), np.sign(ref[clear]))
+    brute = _brute_force_distance(mesh, p[:200])
+    np.testing.assert_allclose(np.abs(d[:200]), brute, atol=2e-6)
+    np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-4)
+
+
+def test_several_objects_by_index(device):
+    box = objects.make_primitive("cuboid", (0.05, 0.07, 0.09))
+    ball = objects.make_primitive("sphere", 0.03)
+    model = sdf.ObjectSDF.build([box, ball, box], spacing=SPACING, device=device)
+    assert model.num_objects == 3
+    starts = model.grid_start.numpy()
+    sizes = [g.values.size for g in model.grids]
+    np.testing.assert_array_equal(starts, np.concatenate([[0], np.cumsum(sizes)[:-1]]))
+    rng = np.random.default_rng(5)
+    p = rng.uniform(-0.06, 0.06, (3000, 3))
+    index = rng.integers(3, size=3000).astype(np.int32)
+    d = model.query_distance(index, p)
+    for o in range(3):
+        np.testing.assert_array_equal(d[index == o], model.query_distance(o, p[index == o]))
+    ref_box = _box_sdf(p, np.array([0.025, 0.035, 0.045]))
+    sel = (index != 1) & (np.abs(ref_box) < model.band)
+    np.testing.assert_allclose(d[sel], ref_box[sel], atol=2e-6)
+
+
+def test_kernel_launch_with_warp_arrays(device):
+    mesh = objects.make_primitive("cuboid", (0.06, 0.06, 0.06))
+    model = sdf.ObjectSDF.build([mesh], spacing=SPACING, device=device)
+    p = np.array([[0.0, 0.0, 0.0], [0.031, 0.0, 0.0], [0.0, 0.0, -0.05], [0.2, 0.0, 0.0]], dtype=np.float32)
+    points = wp.array(p, dtype=wp.vec3, device=device)
+    index = wp.zeros(4, dtype=wp.int32, device=device)
+    d = sdf_kernels.query_distance(model.data, index, points).numpy()
+    np.testing.assert_allclose(d[:3], [-0.03, 0.001, 0.02], atol=2e-6)
+    assert d[3] >= 0.17 - GRID_ERROR
+    d2, g = sdf_kernels.query_distance_grad(model.data, index, points)
+    np.testing.assert_array_equal(d2.numpy(), d)
+    np.testing.assert_allclose(g.numpy()[1:3], [[1, 0, 0], [0, 0, -1]], atol=1e-5)
+
+
+def test_open_mesh_sign_from_winding_number(tmp_path, device):
+    tm = trimesh.creation.cylinder(radius=0.03, height=0.1, sections=32)
+    keep = tm.triangles_center[:, 2] < 0.049
+    path = tmp_path / "open_top.obj"
+    trimesh.Trimesh(tm.vertices, tm.faces[keep], process=False).export(path)
+    with pytest.warns(UserWarning):
+        mesh = objects.load_mesh(path)
+    model = sdf.ObjectSDF.build([mesh], spacing=SPACING, device=device)
+    assert model.winding.numpy()[0] == 1
+    d = model.query_distance(0, [[0.0, 0.0, 0.0], [0.0, 0.0, -0.045], [0.0, 0.0, -0.06], [0.04, 0.0, 0.0]])
+    np.testing.assert_allclose(d, [-0.03 * np.cos(np.pi / 32), -0.005, 0.01, 0.01], atol=1e-3)
+
+
+def test_cache_round_trip_and_key(tmp_path):
+    mesh = objects.make_primitive("cuboid", (0.05, 0.06, 0.07))
+    first = sdf.bake_grid(mesh, spacing=SPACING)
+    files = list(sdf.cache_dir().iterdir())
+    assert [f.name for f in files] == [sdf.grid_key(mesh, SPACING) + ".npz"]
+    assert sdf.cache_dir() == tmp_path / "cache" / "sdf"
+    second = sdf.bake_grid(mesh, spacing=SPACING)
+    np.testing.assert_array_equal(first.values, second.values)
+    np.testing.assert_array_equal(first.origin, second.origin)
+    assert first.spacing == second.spacing
+    fresh = sdf.bake_grid(mesh, spacing=SPACING, cache=False)
+    np.testing.assert_array_equal(first.values, fresh.values)
+    files[0].write_bytes(b"truncated")
+    np.testing.assert_array_equal(sdf.bake_grid(mesh, spacing=SPACING).values, first.values)
+    moved = objects.ObjectMesh(mesh.name, mesh.vertices + [0.0, 0.0, 1e-7], mesh.faces, mesh.source)
+    keys = {sdf.grid_key(mesh, SPACING), sdf.grid_key(moved, SPACING), sdf.grid_key(mesh, 0.002), sdf.grid_key(mesh, SPACING, 0.05)}
+    assert len(keys) == 4
+    assert not [f for f in sdf.cache_dir().iterdir() if f.suffix != ".npz"]
+
+
+def test_grid_layout_pads_and_caps_node_count():
+    mesh = objects.make_primitive("cuboid", (0.1, 0.05, 0.02))
+    origin, spacing, dims = sdf.grid_layout(mesh, 0.002, 0.03)
+    assert spacing == 0.002
+    lo, hi = mesh.bounds
+    assert np.all(origin <= lo - 0.03 + 1e-12) and np.all(origin + spacing * (dims - 1) >= hi + 0.03 - 1e-12)
+    big = objects.make_primitive("cuboid", (1.5, 0.1, 0.1))
+    _, spacing, dims = sdf.grid_layout(big, 0.002, 0.03)
+    assert dims.max() <= sdf.MAX_NODES_PER_AXIS and spacing > 0.002
