@@ -28,7 +28,7 @@ from warp_touch.errors import InputError
 from warp_touch.metrics import sample_surface
 from warp_touch.pose.synthetic import random_rotations
 
-MODEL_SAMPLES = 6000
+MODEL_SAMPLES = 12000
 """Area-uniform model surface samples used as the registration target."""
 VOXEL = 0.005
 """FPFH voxel size, metres; the normal and feature radii are multiples of it."""
@@ -36,7 +36,8 @@ FPFH_RADIUS = 5.0 * VOXEL
 FPFH_MAX_NN = 100
 RANSAC_DISTANCE = 1.5 * VOXEL
 RANSAC_ITERATIONS = 100000
-RANSAC_CONFIDENCE = 0.999
+RANSAC_CONFIDENCE = 1.0
+"""Confidence 1.0: RANSAC runs all its iterations (no early stop on these small, partial clouds)."""
 ICP_COARSE = 0.02
 """Coarse ICP correspondence distance, metres."""
 ICP_FINE = 0.005
@@ -112,7 +113,7 @@ def fpfh_ransac_icp(points, normals, vertices, faces, seed: int = 0) -> Baseline
     start = time.perf_counter()
     source, target = _inputs(points, normals, vertices, faces, seed)
     source_down, target_down = source.voxel_down_sample(VOXEL), target.voxel_down_sample(VOXEL)
-    o3d.utility.random.seed(seed)
+    o3d.utility.random.seed(int(seed) % 2**31)
     reg = o3d.pipelines.registration
     ransac = reg.registration_ransac_based_on_feature_matching(
         source_down, target_down, _fpfh(source_down), _fpfh(target_down), False, RANSAC_DISTANCE,
