@@ -56,3 +56,27 @@ def test_bad_clouds_are_input_errors(drill):
     p[3, 1] = np.nan
     with pytest.raises(InputError, match="NaN"):
         baselines.fpfh_ransac_icp(p, np.ones((10, 3)) / np.sqrt(3), drill.vertices, drill.faces)
+
+
+def test_bench_rows_and_json(monkeypatch, capsys, tmp_path):
+    import argparse
+    import json
+
+    from warp_touch.pose import bench
+
+    # the baselines only (ours has its own tests); a cube, one trial per density
+    monkeypatch.setattr(bench, "_methods", lambda device: {
+        "multistart_icp": lambda c, v, f, seed: baselines.multistart_icp(c.points, c.normals, v, f, seed, starts=8).pose})
+    args = argparse.Namespace(trials=1, objects="cube", json=True, plot=str(tmp_path / "case.png"), seed=0, device=None)
+    assert bench.run(args) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert [(r["object"], r["density"]) for r in rows] == [("cube", d) for d in bench.DENSITIES] + [("ALL", d) for d in bench.DENSITIES]
+    for r in rows:
+        assert r["bench"] == "pose" and r["method"] == "multistart_icp" and r["trials"] == 1
+        # one case: the AUC is the closed form of its ADD-S
+        assert r["auc_add_s"] == pytest.approx(1 - min(r["add_s_m"], 0.1) / 0.1)
+        assert r["max_add_s_m"] == pytest.approx(r["add_s_m"]) and r["median_s"] > 0.0
+    assert (tmp_path / "case.png").stat().st_size > 10000
+    args.objects = "teapot"
+    with pytest.raises(InputError, match="unknown objects teapot"):
+        bench.run(args)

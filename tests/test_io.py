@@ -14,7 +14,7 @@ def _run(n=25, s=7, seed=0) -> io.RunData:
     normals = rng.normal(size=(n, 3))
     quats = rng.normal(size=(s, 4))
     pose = np.eye(4)
-    pose[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0] * np.array([1.0, 1.0, 1.0])
+    pose[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     if np.linalg.det(pose[:3, :3]) < 0:
         pose[:3, 0] *= -1
     pose[:3, 3] = rng.normal(size=3)
@@ -97,7 +97,8 @@ def _good_arrays():
         (lambda a: a.update(normals=np.where(np.arange(75).reshape(25, 3) == 4, np.inf, a["normals"])), "NaN or inf"),
         (lambda a: a.update(normals=2.0 * a["normals"]), "not unit"),
         (lambda a: a.update(wrist_poses=a["wrist_poses"] * 2.0), "not unit"),
-        (lambda a: a.update(step=a["step"] + 0.5), "non-integer"),
+        (lambda a: a.update(step=a["step"] + 0.5), "not int32 integers"),
+        (lambda a: a.update(finger=a["finger"] + 300), "not int8 integers"),
         (lambda a: a.update(meta=np.array("{not json")), "not valid JSON"),
         (lambda a: a.update(mesh=np.arange(3)), "'mesh' must be a string"),
     ],

@@ -114,9 +114,10 @@ def _array(name: str, value, dtype, shape: tuple) -> np.ndarray:
         raise InputError(f"'{name}' has shape {a.shape} and dtype {a.dtype}; it must be a numeric array of shape {want}")
     if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
         raise InputError(f"'{name}' contains NaN or inf values; remove or fix those entries")
-    if np.dtype(dtype).kind in "iu" and a.dtype.kind == "f":
-        if not np.array_equal(a, np.round(a)):
-            raise InputError(f"'{name}' holds non-integer values; it must be {np.dtype(dtype).name}")
+    if np.dtype(dtype).kind in "iu" and a.size:
+        info = np.iinfo(dtype)
+        if (a.dtype.kind == "f" and not np.array_equal(a, np.round(a))) or a.min() < info.min or a.max() > info.max:
+            raise InputError(f"'{name}' holds values that are not {np.dtype(dtype).name} integers; store integers in [{info.min}, {info.max}]")
     return a.astype(dtype)
 
 
