@@ -131,8 +131,7 @@ def _grid_distance(sdf: wp.array3d(dtype=float), lower: wp.vec3, cell: float, x:
     gy = ((c10 - c00) + fz * ((c11 - c01) - (c10 - c00))) / cell
     gz = (c1 - c0) / cell
     grad = wp.vec3(gx, gy, gz)
-    xc = lower + uc * cell
-    out = x - xc
+    out = (u - uc) * cell
     extra = wp.length(out)
     if extra > 0.0:
         # outside the box: d = d(xc) + |x - xc|; clamped axes take the outward direction.

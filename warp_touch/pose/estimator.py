@@ -68,7 +68,9 @@ class PoseConfig:
     sdf_nodes: int = 48
     sdf_margin: float = 0.03
     exact_max_dist: float = 0.05
-    free_space_radius: float = 0.005
+    free_space_radius: float = 0.001
+    distinct_deg: float = 8.0
+    distinct_m: float = 0.005
     sigma_free: float = 0.003
     sigma_depth: float = 0.004
     weight_point: float = 1.0
@@ -337,6 +339,25 @@ class _Problem:
         return rot, trans, loss
 
 
+def distinct_best(rot, trans, loss, keep: int, min_angle: float, min_dist: float) -> np.ndarray:
+    """Indices of up to ``keep`` lowest-loss hypotheses, greedily skipping near-duplicates.
+
+    A hypothesis is a duplicate of an accepted one when both its rotation differs by less than
+    ``min_angle`` radians and its translation by less than ``min_dist`` metres.
+    """
+    accepted: list[int] = []
+    for i in np.argsort(loss, kind="stable"):
+        if accepted:
+            cos = (np.einsum("hij,ij->h", rot[accepted], rot[i]) - 1.0) / 2.0
+            near = (cos > np.cos(min_angle)) & (np.linalg.norm(trans[accepted] - trans[i], axis=1) < min_dist)
+            if near.any():
+                continue
+        accepted.append(int(i))
+        if len(accepted) == keep:
+            break
+    return np.array(accepted)
+
+
 def _free_balls(free_space, radius) -> np.ndarray:
     """(M, 4) float64 free-space balls from an (M, 3) or (M, 4) array (see the module docstring)."""
     if free_space is None:
@@ -453,7 +474,7 @@ def estimate(
     loss = None
     for stage in search:
         if loss is not None:
-            order = np.argsort(loss.sum(axis=1), kind="stable")[: stage.keep]
+            order = distinct_best(rot, trans, loss.sum(axis=1), stage.keep, np.radians(config.distinct_deg), config.distinct_m)
             rot, trans = rot[order], trans[order]
         rot, trans, loss = problem.refine(rot, trans, stage)
 
