@@ -16,12 +16,16 @@ Model (``ObjectSDFData``, one struct argument; O objects, each world picks one b
 Grid layout: node (i, j, k) of object o sits at ``grid_origin[o] + h * (i, j, k)`` and its value at
 ``grid[grid_start[o] + (i * ny + j) * nz + k]`` (C order of a NumPy (nx, ny, nz) array).
 
-Query (``object_distance``): trilinear interpolation of the grid; a point outside the grid box gets
-the value at its clamp onto the box plus its distance to the box, which is continuous, never below
-the true distance minus the grid error, and always positive there because the grid is padded
-beyond the mesh. Trilinear interpolation of exact node values is within ``sqrt(3) * h`` of the
-true distance, so wherever the grid value is within ``band + sqrt(3) * h`` of zero the result is
-replaced by an exact ``wp.mesh_query_point_sign_*`` query bounded by ``|grid value| + sqrt(3) * h``.
+Query (``object_distance``):
+- inside the grid box, trilinear interpolation of the exact node values, which is within
+  ``sqrt(3) * h`` of the true distance;
+- outside the grid box, the value at the point's clamp onto the box plus its distance to the box:
+  continuous, an upper bound of the true distance up to the grid error, and always positive
+  (the grid is padded beyond the mesh by more than ``band``);
+- exact near the surface: |d| is 1-Lipschitz, so each corner c of the point's cell bounds it,
+  |d(c)| - |p - c| <= |d(p)| <= |d(c)| + |p - c|. Where the lower bound is below ``band``, the
+  result is an exact ``wp.mesh_query_point_sign_normal`` query (winding number for open meshes)
+  searched up to the upper bound. The value jumps by at most the grid error at that switch.
 """
 
 import warp as wp
@@ -74,19 +78,15 @@ def mesh_signed_distance(mesh: wp.uint64, winding: int, p: wp.vec3, max_dist: fl
 
 
 @wp.func
-def _grid_value(grid: wp.array(dtype=wp.float32), start: int, dims: wp.vec3i, i: int, j: int, k: int):
-    return grid[start + (i * dims[1] + j) * dims[2] + k]
+def _grid_cell(sdf: ObjectSDFData, obj: int, p: wp.vec3):
+    """The grid cell holding q, the clamp of p onto object ``obj``'s grid box.
 
-
-@wp.func
-def grid_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
-    """Grid-only signed distance of object ``obj`` at p and its gradient (not normalised).
-
-    Trilinear inside the grid box; outside, the clamped value plus the distance to the box.
+    Returns (base, stride_i, stride_j, f, h, e): ``sdf.grid`` index of the cell's (0, 0, 0) corner,
+    index strides along i and j, q's fractional position in the cell (each in [0, 1]), the
+    spacing and the offset e = p - q (zero inside the box).
     """
     dims = sdf.grid_dims[obj]
     h = sdf.grid_spacing[obj]
-    start = sdf.grid_start[obj]
     lo = sdf.grid_origin[obj]
     hi = lo + h * wp.vec3(float(dims[0] - 1), float(dims[1] - 1), float(dims[2] - 1))
     q = wp.vec3(wp.clamp(p[0], lo[0], hi[0]), wp.clamp(p[1], lo[1], hi[1]), wp.clamp(p[2], lo[2], hi[2]))
@@ -94,68 +94,116 @@ def grid_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     i = wp.min(int(u[0]), dims[0] - 2)
     j = wp.min(int(u[1]), dims[1] - 2)
     k = wp.min(int(u[2]), dims[2] - 2)
-    fx = u[0] - float(i)
-    fy = u[1] - float(j)
-    fz = u[2] - float(k)
-    c000 = _grid_value(sdf.grid, start, dims, i, j, k)
-    c001 = _grid_value(sdf.grid, start, dims, i, j, k + 1)
-    c010 = _grid_value(sdf.grid, start, dims, i, j + 1, k)
-    c011 = _grid_value(sdf.grid, start, dims, i, j + 1, k + 1)
-    c100 = _grid_value(sdf.grid, start, dims, i + 1, j, k)
-    c101 = _grid_value(sdf.grid, start, dims, i + 1, j, k + 1)
-    c110 = _grid_value(sdf.grid, start, dims, i + 1, j + 1, k)
-    c111 = _grid_value(sdf.grid, start, dims, i + 1, j + 1, k + 1)
-    c00 = c000 + fz * (c001 - c000)
-    c01 = c010 + fz * (c011 - c010)
-    c10 = c100 + fz * (c101 - c100)
-    c11 = c110 + fz * (c111 - c110)
-    c0 = c00 + fy * (c01 - c00)
-    c1 = c10 + fy * (c11 - c10)
-    d = c0 + fx * (c1 - c0)
-    gx = (c1 - c0) / h
-    gy = ((1.0 - fx) * (c01 - c00) + fx * (c11 - c10)) / h
-    gz = (
-        (1.0 - fx) * ((1.0 - fy) * (c001 - c000) + fy * (c011 - c010))
-        + fx * ((1.0 - fy) * (c101 - c100) + fy * (c111 - c110))
-    ) / h
-    g = wp.vec3(gx, gy, gz)
-    e = p - q
-    de = wp.length(e)
-    if de > 0.0:
-        for c in range(3):
-            if e[c] != 0.0:
-                g[c] = 0.0
-        d = d + de
-        g = g + e / de
-    return d, g
+    f = wp.vec3(u[0] - float(i), u[1] - float(j), u[2] - float(k))
+    base = sdf.grid_start[obj] + (i * dims[1] + j) * dims[2] + k
+    return base, dims[1] * dims[2], dims[2], f, h, p - q
 
 
 @wp.func
-def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
-    """Signed distance (metres, negative inside) of point p (object frame) to object ``obj``,
-    and its outward unit gradient.
+def _cell_corners(grid: wp.array(dtype=wp.float32), base: int, si: int, sj: int):
+    """Corner values (c000, c001, c010, c011) and (c100, c101, c110, c111) of a cell (c_ijk)."""
+    a = wp.vec4(grid[base], grid[base + 1], grid[base + sj], grid[base + sj + 1])
+    b = wp.vec4(grid[base + si], grid[base + si + 1], grid[base + si + sj], grid[base + si + sj + 1])
+    return a, b
 
-    Exact within ``sdf.band`` of the surface (mesh query), grid interpolation elsewhere (see the
-    module docstring). The gradient is the ground-truth surface normal near the surface: use it
-    to resolve penetration, never as a recorded contact normal.
-    """
-    d, g = grid_distance_grad(sdf, obj, p)
-    err = GRID_ERROR_FACTOR * sdf.grid_spacing[obj]
-    if wp.abs(d) < sdf.band + err:
-        found, de, ge = mesh_signed_distance(sdf.mesh_id[obj], sdf.winding[obj], p, wp.abs(d) + err)
-        if found != 0:
-            return de, ge
-    return d, wp.normalize(g)
+
+@wp.func
+def _trilinear(a: wp.vec4, b: wp.vec4, f: wp.vec3):
+    a0 = a[0] + f[2] * (a[1] - a[0])
+    a1 = a[2] + f[2] * (a[3] - a[2])
+    b0 = b[0] + f[2] * (b[1] - b[0])
+    b1 = b[2] + f[2] * (b[3] - b[2])
+    c0 = a0 + f[1] * (a1 - a0)
+    c1 = b0 + f[1] * (b1 - b0)
+    return c0 + f[0] * (c1 - c0)
+
+
+@wp.func
+def _trilinear_grad(a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
+    """Gradient (1/metre units of the values) of ``_trilinear`` with respect to the position."""
+    a0 = a[0] + f[2] * (a[1] - a[0])
+    a1 = a[2] + f[2] * (a[3] - a[2])
+    b0 = b[0] + f[2] * (b[1] - b[0])
+    b1 = b[2] + f[2] * (b[3] - b[2])
+    gx = (b0 + f[1] * (b1 - b0)) - (a0 + f[1] * (a1 - a0))
+    gy = (1.0 - f[0]) * (a1 - a0) + f[0] * (b1 - b0)
+    za = (1.0 - f[1]) * (a[1] - a[0]) + f[1] * (a[3] - a[2])
+    zb = (1.0 - f[1]) * (b[1] - b[0]) + f[1] * (b[3] - b[2])
+    return wp.vec3(gx, gy, (1.0 - f[0]) * za + f[0] * zb) / h
+
+
+@wp.func
+def _corner_bounds(a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
+    """Lower and upper bounds on |distance| at the point: |d| is 1-Lipschitz, so
+    |d(c)| - |p - c| <= |d(p)| <= |d(c)| + |p - c| for every corner c."""
+    lower = float(-1.0e30)
+    upper = float(1.0e30)
+    for corner in range(8):
+        ci = corner >> 2
+        cj = (corner >> 1) & 1
+        ck = corner & 1
+        value = a[corner & 3]
+        if ci == 1:
+            value = b[corner & 3]
+        r = h * wp.length(wp.vec3(f[0] - float(ci), f[1] - float(cj), f[2] - float(ck)))
+        lower = wp.max(lower, wp.abs(value) - r)
+        upper = wp.min(upper, wp.abs(value) + r)
+    return lower, upper
+
+
+@wp.func
+def _needs_exact(sdf: ObjectSDFData, d: float, a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
+    """(1, search radius) where the point may lie within ``sdf.band`` of the surface, else (0, 0)."""
+    if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:
+        return 0, 0.0
+    lower, upper = _corner_bounds(a, b, f, h)
+    if lower >= sdf.band:
+        return 0, 0.0
+    return 1, upper + 1.0e-5
 
 
 @wp.func
 def object_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     """Signed distance (metres, negative inside) of point p (object frame) to object ``obj``.
 
-    Exact within ``sdf.band`` of the surface; see ``object_distance_grad`` and the module docstring.
+    Exact (mesh query) within ``sdf.band`` of the surface, grid interpolation elsewhere, the
+    clamped value plus the distance to the box outside the grid box (see the module docstring).
     """
-    d, g = object_distance_grad(sdf, obj, p)
+    base, si, sj, f, h, e = _grid_cell(sdf, obj, p)
+    a, b = _cell_corners(sdf.grid, base, si, sj)
+    d = _trilinear(a, b, f)
+    de = wp.length(e)
+    if de > 0.0:
+        return d + de
+    exact, radius = _needs_exact(sdf, d, a, b, f, h)
+    if exact != 0:
+        found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], sdf.winding[obj], p, radius)
+        if found != 0:
+            return dm
     return d
+
+
+@wp.func
+def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
+    """``object_distance`` and its outward unit gradient (vec3), as a pair.
+
+    Near the surface the gradient is the ground-truth surface normal direction: use it to resolve
+    penetration, never as a recorded contact normal.
+    """
+    base, si, sj, f, h, e = _grid_cell(sdf, obj, p)
+    a, b = _cell_corners(sdf.grid, base, si, sj)
+    d = _trilinear(a, b, f)
+    g = _trilinear_grad(a, b, f, h)
+    de = wp.length(e)
+    if de > 0.0:
+        inside = wp.vec3(wp.where(e[0] == 0.0, 1.0, 0.0), wp.where(e[1] == 0.0, 1.0, 0.0), wp.where(e[2] == 0.0, 1.0, 0.0))
+        return d + de, wp.normalize(wp.cw_mul(g, inside) + e / de)
+    exact, radius = _needs_exact(sdf, d, a, b, f, h)
+    if exact != 0:
+        found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], sdf.winding[obj], p, radius)
+        if found != 0:
+            return dm, n
+    return d, wp.normalize(g)
 
 
 @wp.kernel

@@ -70,7 +70,10 @@ def test_sphere_matches_analytic_distance_and_normal(device):
     rng = np.random.default_rng(2)
     directions = rng.standard_normal((6000, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    r = np.concatenate([rng.uniform(0.0, 0.04, 2000), rng.uniform(0.041, 0.049, 2000), rng.uniform(0.05, 0.1, 2000)])
+    band = sdf.DEFAULT_BAND
+    r = np.concatenate(
+        [rng.uniform(0.0, radius, 2000), rng.uniform(radius - band, radius + band, 2000), rng.uniform(radius, 0.1, 2000)]
+    )
     p = directions * r[:, None]
     ref = r - radius
     d, g = model.query_distance_grad(0, p)

@@ -8,7 +8,7 @@
 Grid parameters: node spacing ``DEFAULT_SPACING`` (2 mm); the grid covers the mesh's bounding box
 plus ``DEFAULT_PADDING`` (3 cm) on every side, since the hand's proxy points query several
 centimetres away; the spacing grows when an axis would need more than ``MAX_NODES_PER_AXIS``
-nodes. Queries are exact within ``DEFAULT_BAND`` (5 mm) of the surface.
+nodes. Queries are exact within ``DEFAULT_BAND`` (3 mm) of the surface.
 
 Cache: baked grids are stored as ``<cache>/sdf/<key>.npz``, the key hashing the mesh's vertices and
 faces, its sign mode and the grid parameters. ``<cache>`` is ``$WARP_TOUCH_CACHE`` if set, else
@@ -31,7 +31,7 @@ from warp_touch.objects import ObjectMesh
 
 DEFAULT_SPACING = 0.002
 DEFAULT_PADDING = 0.03
-DEFAULT_BAND = 0.005
+DEFAULT_BAND = 0.003
 MAX_NODES_PER_AXIS = 256
 CACHE_ENV = "WARP_TOUCH_CACHE"
 _CACHE_FORMAT = 2
