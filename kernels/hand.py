@@ -1,0 +1,171 @@
+"""Hand kinematics on the device: finger link transforms for a bend and proxy points in world.
+
+Import as ``from warp_touch.kernels import hand``. The model arrays come from
+``warp_touch.hand.HandModel`` (one hand shared by all worlds); every joint is revolute and its
+child frame is the joint frame (URDF convention). Transforms are Warp's (p, q) with the
+quaternion q = (x, y, z, w); units metres and radians.
+
+Finger f in 0..4 (thumb, index, middle, ring, little) is a 2-joint chain driven by one bend s:
+``q_j1 = j1_offset[f] + j1_rate[f] * s`` and ``q_j2 = j2_offset[f] + j2_rate[f] * s``; link 1
+is at ``X_wrist * X_j1 * rot(axis_j1, q_j1)``, link 2 at ``X_link1 * X_j2 * rot(axis_j2, q_j2)``.
+"""
+
+import warp as wp
+
+
+@wp.func
+def finger_link_transforms(
+    X_wrist: wp.transform,
+    X_j1: wp.transform,
+    axis1: wp.vec3,
+    X_j2: wp.transform,
+    axis2: wp.vec3,
+    q1: float,
+    q2: float,
+):
+    """World transforms of a finger's two links.
+
+    Args:
+        X_wrist: wrist (hand base link) to world.
+        X_j1: joint-1 frame in the wrist frame (parent offset including the origin rotation).
+        axis1: joint-1 unit axis in the joint-1 frame.
+        X_j2: joint-2 frame in the link-1 frame.
+        axis2: joint-2 unit axis in the joint-2 frame.
+        q1: joint-1 angle [rad].
+        q2: joint-2 angle [rad].
+
+    Returns:
+        (X_world_link1, X_world_link2).
+    """
+    X1 = X_wrist * X_j1 * wp.transform(wp.vec3(0.0), wp.quat_from_axis_angle(axis1, q1))
+    X2 = X1 * X_j2 * wp.transform(wp.vec3(0.0), wp.quat_from_axis_angle(axis2, q2))
+    return X1, X2
+
+
+@wp.func
+def proxy_world(X_link: wp.transform, p: wp.vec3, n: wp.vec3):
+    """Map a proxy point and its outward unit normal from its link frame to world.
+
+    Returns:
+        (position [m], unit normal) in world.
+    """
+    return wp.transform_point(X_link, p), wp.transform_vector(X_link, n)
+
+
+@wp.func
+def proxy_link_transform(
+    finger_X_j1: wp.array(dtype=wp.transform),
+    finger_axis_j1: wp.array(dtype=wp.vec3),
+    finger_X_j2: wp.array(dtype=wp.transform),
+    finger_axis_j2: wp.array(dtype=wp.vec3),
+    finger_j1_offset: wp.array(dtype=float),
+    finger_j1_rate: wp.array(dtype=float),
+    finger_j2_offset: wp.array(dtype=float),
+    finger_j2_rate: wp.array(dtype=float),
+    X_wrist: wp.transform,
+    finger: int,
+    link: int,
+    s: float,
+) -> wp.transform:
+    """World transform of a proxy's link: the wrist for link 0 (palm), else finger ``finger``'s
+    link ``link`` (1 or 2) at bend ``s`` [rad]. The finger arrays have shape (5,)."""
+    if link == 0:
+        return X_wrist
+    q1 = finger_j1_offset[finger] + finger_j1_rate[finger] * s
+    q2 = finger_j2_offset[finger] + finger_j2_rate[finger] * s
+    X1, X2 = finger_link_transforms(
+        X_wrist, finger_X_j1[finger], finger_axis_j1[finger], finger_X_j2[finger], finger_axis_j2[finger], q1, q2
+    )
+    if link == 1:
+        return X1
+    return X2
+
+
+@wp.kernel
+def _proxy_world_kernel(
+    # model
+    finger_X_j1: wp.array(dtype=wp.transform),
+    finger_axis_j1: wp.array(dtype=wp.vec3),
+    finger_X_j2: wp.array(dtype=wp.transform),
+    finger_axis_j2: wp.array(dtype=wp.vec3),
+    finger_j1_offset: wp.array(dtype=float),
+    finger_j1_rate: wp.array(dtype=float),
+    finger_j2_offset: wp.array(dtype=float),
+    finger_j2_rate: wp.array(dtype=float),
+    proxy_pos: wp.array(dtype=wp.vec3),
+    proxy_normal: wp.array(dtype=wp.vec3),
+    proxy_link: wp.array(dtype=wp.int32),
+    proxy_finger: wp.array(dtype=wp.int32),
+    # data in
+    wrist_in: wp.array(dtype=wp.transform),
+    bend_in: wp.array2d(dtype=float),
+    # data out
+    pos_out: wp.array2d(dtype=wp.vec3),
+    normal_out: wp.array2d(dtype=wp.vec3),
+):
+    """World positions and normals of all proxies of all worlds; one thread per (world, proxy).
+
+    Model (one hand): ``finger_*`` (5,) as in :func:`proxy_link_transform`; ``proxy_pos`` (P,)
+    vec3 [m] and ``proxy_normal`` (P,) vec3 unit, both in the proxy's link frame;
+    ``proxy_link`` (P,) int32 (0 palm = wrist frame, 1 or 2 finger link); ``proxy_finger``
+    (P,) int32 (-1 for the palm).
+    Data in: ``wrist_in`` (W,) transform, wrist to world, quaternion (x, y, z, w);
+    ``bend_in`` (W, 5) float32, finger bends s [rad].
+    Data out: ``pos_out`` (W, P) vec3 [m] and ``normal_out`` (W, P) vec3 unit, world frame.
+    """
+    w, i = wp.tid()
+    f = proxy_finger[i]
+    s = float(0.0)
+    if f >= 0:
+        s = bend_in[w, f]
+    X = proxy_link_transform(
+        finger_X_j1,
+        finger_axis_j1,
+        finger_X_j2,
+        finger_axis_j2,
+        finger_j1_offset,
+        finger_j1_rate,
+        finger_j2_offset,
+        finger_j2_rate,
+        wrist_in[w],
+        f,
+        proxy_link[i],
+        s,
+    )
+    p, n = proxy_world(X, proxy_pos[i], proxy_normal[i])
+    pos_out[w, i] = p
+    normal_out[w, i] = n
+
+
+def proxy_points_world(hand, wrist: wp.array, bend: wp.array, pos_out: wp.array, normal_out: wp.array) -> None:
+    """Launch :func:`_proxy_world_kernel` for W worlds.
+
+    Args:
+        hand: a ``warp_touch.hand.HandModel`` (its device arrays are the kernel's model).
+        wrist: (W,) wp.transform, wrist to world, quaternion (x, y, z, w).
+        bend: (W, 5) float32 finger bends s [rad].
+        pos_out: (W, P) wp.vec3, written: proxy positions in world [m].
+        normal_out: (W, P) wp.vec3, written: proxy outward unit normals in world.
+    """
+    wp.launch(
+        _proxy_world_kernel,
+        dim=(wrist.shape[0], hand.proxy_pos.shape[0]),
+        inputs=[
+            hand.finger_X_j1,
+            hand.finger_axis_j1,
+            hand.finger_X_j2,
+            hand.finger_axis_j2,
+            hand.finger_j1_offset,
+            hand.finger_j1_rate,
+            hand.finger_j2_offset,
+            hand.finger_j2_rate,
+            hand.proxy_pos,
+            hand.proxy_normal,
+            hand.proxy_link,
+            hand.proxy_finger,
+            wrist,
+            bend,
+        ],
+        outputs=[pos_out, normal_out],
+        device=wrist.device,
+    )

@@ -1,0 +1,607 @@
+"""The PSYONIC Ability Hand model for the batched touch kernels.
+
+:class:`HandModel` is static (one hand shared by all worlds): the finger chains, the proxy
+points sampled on the link collision geometry with their FSR regions, and the 30 FSR frames,
+as device arrays. It is built from the project's description ``assets/ability_hand_{side}.urdf``
+(collision boxes, see ``assets/make_hand.py``) or from any Ability Hand URDF with the same link
+and joint names (``urdf_path``, e.g. PSYONIC's own, whose collision meshes are then sampled).
+
+Wrist frame = the hand's base link: +z points along the fingers (``finger_direction``), +y is
+the palm normal (the direction the palm faces, ``palm_normal``), x is lateral; the same for the
+right and the left hand (the left is the right mirrored in x). The 12 exploration actions are
++- translation along and +- rotation about the wrist x, y and z axes.
+
+Units metres and radians; quaternions are Warp's (x, y, z, w) everywhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import newton
+import numpy as np
+import trimesh
+import warp as wp
+from scipy.spatial.transform import Rotation
+
+from warp_touch.assets import ASSET_DIR
+from warp_touch.errors import InputError
+from warp_touch.kernels import hand as hand_kernels
+
+FINGER_NAMES = ("thumb", "index", "middle", "ring", "little")
+"""Finger order f = 0..4, the paper's order of F = (q1..q5)."""
+URDF_FINGERS = ("thumb", "index", "middle", "ring", "pinky")
+"""Link/joint name prefixes of the fingers in the URDFs, in FINGER_NAMES order."""
+REGION_NAMES = ("tip", "bottom", "left", "right")
+"""FSR regions per finger, the paper's touch-state order; proxy_region -1 means no FSR."""
+NUM_FSR = 30
+
+FINGER_DIRECTION = (0.0, 0.0, 1.0)
+PALM_NORMAL = (0.0, 1.0, 0.0)
+
+SENSING_MARGIN = 0.015
+"""Link-2 proxies up to this far [m] proximal of the innermost FSR (along the fingertip's long
+axis) belong to the fingertip's sensing surface."""
+BACK_COS = float(np.cos(np.radians(45.0)))
+"""Link-2 proxies whose normal is within 45 degrees of the nail side (minus the bottom FSR's
+normal) or of the link's proximal end face no FSR region (-1)."""
+REGION_LENGTH = 0.01
+"""Length [m] that weighs one radian of normal mismatch against distance when a fingertip proxy
+picks the FSR whose area it lies in."""
+
+
+@dataclass
+class NewtonHand:
+    """A Newton model of the hand replicated over worlds, for eval_fk-based checks.
+
+    ``model`` has one articulation per world with a free base joint (7 coordinates: position,
+    quaternion x, y, z, w) followed by the hand's 10 revolute coordinates; ``body_index`` maps a
+    link name ("base", "index_L2", "fsr5", ...) to its body index in world 0 (world w adds
+    ``w * bodies_per_world``).
+    """
+
+    model: newton.Model
+    body_index: dict[str, int]
+    bodies_per_world: int
+    coords_per_world: int
+    coord_index: dict[str, int]
+
+    def joint_q(self, wrist_pos: np.ndarray, wrist_quat_xyzw: np.ndarray, joints: dict[str, np.ndarray]) -> wp.array:
+        """Newton joint coordinates (W * coords_per_world,) float32 for wrist poses (W, 3),
+        (W, 4) quaternions (x, y, z, w) and joint angles ``{"index_q1": (W,), ...}`` [rad]
+        (unnamed joints 0)."""
+        wrist_pos = np.asarray(wrist_pos, dtype=np.float64).reshape(-1, 3)
+        q = np.zeros((wrist_pos.shape[0], self.coords_per_world))
+        q[:, 0:3] = wrist_pos
+        q[:, 3:7] = np.asarray(wrist_quat_xyzw, dtype=np.float64).reshape(-1, 4)
+        for name, value in joints.items():
+            q[:, self.coord_index[name]] = value
+        return wp.array(q.reshape(-1), dtype=float, device=self.model.device)
+
+
+@dataclass
+class HandModel:
+    """Static hand arrays (device) for the touch kernels; see the module docstring for frames.
+
+    Finger f (0..4 = thumb, index, middle, ring, little) is a 2-joint chain driven by one bend
+    s [rad]: q_j1 = finger_j1_offset[f] + finger_j1_rate[f] * s, q_j2 = finger_j2_offset[f] +
+    finger_j2_rate[f] * s. Index..little: j1 = s, j2 = mimic * s. Thumb: j1 is the rotator held
+    at ``thumb_rotator`` (default its lower limit, -1.74 rad: the thumb opposing the fingers),
+    j2 the flexor = s. Link 1 is at X_wrist * finger_X_j1 * rot(finger_axis_j1, q_j1), link 2
+    at X_link1 * finger_X_j2 * rot(finger_axis_j2, q_j2) (``warp_touch.kernels.hand``).
+
+    Proxies: palm proxies in [0, finger_proxy_start[0]), finger f's in
+    [finger_proxy_start[f], finger_proxy_start[f + 1]).
+    """
+
+    side: str
+    urdf_path: Path
+    device: wp.context.Device
+    thumb_rotator: float
+    palm_normal: wp.vec3
+    """Unit direction the palm faces, wrist frame (+y)."""
+    finger_direction: wp.vec3
+    """Unit direction along the open fingers, wrist frame (+z)."""
+    palm_center: np.ndarray
+    """(3,) float64 centroid of the palm's collision surface, wrist frame [m]."""
+
+    finger_X_j1: wp.array  # (5,) transform: joint-1 frame in the wrist frame at q = 0
+    finger_axis_j1: wp.array  # (5,) vec3: joint-1 axis in the joint-1 frame
+    finger_X_j2: wp.array  # (5,) transform: joint-2 frame in the link-1 frame
+    finger_axis_j2: wp.array  # (5,) vec3: joint-2 axis in the joint-2 frame
+    finger_j1_offset: wp.array  # (5,) float32 [rad]
+    finger_j1_rate: wp.array  # (5,) float32
+    finger_j2_offset: wp.array  # (5,) float32 [rad]
+    finger_j2_rate: wp.array  # (5,) float32
+    finger_s_min: wp.array  # (5,) float32: open bend [rad]
+    finger_s_max: wp.array  # (5,) float32: largest bend within both joints' limits [rad]
+    finger_s_threshold: wp.array  # (5,) float32: default bend threshold (= finger_s_max) [rad]
+    finger_reach: wp.array  # (5,) float32: upper bound of |dp/ds| over the finger's proxies [m/rad]
+
+    proxy_pos: wp.array  # (P,) vec3: link frame [m]
+    proxy_normal: wp.array  # (P,) vec3: outward unit normal, link frame
+    proxy_link: wp.array  # (P,) int32: 0 palm (wrist frame), 1 finger link 1, 2 finger link 2
+    proxy_finger: wp.array  # (P,) int32: finger 0..4, -1 palm
+    proxy_region: wp.array  # (P,) int32: -1 none, 0 tip, 1 bottom, 2 left, 3 right
+    finger_proxy_start: wp.array  # (6,) int32
+
+    fsr_names: tuple[str, ...]  # (30,) "fsr0".."fsr29"
+    fsr_finger: wp.array  # (30,) int32: finger 0..4
+    fsr_link_X: wp.array  # (30,) transform: FSR frame in its finger's link-2 frame
+    fsr_normal: wp.array  # (30,) vec3: outward unit normal (the FSR axis pointing out of the surface), link-2 frame
+    fsr_region: wp.array  # (30,) int32: 0 tip, 1 bottom, 2 left, 3 right
+
+    @staticmethod
+    def build(
+        side: str = "right",
+        device=None,
+        urdf_path: str | Path | None = None,
+        spacing: float = 0.005,
+        spacing_link1: float = 0.008,
+        spacing_palm: float = 0.012,
+        thumb_rotator: float | None = None,
+        seed: int = 0,
+    ) -> HandModel:
+        """Build the hand from a URDF.
+
+        Args:
+            side: "right" (explorer) or "left" (holder): picks the built-in description.
+            device: Warp device of the arrays (None: Warp's default device).
+            urdf_path: an Ability Hand URDF with the reference's link and joint names to load
+                instead of the built-in description (its collision meshes are sampled).
+            spacing: proxy spacing on finger link 2, the sensing fingertip [m].
+            spacing_link1: proxy spacing on finger link 1 [m].
+            spacing_palm: proxy spacing on the palm [m].
+            thumb_rotator: thumb_q1 held during bends [rad] (None: its lower limit, opposed).
+            seed: seed of the mesh surface sampling (only used for mesh collision shapes).
+        """
+        if side not in ("right", "left"):
+            raise InputError(f"hand side {side!r} is not known: use 'right' or 'left'")
+        path = Path(urdf_path) if urdf_path is not None else ASSET_DIR / f"ability_hand_{side}.urdf"
+        if not path.is_file():
+            raise InputError(f"hand URDF {path} does not exist: pass an existing Ability Hand URDF file")
+        device = wp.get_device(device)
+        builder = newton.ModelBuilder()
+        try:
+            builder.add_urdf(str(path), floating=False)
+        except Exception as exc:  # the URDF parser raises many types for a malformed file
+            raise InputError(f"hand URDF {path} cannot be read ({exc}): pass a valid Ability Hand URDF") from exc
+        bodies = {_label(name): i for i, name in enumerate(builder.body_label)}
+        joint_of = {builder.joint_child[j]: j for j in range(builder.joint_count)}
+
+        chains = [_finger_chain(builder, bodies, joint_of, name) for name in URDF_FINGERS]
+        thumb = chains[0]
+        rotator = thumb["j1_limit"][0] if thumb_rotator is None else float(thumb_rotator)
+        if not thumb["j1_limit"][0] <= rotator <= thumb["j1_limit"][1]:
+            raise InputError(f"thumb rotator {rotator} rad is outside its limits {thumb['j1_limit']}: pick a value inside")
+        offset1 = np.array([rotator] + [0.0] * 4)
+        rate1 = np.array([0.0] + [1.0] * 4)
+        offset2 = np.array([0.0] + [c["mimic"][0] for c in chains[1:]])
+        rate2 = np.array([1.0] + [c["mimic"][1] for c in chains[1:]])
+        s_min, s_max = _bend_range(chains, offset1, rate1, offset2, rate2)
+
+        shapes = _collision_shapes(builder)
+        link_bodies = [bodies["base"]]
+        for c in chains:
+            link_bodies += [c["l1"], c["l2"]]
+        groups = [_sample_link(shapes.get(bodies["base"], []), spacing_palm, seed)]
+        for f, c in enumerate(chains):
+            groups.append(_sample_link(shapes.get(c["l1"], []), spacing_link1, seed))
+            groups.append(_sample_link(shapes.get(c["l2"], []), spacing, seed))
+        for g, body in zip(groups, link_bodies):
+            if len(g[0]) == 0:
+                raise InputError(f"hand URDF {path}: link {_label(builder.body_label[body])} has no collision geometry: add one")
+
+        fsr = _fsrs(builder, bodies, joint_of, chains)
+        pos, normal, link, finger, region, start = [groups[0][0]], [groups[0][1]], [], [], [], []
+        link.append(np.zeros(len(groups[0][0]), np.int32))
+        finger.append(np.full(len(groups[0][0]), -1, np.int32))
+        region.append(np.full(len(groups[0][0]), -1, np.int32))
+        fsr_normal = np.zeros((NUM_FSR, 3))
+        fsr_region = np.zeros(NUM_FSR, np.int32)
+        count = len(groups[0][0])
+        for f, c in enumerate(chains):
+            start.append(count)
+            (p1, n1), (p2, n2) = groups[1 + 2 * f], groups[2 + 2 * f]
+            ids = np.flatnonzero(fsr["finger"] == f)
+            nrm, reg = _fsr_regions(fsr["pos"][ids], fsr["rot"][ids], c["axis2"])
+            fsr_normal[ids], fsr_region[ids] = nrm, reg
+            for lk, p, n, r in ((1, p1, n1, np.full(len(p1), -1, np.int32)), (2, p2, n2, _partition(p2, n2, fsr["pos"][ids], nrm, reg))):
+                pos.append(p)
+                normal.append(n)
+                link.append(np.full(len(p), lk, np.int32))
+                finger.append(np.full(len(p), f, np.int32))
+                region.append(r)
+                count += len(p)
+        start.append(count)
+        pos, normal, link, finger, region = (np.concatenate(a) for a in (pos, normal, link, finger, region))
+        reach = _proxy_reach(pos, link, finger, chains, rate1, rate2)
+
+        def arr(a, dtype):
+            return wp.array(a, dtype=dtype, device=device)
+
+        return HandModel(
+            side=side,
+            urdf_path=path,
+            device=device,
+            thumb_rotator=rotator,
+            palm_normal=wp.vec3(*PALM_NORMAL),
+            finger_direction=wp.vec3(*FINGER_DIRECTION),
+            palm_center=groups[0][0].mean(axis=0),
+            finger_X_j1=arr(np.stack([c["X_j1"] for c in chains]), wp.transform),
+            finger_axis_j1=arr(np.stack([c["axis1"] for c in chains]), wp.vec3),
+            finger_X_j2=arr(np.stack([c["X_j2"] for c in chains]), wp.transform),
+            finger_axis_j2=arr(np.stack([c["axis2"] for c in chains]), wp.vec3),
+            finger_j1_offset=arr(offset1, float),
+            finger_j1_rate=arr(rate1, float),
+            finger_j2_offset=arr(offset2, float),
+            finger_j2_rate=arr(rate2, float),
+            finger_s_min=arr(s_min, float),
+            finger_s_max=arr(s_max, float),
+            finger_s_threshold=arr(s_max, float),
+            finger_reach=arr([reach[start[f] : start[f + 1]].max() for f in range(5)], float),
+            proxy_pos=arr(pos, wp.vec3),
+            proxy_normal=arr(normal, wp.vec3),
+            proxy_link=arr(link, wp.int32),
+            proxy_finger=arr(finger, wp.int32),
+            proxy_region=arr(region, wp.int32),
+            finger_proxy_start=arr(np.array(start, np.int32), wp.int32),
+            fsr_names=tuple(f"fsr{k}" for k in range(NUM_FSR)),
+            fsr_finger=arr(fsr["finger"], wp.int32),
+            fsr_link_X=arr(fsr["X"], wp.transform),
+            fsr_normal=arr(fsr_normal, wp.vec3),
+            fsr_region=arr(fsr_region, wp.int32),
+        )
+
+    @property
+    def axis_up(self) -> np.ndarray:
+        """(3,) action axis "up" = finger_direction (wrist +z)."""
+        return np.array(FINGER_DIRECTION)
+
+    @property
+    def axis_forward(self) -> np.ndarray:
+        """(3,) action axis "forward" = palm_normal (wrist +y)."""
+        return np.array(PALM_NORMAL)
+
+    @property
+    def axis_right(self) -> np.ndarray:
+        """(3,) action axis "right" = up x forward (wrist -x), so right x up = forward: the right
+        as seen from in front of the palm (the right hand's thumb side)."""
+        return np.cross(self.axis_up, self.axis_forward)
+
+    def proxy_reach(self) -> np.ndarray:
+        """(P,) float32 upper bound of |dp/ds| [m/rad] of every proxy over its finger's whole
+        range (0 for the palm); ``finger_reach`` is its per-finger maximum."""
+        chains = {
+            "axis1": self.finger_axis_j1.numpy(),
+            "axis2": self.finger_axis_j2.numpy(),
+            "X_j2": self.finger_X_j2.numpy(),
+        }
+        chains = [{k: v[f] for k, v in chains.items()} for f in range(5)]
+        return _proxy_reach(
+            self.proxy_pos.numpy(),
+            self.proxy_link.numpy(),
+            self.proxy_finger.numpy(),
+            chains,
+            self.finger_j1_rate.numpy(),
+            self.finger_j2_rate.numpy(),
+        )
+
+    def proxy_points_world(self, wrist_pos, wrist_quat_xyzw, s) -> tuple[np.ndarray, np.ndarray]:
+        """World positions and outward normals of all proxies, computed by the Warp kernel.
+
+        Args:
+            wrist_pos: (W, 3) wrist positions in world [m].
+            wrist_quat_xyzw: (W, 4) wrist orientations, quaternions (x, y, z, w).
+            s: (W, 5) finger bends [rad].
+
+        Returns:
+            positions (W, P, 3) float32 [m] and unit normals (W, P, 3) float32, world frame.
+        """
+        wrist_pos = np.asarray(wrist_pos, dtype=np.float32).reshape(-1, 3)
+        quat = np.asarray(wrist_quat_xyzw, dtype=np.float32).reshape(-1, 4)
+        bend = np.asarray(s, dtype=np.float32).reshape(-1, 5)
+        if not (len(wrist_pos) == len(quat) == len(bend)):
+            raise InputError("wrist_pos (W,3), wrist_quat_xyzw (W,4) and s (W,5) disagree on W: pass one row per world")
+        quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+        wrist = wp.array(np.concatenate([wrist_pos, quat], axis=1), dtype=wp.transform, device=self.device)
+        bend = wp.array(bend, dtype=float, device=self.device)
+        shape = (len(wrist_pos), self.proxy_pos.shape[0])
+        pos = wp.empty(shape, dtype=wp.vec3, device=self.device)
+        normal = wp.empty(shape, dtype=wp.vec3, device=self.device)
+        hand_kernels.proxy_points_world(self, wrist, bend, pos, normal)
+        return pos.numpy(), normal.numpy()
+
+    def proxy_positions_open(self) -> np.ndarray:
+        """(P, 3) float32 proxy positions in the wrist frame with every finger open (s_min)."""
+        pos, _ = self.proxy_points_world(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), self.finger_s_min.numpy())
+        return pos[0]
+
+    def finger_joints(self, s: np.ndarray) -> dict[str, np.ndarray]:
+        """URDF joint angles {"thumb_q1": (W,), ..., "pinky_q2": (W,)} [rad] for bends s (W, 5)."""
+        s = np.asarray(s, dtype=np.float64).reshape(-1, 5)
+        o1, r1, o2, r2 = (a.numpy().astype(np.float64) for a in (self.finger_j1_offset, self.finger_j1_rate, self.finger_j2_offset, self.finger_j2_rate))
+        joints = {}
+        for f, name in enumerate(URDF_FINGERS):
+            joints[f"{name}_q1"] = o1[f] + r1[f] * s[:, f]
+            joints[f"{name}_q2"] = o2[f] + r2[f] * s[:, f]
+        return joints
+
+    def to_newton_model(self, num_worlds: int) -> NewtonHand:
+        """The hand's URDF as a Newton model with a free base, replicated over ``num_worlds``
+        worlds (``newton.ModelBuilder.replicate``), on this hand's device."""
+        hand = newton.ModelBuilder()
+        hand.add_urdf(str(self.urdf_path), floating=True)
+        builder = newton.ModelBuilder()
+        builder.replicate(hand, num_worlds)
+        model = builder.finalize(device=self.device)
+        coord_index = {}
+        for j in range(hand.joint_count):
+            if hand.joint_type[j] == newton.JointType.REVOLUTE:
+                coord_index[_label(hand.joint_label[j])] = hand.joint_q_start[j]
+        return NewtonHand(
+            model=model,
+            body_index={_label(n): i for i, n in enumerate(hand.body_label)},
+            bodies_per_world=hand.body_count,
+            coords_per_world=len(hand.joint_q),
+            coord_index=coord_index,
+        )
+
+
+def _label(name: str) -> str:
+    """A Newton body/joint label without its articulation prefix ("ability_hand/fsr3" -> "fsr3")."""
+    return name.rsplit("/", 1)[-1]
+
+
+def _np_transform(X) -> tuple[np.ndarray, np.ndarray]:
+    """(rotation (3, 3), translation (3,)) of a Warp transform (p, q xyzw)."""
+    X = np.asarray(X, dtype=np.float64)
+    return Rotation.from_quat(X[3:7]).as_matrix(), X[0:3]
+
+
+def _finger_chain(builder, bodies, joint_of, name: str) -> dict:
+    """Joint frames, axes, limits and mimic (offset, multiplier) of one finger's 2 joints."""
+    for link in ("L1", "L2"):
+        if f"{name}_{link}" not in bodies:
+            raise InputError(f"hand URDF has no link {name}_{link}: use an Ability Hand URDF with the reference's link names")
+    chain = {"l1": bodies[f"{name}_L1"], "l2": bodies[f"{name}_L2"]}
+    for k, body in ((1, chain["l1"]), (2, chain["l2"])):
+        j = joint_of[body]
+        if builder.joint_type[j] != newton.JointType.REVOLUTE:
+            raise InputError(f"hand URDF joint {_label(builder.joint_label[j])} is not revolute: fix the URDF")
+        X_c = np.asarray(builder.joint_X_c[j])
+        if not np.allclose(X_c, [0, 0, 0, 0, 0, 0, 1], atol=1e-7):
+            raise InputError(f"hand URDF joint {_label(builder.joint_label[j])} has a child offset: use URDF joint frames")
+        d = builder.joint_qd_start[j]
+        chain[f"X_j{k}"] = np.asarray(builder.joint_X_p[j], dtype=np.float64)
+        chain[f"axis{k}"] = np.asarray(builder.joint_axis[d], dtype=np.float64)
+        chain[f"j{k}_limit"] = (float(builder.joint_limit_lower[d]), float(builder.joint_limit_upper[d]))
+        if k == 2:
+            ref = builder.joint_mimic_joint[j]
+            chain["mimic"] = tuple(builder.joint_mimic_coeffs[j]) if ref == joint_of[chain["l1"]] else None
+    if name != "thumb" and chain["mimic"] is None:
+        raise InputError(f"hand URDF joint {name}_q2 does not mimic {name}_q1: add the <mimic> element")
+    return chain
+
+
+def _bend_range(chains, offset1, rate1, offset2, rate2) -> tuple[np.ndarray, np.ndarray]:
+    """Bend interval [s_min, s_max] per finger keeping both joints inside their limits."""
+    s_min, s_max = np.zeros(5), np.zeros(5)
+    for f, c in enumerate(chains):
+        lo, hi = -np.inf, np.inf
+        for (a, b), o, r in ((c["j1_limit"], offset1[f], rate1[f]), (c["j2_limit"], offset2[f], rate2[f])):
+            if r != 0.0:
+                s_a, s_b = sorted(((a - o) / r, (b - o) / r))
+                lo, hi = max(lo, s_a), min(hi, s_b)
+        s_min[f], s_max[f] = max(lo, 0.0), hi
+    return s_min, s_max
+
+
+def _collision_shapes(builder) -> dict[int, list[tuple]]:
+    """Collision shapes per body: (GeoType, scale (3,), rotation (3, 3), translation (3,), source)."""
+    shapes = {}
+    for i in range(builder.shape_count):
+        if not builder.shape_flags[i] & newton.ShapeFlags.COLLIDE_SHAPES:
+            continue
+        rot, t = _np_transform(builder.shape_transform[i])
+        shape = (builder.shape_type[i], np.asarray(builder.shape_scale[i], dtype=np.float64), rot, t, builder.shape_source[i])
+        shapes.setdefault(builder.shape_body[i], []).append(shape)
+    return shapes
+
+
+def _grid(n: int) -> np.ndarray:
+    """n cell centres in [-1, 1]."""
+    return (np.arange(n) + 0.5) / n * 2.0 - 1.0
+
+
+def _sample_box(h: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    pos, normal = [], []
+    for a in range(3):
+        b, c = (a + 1) % 3, (a + 2) % 3
+        u = _grid(max(1, round(2.0 * h[b] / spacing))) * h[b]
+        v = _grid(max(1, round(2.0 * h[c] / spacing))) * h[c]
+        uu, vv = (x.ravel() for x in np.meshgrid(u, v))
+        for sign in (1.0, -1.0):
+            p = np.zeros((len(uu), 3))
+            p[:, a], p[:, b], p[:, c] = sign * h[a], uu, vv
+            n = np.zeros_like(p)
+            n[:, a] = sign
+            pos.append(p)
+            normal.append(n)
+    return np.concatenate(pos), np.concatenate(normal)
+
+
+def _sample_sphere_cap(r: float, spacing: float, z_sign: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Fibonacci points on a sphere (z_sign None) or on its z_sign hemisphere."""
+    area = 4.0 * np.pi * r * r * (1.0 if z_sign is None else 0.5)
+    n = max(1, round(area / spacing**2))
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n if z_sign is None else z_sign * (1.0 - k / n)
+    phi = np.pi * (1.0 + 5.0**0.5) * k
+    rho = np.sqrt(1.0 - z * z)
+    normal = np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
+    return r * normal, normal
+
+
+def _sample_cylinder_side(r: float, hh: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    na = max(3, round(2.0 * np.pi * r / spacing))
+    nz = max(1, round(2.0 * hh / spacing))
+    ang, z = (x.ravel() for x in np.meshgrid(np.pi * (_grid(na) + 1.0), _grid(nz) * hh))
+    normal = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
+    return np.concatenate([r * normal[:, :2], z[:, None]], axis=1), normal
+
+
+def _sample_disk(r: float, z: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    pos = [np.zeros((1, 2))]
+    for ring in range(1, round(r / spacing) + 1):
+        rr = min(ring * spacing, r)
+        na = max(3, round(2.0 * np.pi * rr / spacing))
+        ang = 2.0 * np.pi * np.arange(na) / na
+        pos.append(rr * np.stack([np.cos(ang), np.sin(ang)], axis=1))
+    pos = np.concatenate(pos)
+    pos = np.concatenate([pos, np.full((len(pos), 1), z)], axis=1)
+    normal = np.zeros_like(pos)
+    normal[:, 2] = np.sign(z)
+    return pos, normal
+
+
+def _sample_shape(shape, spacing: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Surface points and outward normals of one collision shape, in its body's frame."""
+    geo, scale, rot, t, source = shape
+    if geo == newton.GeoType.BOX:
+        p, n = _sample_box(scale, spacing)
+    elif geo == newton.GeoType.SPHERE:
+        p, n = _sample_sphere_cap(scale[0], spacing, None)
+    elif geo in (newton.GeoType.CYLINDER, newton.GeoType.CAPSULE):
+        r, hh = scale[0], scale[1]
+        parts = [_sample_cylinder_side(r, hh, spacing)]
+        for z in (hh, -hh):
+            if geo == newton.GeoType.CYLINDER:
+                parts.append(_sample_disk(r, z, spacing))
+            else:
+                cap_p, cap_n = _sample_sphere_cap(r, spacing, np.sign(z))
+                parts.append((cap_p + [0.0, 0.0, z], cap_n))
+        p, n = (np.concatenate(x) for x in zip(*parts))
+    elif geo == newton.GeoType.MESH:
+        mesh = trimesh.Trimesh(np.asarray(source.vertices) * scale, np.asarray(source.indices).reshape(-1, 3), process=True)
+        count = max(1, round(mesh.area / spacing**2))
+        p, face = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
+        n = mesh.face_normals[face]
+    else:
+        raise InputError(f"hand collision shape type {geo} is not supported: use boxes, spheres, cylinders, capsules or meshes")
+    return p @ rot.T + t, n @ rot.T
+
+
+def shape_sdf(shape, points: np.ndarray) -> np.ndarray:
+    """Signed distance [m] of points (N, 3) in the body frame to a primitive collision shape
+    (box, sphere, cylinder, capsule); +inf for meshes (never treated as containing a point)."""
+    geo, scale, rot, t, _ = shape
+    q = (points - t) @ rot
+    if geo == newton.GeoType.BOX:
+        d = np.abs(q) - scale
+        return np.linalg.norm(np.maximum(d, 0.0), axis=1) + np.minimum(d.max(axis=1), 0.0)
+    if geo == newton.GeoType.SPHERE:
+        return np.linalg.norm(q, axis=1) - scale[0]
+    if geo == newton.GeoType.CYLINDER:
+        d = np.stack([np.linalg.norm(q[:, :2], axis=1) - scale[0], np.abs(q[:, 2]) - scale[1]], axis=1)
+        return np.linalg.norm(np.maximum(d, 0.0), axis=1) + np.minimum(d.max(axis=1), 0.0)
+    if geo == newton.GeoType.CAPSULE:
+        q[:, 2] -= np.clip(q[:, 2], -scale[1], scale[1])
+        return np.linalg.norm(q, axis=1) - scale[0]
+    return np.full(len(points), np.inf)
+
+
+def _sample_link(shapes: list, spacing: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Proxies of one link: samples of every collision shape that lie outside all its other
+    shapes (more than 0.1 mm), in the link frame."""
+    pos, normal = [], []
+    for i, shape in enumerate(shapes):
+        p, n = _sample_shape(shape, spacing, seed)
+        keep = np.ones(len(p), bool)
+        for j, other in enumerate(shapes):
+            if j != i:
+                keep &= shape_sdf(other, p) > 1e-4
+        pos.append(p[keep])
+        normal.append(n[keep])
+    if not pos:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(pos), np.concatenate(normal)
+
+
+def _fsrs(builder, bodies, joint_of, chains) -> dict:
+    """The 30 FSR frames: finger (30,), transform in link 2 (30, 7), rotation (30, 3, 3), position (30, 3)."""
+    l2_finger = {c["l2"]: f for f, c in enumerate(chains)}
+    finger, X = np.zeros(NUM_FSR, np.int32), np.zeros((NUM_FSR, 7))
+    for k in range(NUM_FSR):
+        body = bodies.get(f"fsr{k}")
+        if body is None:
+            raise InputError(f"hand URDF has no link fsr{k}: use an Ability Hand URDF with the reference's 30 FSR frames")
+        j = joint_of[body]
+        parent = builder.joint_parent[j]
+        if builder.joint_type[j] != newton.JointType.FIXED or parent not in l2_finger:
+            raise InputError(f"hand URDF link fsr{k} is not fixed to a finger's link 2: fix the URDF")
+        finger[k], X[k] = l2_finger[parent], np.asarray(builder.joint_X_p[j])
+    rot = Rotation.from_quat(X[:, 3:7]).as_matrix()
+    return {"finger": finger, "X": X, "rot": rot, "pos": X[:, 0:3]}
+
+
+def _fsr_regions(pos, rot, axis2) -> tuple[np.ndarray, np.ndarray]:
+    """Outward normals and regions of one finger's FSRs (positions (6, 3), rotations (6, 3, 3)
+    in link 2) from their frames.
+
+    The outward normal is the FSR frame's +z axis (the reference's convention; of the frame's
+    six axis directions it is the one whose ray leaves the reference hull soonest). Tip: the normal most along the fingertip's
+    long axis (link-2 origin to the FSRs' centroid); bottom: of the others, the normal most
+    perpendicular to the flexion axis; the rest are sides, right when the normal points along
+    long axis x bottom normal (the right as seen facing the pad with the tip up), else left.
+    """
+    normals = rot[:, :, 2]
+    u = pos.mean(axis=0)
+    u /= np.linalg.norm(u)
+    region = np.full(len(pos), -1, np.int32)
+    tip = int(np.argmax(normals @ u))
+    region[tip] = 0
+    rest = [k for k in range(len(pos)) if k != tip]
+    bottom = rest[int(np.argmin(np.abs(normals[rest] @ axis2)))]
+    region[bottom] = 1
+    right = np.cross(u, normals[bottom])
+    for k in rest:
+        if k != bottom:
+            region[k] = 3 if normals[k] @ right > 0.0 else 2
+    if sorted(set(region.tolist())) != [0, 1, 2, 3]:
+        raise InputError("hand URDF FSR frames do not form the tip/bottom/left/right regions: check the FSR orientations")
+    return normals, region
+
+
+def _partition(p, n, fsr_pos, fsr_normal, fsr_region) -> np.ndarray:
+    """Region of every link-2 proxy: the FSR area it lies in (least normal angle + distance /
+    REGION_LENGTH), or -1 on the nail side, the proximal end face and beyond SENSING_MARGIN
+    proximal of the FSRs."""
+    u = fsr_pos.mean(axis=0)
+    u /= np.linalg.norm(u)
+    bottom = fsr_normal[fsr_region == 1][0]
+    angle = np.arccos(np.clip(n @ fsr_normal.T, -1.0, 1.0))
+    dist = np.linalg.norm(p[:, None, :] - fsr_pos[None, :, :], axis=2)
+    region = fsr_region[np.argmin(angle + dist / REGION_LENGTH, axis=1)]
+    back = (n @ -bottom > BACK_COS) | (n @ -u > BACK_COS) | (p @ u < (fsr_pos @ u).min() - SENSING_MARGIN)
+    return np.where(back, -1, region).astype(np.int32)
+
+
+def _proxy_reach(pos, link, finger, chains, rate1, rate2) -> np.ndarray:
+    """Upper bound of |dp/ds| per proxy: |rate1| * (distance from joint-1 axis) + |rate2| *
+    (distance from joint-2 axis), the link-2 distance to axis 1 bounded by |t_j2 perp| + |p|."""
+    reach = np.zeros(len(pos))
+    for i in range(len(pos)):
+        f = finger[i]
+        if f < 0:
+            continue
+        a1, a2 = np.asarray(chains[f]["axis1"]), np.asarray(chains[f]["axis2"])
+        p = pos[i]
+        if link[i] == 1:
+            reach[i] = abs(rate1[f]) * np.linalg.norm(p - (p @ a1) * a1)
+        else:
+            t = np.asarray(chains[f]["X_j2"])[0:3]
+            t_perp = np.linalg.norm(t - (t @ a1) * a1)
+            reach[i] = abs(rate1[f]) * (t_perp + np.linalg.norm(p)) + abs(rate2[f]) * np.linalg.norm(p - (p @ a2) * a2)
+    return reach.astype(np.float32)
