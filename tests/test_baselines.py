@@ -80,3 +80,12 @@ def test_bench_rows_and_json(monkeypatch, capsys, tmp_path):
     args.objects = "teapot"
     with pytest.raises(InputError, match="unknown objects teapot"):
         bench.run(args)
+
+
+def test_bench_runs_without_our_estimator(monkeypatch, capsys):
+    import warp_touch.pose
+    from warp_touch.pose import bench
+
+    monkeypatch.delattr(warp_touch.pose, "estimate")
+    assert list(bench._methods(None)) == ["multistart_icp", "fpfh_ransac_icp"]
+    assert "ours is missing" in capsys.readouterr().err

@@ -40,6 +40,8 @@ def set_equal_3d(ax, points, view: tuple[float, float] | None = None) -> None:
     ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set_zlim(centre[2] - half, centre[2] + half)
     ax.set_box_aspect((1.0, 1.0, 1.0))
+    ax.locator_params(nbins=4)
+    ax.tick_params(labelsize=7)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")

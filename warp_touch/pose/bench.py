@@ -10,12 +10,14 @@ derived from ``--seed``, the object's name, the density and the trial) is given 
 - ``multistart_icp`` and ``fpfh_ransac_icp``: ``warp_touch.pose.baselines``.
 
 Per object x density x method: AUC of ADD-S over the trials, mean ADD-S and ADD, the largest
-ADD-S, the median wall-clock seconds per estimate, the number of trials and of failures (an
-estimate that raised ``InputError``: never accurate in the AUC, left out of the means); then
-"ALL" rows per density x method (means over objects, the largest ADD-S, the median time over
-all trials). ``--plot`` draws the local-cloud case of median ADD-S of ``ours`` (of
-``multistart_icp`` without ours). With ``--json``, non-finite numbers (every trial failed) are null. Open3D runs on one thread (``open3d.utility.set_max_threads(1)``) so that the
-baselines use one core, as a single-process estimate does.
+ADD-S, the median wall-clock seconds per estimate (each method is called once untimed before its
+first timed call, so that Warp's module loading is not counted), the number of trials and of
+failures (an estimate that raised ``InputError``: never accurate in the AUC, left out of the
+means); then "ALL" rows per density x method (means over objects, the largest ADD-S, the median
+time over all trials). ``--plot`` draws the local-cloud case of median ADD-S of ``ours`` (of
+``multistart_icp`` without ours). With ``--json``, non-finite numbers (every trial failed) are
+null. Open3D runs on one thread (``open3d.utility.set_max_threads(1)``) so that the baselines
+use one core, as a single-process estimate does.
 """
 
 from __future__ import annotations
@@ -83,6 +85,9 @@ def _methods(device) -> dict:
     """Method name -> callable(cloud, vertices, faces, seed) returning a 4x4 pose."""
     methods = {}
     try:
+        import warp as wp
+
+        wp.config.log_level = wp.LOG_WARNING  # Warp prints its banner and module loads on stdout
         from warp_touch.pose import estimate
     except ImportError as e:
         print(f"warp-touch bench pose: ours is missing (warp_touch.pose.estimate not importable: {e}); "
@@ -158,6 +163,7 @@ def run(args) -> int:
     methods = _methods(args.device)
     cases: list[_Case] = []
     meshes = {}
+    warmed = set()
     with tqdm(total=len(objects) * len(DENSITIES) * args.trials, desc="bench pose", file=sys.stderr) as bar:
         for obj in objects:
             meshes[obj.name] = (obj.vertices, obj.faces)
@@ -167,6 +173,12 @@ def run(args) -> int:
                     seed = _seed(args.seed, obj.name, density, trial)
                     cloud = make_cloud(obj.vertices, obj.faces, density, seed=seed)
                     for method, fn in methods.items():
+                        if method not in warmed:  # one untimed call: module loading and compilation
+                            warmed.add(method)
+                            try:
+                                fn(cloud, obj.vertices, obj.faces, seed)
+                            except InputError:
+                                pass
                         start = time.perf_counter()
                         try:
                             pose = fn(cloud, obj.vertices, obj.faces, seed)
