@@ -191,3 +191,14 @@ def test_to_run_writes_a_valid_run_file(tmp_path, sphere):
 def test_unknown_density_is_an_input_error(sphere):
     with pytest.raises(InputError, match="density"):
         synthetic.make_cloud(sphere.vertices, sphere.faces, "medium")
+
+
+def test_random_rotations_are_haar_uniform():
+    r = synthetic.random_rotations(20000, np.random.default_rng(0))
+    np.testing.assert_allclose(r @ r.transpose(0, 2, 1), np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
+    assert np.allclose(np.linalg.det(r), 1.0)
+    # Haar measure: E[R] = 0, E[R_ij^2] = 1/3, and the rotation angle has density (1 - cos a) / pi
+    np.testing.assert_allclose(r.mean(axis=0), 0.0, atol=0.02)
+    np.testing.assert_allclose((r**2).mean(axis=0), 1 / 3, atol=0.01)
+    angle = np.arccos(np.clip((np.trace(r, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert np.mean(angle) == pytest.approx(np.pi / 2 + 2 / np.pi, abs=0.02)

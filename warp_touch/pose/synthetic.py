@@ -178,6 +178,8 @@ def make_cloud(vertices, faces, density: str = "sparse", seed: int = 0, object_p
         raise InputError(f"unknown density '{density}'; choose one of {', '.join(PATCHES)}")
     rng = np.random.default_rng(seed)
     pose = random_pose(vertices, rng) if object_pose is None else np.asarray(object_pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise InputError(f"object_pose must be a finite 4x4 object-to-world matrix, got shape {pose.shape}")
     v_world = transform_points(pose, vertices)
     scene = _Scene(v_world, faces)
     samples, sample_normals = sample_surface(v_world, faces, SURFACE_SAMPLES, int(rng.integers(2**31)))
