@@ -4,8 +4,6 @@ Import: ``from warp_touch.kernels import sdf``. All positions are in the object'
 
 Model (``ObjectSDFData``, one struct argument; O objects, each world picks one by index):
     mesh_id       (O,) uint64      ``wp.Mesh.id`` of each object's triangle mesh
-    winding       (O,) int32       1: inside/outside from the winding number (open mesh), 0: from
-                                   the angle-weighted normal of the closest feature (closed mesh)
     grid          (G,) float32     all objects' baked signed distances, metres, concatenated
     grid_start    (O,) int32       offset of object o's first node in ``grid``
     grid_dims     (O,) vec3i       node counts (nx, ny, nz), each >= 2
@@ -24,8 +22,13 @@ Query (``object_distance``):
   (the grid is padded beyond the mesh by more than ``band``);
 - exact near the surface: |d| is 1-Lipschitz, so each corner c of the point's cell bounds it,
   |d(c)| - |p - c| <= |d(p)| <= |d(c)| + |p - c|. Where the lower bound is below ``band``, the
-  result is an exact ``wp.mesh_query_point_sign_normal`` query (winding number for open meshes)
-  searched up to the upper bound. The value jumps by at most the grid error at that switch.
+  result is an exact ``wp.mesh_query_point_sign_normal`` query searched up to the upper bound.
+  The value jumps by at most the grid error at that switch.
+
+Signs: the grid is baked with the generalised winding number (robust, also for open meshes); the
+exact query takes the sign from the angle-weighted normal of the closest feature, which is
+reliable near a closed surface (not near the rim of a hole in an open mesh). The winding-number
+query is kept out of ``object_distance``: its inlined code made the grid-only path 2.5x slower.
 """
 
 import warp as wp
@@ -37,7 +40,6 @@ GRID_ERROR_FACTOR = wp.constant(1.7320508)
 @wp.struct
 class ObjectSDFData:
     mesh_id: wp.array(dtype=wp.uint64)
-    winding: wp.array(dtype=wp.int32)
     grid: wp.array(dtype=wp.float32)
     grid_start: wp.array(dtype=wp.int32)
     grid_dims: wp.array(dtype=wp.vec3i)
@@ -58,18 +60,13 @@ def _signed_direction(mesh: wp.uint64, p: wp.vec3, face: int, u: float, v: float
 
 
 @wp.func
-def mesh_signed_distance(mesh: wp.uint64, winding: int, p: wp.vec3, max_dist: float):
-    """Exact signed distance from p to the mesh, searched up to max_dist (metres).
+def mesh_signed_distance(mesh: wp.uint64, p: wp.vec3, max_dist: float):
+    """Exact signed distance from p to the mesh, searched up to max_dist (metres); the sign from
+    the angle-weighted normal of the closest feature.
 
     Returns (found, distance, direction): found is 0 when no surface lies within max_dist (then
     distance = max_dist, direction = 0); direction is the outward unit gradient of the distance.
     """
-    if winding != 0:
-        qw = wp.mesh_query_point_sign_winding_number(mesh, p, max_dist, 2.0, 0.5)
-        if qw.result:
-            d, n = _signed_direction(mesh, p, qw.face, qw.u, qw.v, qw.sign)
-            return 1, d, n
-        return 0, max_dist, wp.vec3(0.0)
     q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
     if q.result:
         d, n = _signed_direction(mesh, p, q.face, q.u, q.v, q.sign)
@@ -177,7 +174,7 @@ def object_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3):
         return d + de
     exact, radius = _needs_exact(sdf, d, a, b, f, h)
     if exact != 0:
-        found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], sdf.winding[obj], p, radius)
+        found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], p, radius)
         if found != 0:
             return dm
     return d
@@ -200,7 +197,7 @@ def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
         return d + de, wp.normalize(wp.cw_mul(g, inside) + e / de)
     exact, radius = _needs_exact(sdf, d, a, b, f, h)
     if exact != 0:
-        found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], sdf.winding[obj], p, radius)
+        found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], p, radius)
         if found != 0:
             return dm, n
     return d, wp.normalize(g)
@@ -226,7 +223,10 @@ def _bake_grid_kernel(
     """
     i, j, k = wp.tid()
     p = origin + spacing * wp.vec3(float(i), float(j), float(k))
-    found, d, n = mesh_signed_distance(mesh_id, 1, p, max_dist)
+    q = wp.mesh_query_point_sign_winding_number(mesh_id, p, max_dist, 2.0, 0.5)
+    d = max_dist
+    if q.result:
+        d = q.sign * wp.length(p - wp.mesh_eval_position(mesh_id, q.face, q.u, q.v))
     values_out[i, j, k] = d
 
 

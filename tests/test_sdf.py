@@ -188,7 +188,6 @@ def test_open_mesh_sign_from_winding_number(tmp_path, device):
     with pytest.warns(UserWarning):
         mesh = objects.load_mesh(path)
     model = sdf.ObjectSDF.build([mesh], spacing=SPACING, device=device)
-    assert model.winding.numpy()[0] == 1
     d = model.query_distance(0, [[0.0, 0.0, 0.0], [0.0, 0.0, -0.045], [0.0, 0.0, -0.06], [0.04, 0.0, 0.0]])
     np.testing.assert_allclose(d, [-0.03 * np.cos(np.pi / 32), -0.005, 0.01, 0.01], atol=1e-3)
 

@@ -12,9 +12,9 @@ flat, edge, corner and curved surfaces) are hand-sized: every extent lies in
 
 Non-watertight rule: ``load_mesh`` merges duplicate vertices, drops degenerate faces, fills
 small holes and makes the winding consistent and outward. A mesh that is still not watertight
-after that is accepted with a warning and ``ObjectMesh.watertight = False``; its signed
-distance then takes its sign from the generalised winding number (robust to holes) instead of
-the faster angle-weighted normal test.
+after that is accepted with a warning and ``ObjectMesh.watertight = False`` (real scans often
+have a few holes): its volume is then only approximate, and its signed distance stays reliable
+away from the holes (the distance grid takes its sign from the generalised winding number).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ class ObjectMesh:
         vertices: (V, 3) float64, metres, object frame.
         faces: (F, 3) int32 vertex indices, counter-clockwise seen from outside.
         source: the file path, or "primitive:<name>" for a generated primitive.
-        watertight: False when the mesh stayed open after repair (sign from winding number).
+        watertight: False when the mesh stayed open after repair (see the module docstring).
     """
 
     name: str
@@ -231,8 +231,8 @@ def load_mesh(path, scale: float = 1.0, name: str | None = None) -> ObjectMesh:
         raise InputError(f"mesh {path} encloses no volume (flat or degenerate): pass a closed solid mesh")
     if not obj.watertight:
         warnings.warn(
-            f"mesh {path} is not watertight after repair: inside/outside will come from the winding number; "
-            "close the mesh for exact volumes",
+            f"mesh {path} is not watertight after repair: inside/outside near its holes is approximate; "
+            "close the mesh for exact results",
             stacklevel=2,
         )
     return obj

@@ -11,7 +11,7 @@ centimetres away; the spacing grows when an axis would need more than ``MAX_NODE
 nodes. Queries are exact within ``DEFAULT_BAND`` (3 mm) of the surface.
 
 Cache: baked grids are stored as ``<cache>/sdf/<key>.npz``, the key hashing the mesh's vertices and
-faces, its sign mode and the grid parameters. ``<cache>`` is ``$WARP_TOUCH_CACHE`` if set, else
+faces and the grid parameters. ``<cache>`` is ``$WARP_TOUCH_CACHE`` if set, else
 ``~/.cache/warp_touch``. Files are written to a temporary name and renamed into place.
 """
 
@@ -34,7 +34,7 @@ DEFAULT_PADDING = 0.03
 DEFAULT_BAND = 0.003
 MAX_NODES_PER_AXIS = 256
 CACHE_ENV = "WARP_TOUCH_CACHE"
-_CACHE_FORMAT = 2
+_CACHE_FORMAT = 3
 
 
 def cache_dir() -> Path:
@@ -71,8 +71,8 @@ def grid_layout(mesh: ObjectMesh, spacing: float = DEFAULT_SPACING, padding: flo
 
 
 def grid_key(mesh: ObjectMesh, spacing: float = DEFAULT_SPACING, padding: float = DEFAULT_PADDING) -> str:
-    """Cache key of a mesh's grid: a hash of the mesh bytes, its sign mode and the grid parameters."""
-    text = f"{_CACHE_FORMAT}|{mesh.sha}|{int(mesh.watertight)}|{float(spacing)!r}|{float(padding)!r}|{MAX_NODES_PER_AXIS}"
+    """Cache key of a mesh's grid: a hash of the mesh bytes and the grid parameters."""
+    text = f"{_CACHE_FORMAT}|{mesh.sha}|{float(spacing)!r}|{float(padding)!r}|{MAX_NODES_PER_AXIS}"
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
@@ -138,7 +138,7 @@ class ObjectSDF:
     """Signed distance to O objects at once; each world picks its object by index.
 
     Attributes (Warp arrays on ``device``, fields of ``data``): ``mesh_id`` (O,) uint64,
-    ``winding`` (O,) int32, ``grid`` (G,) float32, ``grid_start`` (O,) int32, ``grid_dims`` (O,)
+    ``grid`` (G,) float32, ``grid_start`` (O,) int32, ``grid_dims`` (O,)
     vec3i, ``grid_origin`` (O,) vec3, ``grid_spacing`` (O,) float32, ``band`` (metres).
     ``meshes`` (the ``ObjectMesh`` list), ``wp_meshes`` (kept alive here: ``mesh_id`` refers to
     them) and ``grids`` (the ``SDFGrid`` list) are kept too.
@@ -156,7 +156,6 @@ class ObjectSDF:
             raise ValueError(f"{sum(sizes)} grid nodes in all: more than int32 offsets hold; use a coarser spacing")
         d = self.device
         self.mesh_id = wp.array([m.id for m in wp_meshes], dtype=wp.uint64, device=d)
-        self.winding = wp.array([0 if m.watertight else 1 for m in meshes], dtype=wp.int32, device=d)
         self.grid = wp.array(np.concatenate([g.values.reshape(-1) for g in grids]), dtype=wp.float32, device=d)
         self.grid_start = wp.array(starts, dtype=wp.int32, device=d)
         self.grid_dims = wp.array(np.array([g.values.shape for g in grids]), dtype=wp.vec3i, device=d)
@@ -164,7 +163,6 @@ class ObjectSDF:
         self.grid_spacing = wp.array([g.spacing for g in grids], dtype=wp.float32, device=d)
         data = sdf_kernels.ObjectSDFData()
         data.mesh_id = self.mesh_id
-        data.winding = self.winding
         data.grid = self.grid
         data.grid_start = self.grid_start
         data.grid_dims = self.grid_dims
