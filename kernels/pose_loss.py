@@ -152,12 +152,6 @@ def _grid_normal(normal: wp.array3d(dtype=wp.vec3), lower: wp.vec3, cell: float,
     return normal[i, j, k]
 
 
-@wp.func
-def _cross_matrix_rows(a: wp.vec3, b: wp.vec3):
-    """Row k of d(a)/d(xi) for a world vector a rotating with the object: -[a]x rows."""
-    return wp.spatial_vector(wp.vec3(0.0), wp.cross(a, b))
-
-
 @wp.kernel
 def _pose_system_kernel(
     # model
@@ -214,6 +208,7 @@ def _pose_system_kernel(
     inv = wp.transform_inverse(pose)
     rot = wp.transform_get_rotation(pose)
     jtj = wp.spatial_matrix()
+    jtj_normal = wp.mat33()
 
     # contact points and their normals
     lp = float(0.0)
@@ -245,18 +240,18 @@ def _pose_system_kernel(
         gp += jac * (weight[0] * w * r / sigma[0])
         jtj += wp.outer(jac, jac) * (weight[0] * w / (sigma[0] * sigma[0]))
 
+        # d(mw)/d(xi) = [0, -[mw]x]: gradient (0, mw x e), Gauss-Newton block [mw]x [mw]x^T = I - mw mw^T
         mw = wp.quat_rotate(rot, m)
         e = (mw - normals_in[i]) / sigma[1]
         r2 = wp.dot(e, e)
         wn = weight[1] / (1.0 + r2)
         ln += weight[1] * 0.5 * wp.log(1.0 + r2)
-        for a in range(3):
-            unit = wp.vec3(0.0)
-            unit[a] = 1.0
-            # row a of d(mw)/d(xi) = [0, -[mw]x] is (0, mw x e_a)
-            ja = _cross_matrix_rows(mw, unit) / sigma[1]
-            gn += ja * (wn * e[a])
-            jtj += wp.outer(ja, ja) * wn
+        gn += wp.spatial_vector(wp.vec3(0.0), wp.cross(mw, e)) * (wn / sigma[1])
+        jtj_normal += (wp.identity(n=3, dtype=float) * wp.dot(mw, mw) - wp.outer(mw, mw)) * (wn / (sigma[1] * sigma[1]))
+
+    for a in range(3):
+        for b in range(3):
+            jtj[3 + a, 3 + b] = jtj[3 + a, 3 + b] + jtj_normal[a, b]
 
     # free-space balls: penalise model surface closer than the radius
     lf = float(0.0)

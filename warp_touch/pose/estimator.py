@@ -58,12 +58,13 @@ class PoseConfig:
 
     grid_viewpoints: int = 42
     grid_inplane: int = 12
+    anchors: int = 3
     n_views: int = 4
     view_spread_deg: float = 25.0
     image_size: int = 48
     n_surface_samples: int = 1500
     max_rays: int = 256
-    coarse_points: int = 48
+    coarse_points: int = 32
     model_samples: int = 256
     sdf_nodes: int = 48
     sdf_margin: float = 0.03
@@ -79,8 +80,9 @@ class PoseConfig:
     weight_depth: float = 0.3
     stages: tuple = field(
         default_factory=lambda: (
-            Stage(keep=0, iterations=5, sigma_point=0.010, sigma_normal=0.5, exact=False, all_points=False),
-            Stage(keep=48, iterations=6, sigma_point=0.004, sigma_normal=0.35, exact=False, all_points=True),
+            Stage(keep=0, iterations=3, sigma_point=0.010, sigma_normal=0.5, exact=False, all_points=False),
+            Stage(keep=192, iterations=5, sigma_point=0.006, sigma_normal=0.4, exact=False, all_points=False),
+            Stage(keep=32, iterations=5, sigma_point=0.004, sigma_normal=0.35, exact=False, all_points=True),
             Stage(keep=6, iterations=6, sigma_point=0.002, sigma_normal=0.25, exact=True, all_points=True),
             Stage(keep=1, iterations=8, sigma_point=0.0015, sigma_normal=0.25, exact=True, all_points=True),
         )
@@ -370,19 +372,26 @@ def _free_balls(free_space, radius) -> np.ndarray:
     return free
 
 
-def _initial_translations(rot, model, points, normals):
-    """Per rotation, the translation that puts the model's cloud-facing side onto the cloud."""
+def _hypotheses(rot, model, points, normals, n_anchors, rng):
+    """Rotations with translations: per rotation, one that puts the model's cloud-facing side onto
+    the cloud, and ``n_anchors`` that put a random model sample whose normal faces the cloud's mean
+    normal (within 45 degrees) at the cloud centroid. Returns rot (H, 3, 3), trans (H, 3)."""
     mean_n = normals.sum(axis=0)
     mean_n = mean_n / np.linalg.norm(mean_n) if np.linalg.norm(mean_n) > 1e-6 else np.array([0.0, 0.0, 1.0])
+    centroid = points.mean(axis=0)
     samples = np.einsum("hij,sj->hsi", rot, model.samples)
-    facing = np.einsum("hij,sj->hsi", rot, model.sample_normals) @ mean_n > 0.0
-    w = facing.astype(np.float64) + 1e-3
+    cos = np.einsum("hij,sj->hsi", rot, model.sample_normals) @ mean_n
+    w = (cos > 0.0) + 1e-3
     centre = (samples * w[..., None]).sum(axis=1) / w.sum(axis=1, keepdims=True)
-    lateral = points.mean(axis=0) - centre
-    support = (samples @ mean_n).max(axis=1)
-    along = (points @ mean_n).max() - support
+    lateral = centroid - centre
     lateral -= (lateral @ mean_n)[:, None] * mean_n
-    return lateral + along[:, None] * mean_n
+    along = (points @ mean_n).max() - (samples @ mean_n).max(axis=1)
+    trans = [lateral + along[:, None] * mean_n]
+    keys = np.where(cos > np.cos(np.pi / 4), rng.random(cos.shape), -1.0)
+    picks = np.argsort(-keys, axis=1, kind="stable")[:, :n_anchors]
+    for a in range(n_anchors):
+        trans.append(centroid - samples[np.arange(len(rot)), picks[:, a]])
+    return np.concatenate([rot] * (n_anchors + 1)), np.concatenate(trans)
 
 
 def _observed_rays(surface, viewpoint_origin, config, device):
@@ -469,7 +478,7 @@ def estimate(
     problem = _Problem(model, config, points, normals, free, rays, device)
 
     rot = rotation_grid(config.grid_viewpoints, config.grid_inplane, seed)
-    trans = _initial_translations(rot, model, points, normals)
+    rot, trans = _hypotheses(rot, model, points, normals, config.anchors, np.random.default_rng(seed))
     *search, final = config.stages
     loss = None
     for stage in search:

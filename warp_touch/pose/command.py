@@ -1,0 +1,74 @@
+"""``warp-touch estimate-pose RUN --mesh PATH [--scale S] [--seed S] [--json] [--out POSE.json] [--plot PNG]``.
+
+Reads a run file (``.npz``, DESIGN.md's format) or a ``.ply`` with normals, estimates the
+object's pose with ``warp_touch.pose.estimate`` (using the file's viewpoint origin and free space
+when it has them) and reports it. With ``--json`` it prints exactly one JSON object
+``{"pose": [[4x4]], "score", "time_s", "add_s_m", "auc_add_s", "add_m"}``; the metrics are null
+unless the file holds the true ``object_pose``. ``--out`` writes that object, plus the ranked
+hypotheses, atomically; ``--plot`` draws the cloud with the model at the estimated (and true) pose.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import warp as wp
+
+from warp_touch.io import atomic_write_text, read_cloud
+from warp_touch.metrics import add, add_s, auc_add_s, sample_model_points, transform_points
+from warp_touch.objects import load_mesh
+from warp_touch.pose.estimator import estimate
+
+
+def _plot(path, cloud, vertices, faces, pose, record) -> None:
+    """Contacts, the model at the estimated pose and, when known, at the true pose."""
+    from warp_touch.plotting import VIEWS, figure_3d, save_figure, scatter_3d, set_equal_3d
+
+    model = sample_model_points(vertices, faces, 1500, seed=1)
+    est = transform_points(pose, model)
+    truth = transform_points(cloud.object_pose, model) if cloud.object_pose is not None else np.zeros((0, 3))
+    title = f"estimated pose: score {record['score']:.3f}, {record['time_s']:.2f} s"
+    if record["add_s_m"] is not None:
+        title += f", ADD-S {1000 * record['add_s_m']:.1f} mm, ADD {1000 * record['add_m']:.1f} mm"
+    fig, axes = figure_3d(title=title)
+    everything = np.vstack([est, truth, cloud.points])
+    for ax, view in zip(axes, VIEWS):
+        if len(truth):
+            scatter_3d(ax, truth, size=1.0, color="0.6", alpha=0.5, label="model, true pose")
+        scatter_3d(ax, est, size=1.0, color="tab:orange", alpha=0.6, label="model, estimated pose")
+        scatter_3d(ax, cloud.points, size=6.0, color="tab:blue", label="contacts")
+        set_equal_3d(ax, everything, view)
+    axes[0].legend(loc="upper left", fontsize=7, markerscale=4)
+    save_figure(fig, path)
+
+
+def run_estimate_pose(args) -> int:
+    """Run the ``estimate-pose`` command (arguments as defined in ``warp_touch.cli``)."""
+    wp.config.log_level = wp.LOG_WARNING  # stdout carries only the result (one JSON object with --json)
+    cloud = read_cloud(args.run)
+    mesh = load_mesh(args.mesh, args.scale)
+    result = estimate(
+        cloud.points, cloud.normals, mesh.vertices, mesh.faces,
+        viewpoint_origin=cloud.viewpoint_origin, free_space=cloud.free_space, seed=args.seed, device=args.device,
+    )
+    record = {"pose": result.pose.tolist(), "score": result.score, "time_s": result.time_s,
+              "add_s_m": None, "auc_add_s": None, "add_m": None}
+    if cloud.object_pose is not None:
+        model_points = sample_model_points(mesh.vertices, mesh.faces)
+        record["add_s_m"] = add_s(result.pose, cloud.object_pose, model_points)
+        record["add_m"] = add(result.pose, cloud.object_pose, model_points)
+        record["auc_add_s"] = auc_add_s([record["add_s_m"]])
+    if args.out:
+        ranked = [{"pose": p.tolist(), "score": s} for p, s in result.ranked]
+        atomic_write_text(args.out, json.dumps({**record, "ranked": ranked}, indent=1) + "\n")
+    if args.plot:
+        _plot(args.plot, cloud, mesh.vertices, mesh.faces, result.pose, record)
+    if args.json:
+        print(json.dumps(record))
+    else:
+        print(f"pose (object-to-world):\n{np.array2string(result.pose, precision=5, suppress_small=True)}")
+        print(f"score {result.score:.4f}  time {result.time_s:.3f} s  surface {result.surface}")
+        if record["add_s_m"] is not None:
+            print(f"ADD-S {record['add_s_m']:.5f} m  ADD {record['add_m']:.5f} m  AUC of ADD-S {record['auc_add_s']:.4f}")
+    return 0
