@@ -33,6 +33,7 @@ def boundary_distance(wrist_pos: wp.vec3, direction: wp.vec3, w: int, planes: wp
 def observe_kernel(
     # model
     axes: wp.array(dtype=wp.vec3),
+    palm_center: wp.vec3,
     planes: wp.array2d(dtype=wp.vec4),
     memory_radius: float,
     far: float,
@@ -55,7 +56,9 @@ def observe_kernel(
       in the start wrist frame, as components about (right, up, forward).
     - ``boundary_out`` (W, 6) [m]: D^a for the 6 translation directions (``far`` if unbounded).
     - ``memory_out`` (W, 4) [m]: M^a for LEFT (-right), RIGHT (+right), UP (+up), DOWN (-up),
-      over voxel centroids within ``memory_radius`` of the wrist.
+      over voxel centroids within ``memory_radius`` of the hand's reference point w_t, the palm
+      centre (``palm_center`` in the wrist frame): the fingertips lie about 15 cm from the wrist
+      joint, so the palm centre keeps the memory local to the hand.
     """
     w = world_start + wp.tid()
     X = wrist_in[w]
@@ -73,7 +76,8 @@ def observe_kernel(
         boundary_out[w, 2 * i + 1] = boundary_distance(p, -d, w, planes, far)
     right = wp.quat_rotate(q, axes[0])
     up = wp.quat_rotate(q, axes[1])
-    memory_out[w, 0] = local_contact_memory(w, p, -right, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
-    memory_out[w, 1] = local_contact_memory(w, p, right, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
-    memory_out[w, 2] = local_contact_memory(w, p, up, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
-    memory_out[w, 3] = local_contact_memory(w, p, -up, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
+    c = wp.transform_point(X, palm_center)
+    memory_out[w, 0] = local_contact_memory(w, c, -right, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
+    memory_out[w, 1] = local_contact_memory(w, c, right, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
+    memory_out[w, 2] = local_contact_memory(w, c, up, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
+    memory_out[w, 3] = local_contact_memory(w, c, -up, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)

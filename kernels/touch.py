@@ -33,8 +33,9 @@ STOP_ITERATIONS = wp.constant(4)
 class HandData:
     """Static hand arrays for the touch kernels (one hand shared by all worlds).
 
-    Proxies are surface samples of the link collision geometry; palm proxies first, finger f's
-    in [finger_start[f], finger_start[f + 1]).
+    Proxies are surface samples of the link collision geometry, ordered by group: the palm
+    first, then per finger f its link 1 and link 2; finger f's proxies lie in
+    [finger_start[f], finger_start[f + 1]).
     """
 
     proxy_pos: wp.array(dtype=wp.vec3)  # (P,) in the proxy's link frame [m]
@@ -42,9 +43,12 @@ class HandData:
     proxy_link: wp.array(dtype=wp.int32)  # (P,) 0 palm (wrist frame), 1 finger link 1, 2 finger link 2
     proxy_region: wp.array(dtype=wp.int32)  # (P,) -1 no FSR, 0 tip, 1 bottom, 2 left, 3 right
     proxy_open: wp.array(dtype=wp.vec3)  # (P,) position in the wrist frame with the fingers open [m]
-    proxy_lever: wp.array(dtype=float)  # (P,) |proxy_open - palm_center| [m]
     proxy_reach: wp.array(dtype=float)  # (P,) bound of |dp/ds| over the finger's range [m/rad]
     finger_start: wp.array(dtype=wp.int32)  # (6,)
+    group_start: wp.array(dtype=wp.int32)  # (12,) proxies of group g (0 palm, 1 + 2 f + link - 1) in [group_start[g], group_start[g + 1])
+    group_center: wp.array(dtype=wp.vec3)  # (11,) bounding-sphere centre of each group, its link frame [m]
+    group_open_center: wp.array(dtype=wp.vec3)  # (11,) the same centre in the wrist frame, fingers open [m]
+    group_radius: wp.array(dtype=float)  # (11,) bounding-sphere radius [m]
     finger_X_j1: wp.array(dtype=wp.transform)  # (5,) joint-1 frame in the wrist frame
     finger_axis_j1: wp.array(dtype=wp.vec3)  # (5,)
     finger_X_j2: wp.array(dtype=wp.transform)  # (5,) joint-2 frame in the link-1 frame
@@ -55,11 +59,9 @@ class HandData:
     finger_j2_rate: wp.array(dtype=float)
     finger_s_open: wp.array(dtype=float)  # (5,) bend with the finger open [rad]
     finger_s_threshold: wp.array(dtype=float)  # (5,) bend threshold [rad]
-    link_sphere_center: wp.array(dtype=wp.vec3)  # (10,) finger f link l in [1, 2] at 2 f + l - 1, link frame
-    link_sphere_radius: wp.array(dtype=float)  # (10,)
     finger_reach: wp.array(dtype=float)  # (5,) max of proxy_reach over the finger [m/rad]
-    hand_sphere_center: wp.vec3  # bounding sphere of all proxies with the fingers open, wrist frame
-    hand_sphere_radius: float
+    max_lever: float  # largest distance of an open-hand proxy from the palm centre [m]
+    front_extent: float  # farthest reach of the open hand in front of the palm centre (along forward) [m]
     axes: wp.array(dtype=wp.vec3)  # (3,) right, up, forward in the wrist frame
     palm_center: wp.vec3  # centre of rotation of the rotation actions, wrist frame [m]
 
@@ -72,7 +74,9 @@ class TouchParams:
     step_rotate: float  # [rad]
     contact_tol: float  # an FSR region fires within this distance of the surface [m]
     move_margin: float  # wrist moves keep every proxy this far from the surface [m]
+    sweep_resolution: float  # largest proxy displacement between two checked poses of a move [m]
     converge_tol: float  # bend search stops this close above contact_tol [m]
+    probe_step: float  # bend probe ahead where conservative advancement slows down [rad]
     max_iterations: int  # conservative-advancement iterations per sweep
     voxel_size: float  # memory voxel edge [m]
     max_rotation: float  # orientation limit relative to the episode start [rad]
@@ -101,6 +105,19 @@ def _interp_pose(X: wp.transform, delta: wp.vec3, axis: wp.vec3, angle: float, p
 
 
 @wp.func
+def _pose_clear(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X: wp.transform, margin: float) -> bool:
+    """True when every proxy of the open hand at wrist pose X is at least ``margin`` from the
+    surface (groups whose bounding sphere clears the margin are skipped)."""
+    for g in range(hand.group_start.shape[0] - 1):
+        c = wp.transform_point(X, hand.group_open_center[g])
+        if _distance(sdf, obj, X_obj_inv, c) - hand.group_radius[g] < margin:
+            for i in range(hand.group_start[g], hand.group_start[g + 1]):
+                if _distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_open[i])) < margin:
+                    return False
+    return True
+
+
+@wp.func
 def _sweep_wrist(
     hand: HandData,
     sdf: ObjectSDFData,
@@ -113,30 +130,27 @@ def _sweep_wrist(
     alpha_max: float,
     params: TouchParams,
 ) -> float:
-    """Largest fraction in [0, alpha_max] of the move for which every proxy (fingers open)
-    stays at least ``move_margin`` from the surface (conservative advancement)."""
+    """Largest fraction in [0, alpha_max] of the move after which the open hand is clear of the
+    surface by ``move_margin``: the move is checked at poses no more than ``sweep_resolution``
+    of proxy travel apart, and the first blocked one is bisected against the last clear one."""
     pivot = wp.transform_point(X, hand.palm_center)
-    move = wp.length(delta)
-    turn = wp.abs(angle)
-    alpha = float(0.0)
-    for _it in range(params.max_iterations):
-        Xa = _interp_pose(X, delta, axis, angle, pivot, alpha)
-        # broad phase: the bounding sphere of the open hand
-        c = wp.transform_point(Xa, hand.hand_sphere_center)
-        lever_c = wp.length(hand.hand_sphere_center - hand.palm_center) + hand.hand_sphere_radius
-        gap = _distance(sdf, obj, X_obj_inv, c) - hand.hand_sphere_radius - params.move_margin
-        step = gap / (move + turn * lever_c + 1.0e-9)
-        if step < alpha_max - alpha:
-            step = float(_BIG)
-            for i in range(hand.proxy_open.shape[0]):
-                d = _distance(sdf, obj, X_obj_inv, wp.transform_point(Xa, hand.proxy_open[i]))
-                step = wp.min(step, (d - params.move_margin) / (move + turn * hand.proxy_lever[i] + 1.0e-9))
-        if step <= 1.0e-4:
-            return alpha
-        alpha = wp.min(alpha + step, alpha_max)
-        if alpha >= alpha_max:
-            return alpha_max
-    return alpha
+    travel = alpha_max * (wp.length(delta) + wp.abs(angle) * hand.max_lever)
+    n = wp.max(int(wp.ceil(travel / params.sweep_resolution)), 1)
+    safe = float(0.0)
+    for k in range(1, n + 1):
+        alpha = alpha_max * float(k) / float(n)
+        if _pose_clear(hand, sdf, obj, X_obj_inv, _interp_pose(X, delta, axis, angle, pivot, alpha), params.move_margin):
+            safe = alpha
+        else:
+            blocked = alpha
+            for _it in range(8):
+                mid = 0.5 * (safe + blocked)
+                if _pose_clear(hand, sdf, obj, X_obj_inv, _interp_pose(X, delta, axis, angle, pivot, mid), params.move_margin):
+                    safe = mid
+                else:
+                    blocked = mid
+            return safe
+    return alpha_max
 
 
 @wp.func
@@ -173,6 +187,24 @@ def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
 
 
 @wp.func
+def _finger_gap(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s: float, params: TouchParams):
+    """(min proxy distance to the surface [m], safe bend step [rad]) of finger f at bend s; the
+    links' bounding spheres stand in for the proxies while they are clear of the surface."""
+    X1, X2 = _finger_links(hand, X_wrist, f, s)
+    gap = float(_BIG)
+    for link in range(2):
+        X = X1
+        if link == 1:
+            X = X2
+        g = 1 + 2 * f + link
+        c = wp.transform_point(X, hand.group_center[g])
+        gap = wp.min(gap, _distance(sdf, obj, X_obj_inv, c) - hand.group_radius[g])
+    if gap > params.contact_tol + 4.0 * params.converge_tol:
+        return gap, (gap - params.contact_tol) / hand.finger_reach[f]
+    return _finger_min_distance(hand, sdf, obj, X_obj_inv, X1, X2, f, params)
+
+
+@wp.func
 def _close_finger(
     hand: HandData,
     sdf: ObjectSDFData,
@@ -183,27 +215,36 @@ def _close_finger(
     params: TouchParams,
 ):
     """Bend finger f from open until it comes within ``contact_tol`` of the surface or reaches its
-    threshold. Returns (bend s [rad], stop reason)."""
+    threshold. Returns (bend s [rad], stop reason).
+
+    Conservative advancement (steps that no proxy can cross ``contact_tol`` in); where it slows
+    down below ``probe_step`` (a grazing approach), a probe ``probe_step`` ahead brackets the
+    contact, which bisection then locates to within 2^-16 of the probe step."""
     s = hand.finger_s_open[f]
     s_max = hand.finger_s_threshold[f]
     for _it in range(params.max_iterations):
-        X1, X2 = _finger_links(hand, X_wrist, f, s)
-        gap = float(_BIG)
-        for link in range(2):
-            X = X1
-            if link == 1:
-                X = X2
-            k = 2 * f + link
-            c = wp.transform_point(X, hand.link_sphere_center[k])
-            gap = wp.min(gap, _distance(sdf, obj, X_obj_inv, c) - hand.link_sphere_radius[k])
-        step = (gap - params.contact_tol) / hand.finger_reach[f]
-        if gap < params.contact_tol + 4.0 * params.converge_tol:
-            dmin, step = _finger_min_distance(hand, sdf, obj, X_obj_inv, X1, X2, f, params)
-            if dmin <= params.contact_tol + params.converge_tol:
-                return s, STOP_CONTACT
+        d, step = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params)
+        if d <= params.contact_tol + params.converge_tol:
+            return s, STOP_CONTACT
         if s >= s_max:
             return s_max, STOP_THRESHOLD
-        s = wp.min(s + wp.max(step, 0.0), s_max)
+        step = wp.max(step, 0.0)
+        if step < params.probe_step:
+            s_probe = wp.min(s + params.probe_step, s_max)
+            d_probe, _unused = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s_probe, params)
+            if d_probe <= params.contact_tol:
+                lo = s
+                hi = s_probe
+                for _b in range(16):
+                    mid = 0.5 * (lo + hi)
+                    d_mid, _unused2 = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, params)
+                    if d_mid > params.contact_tol:
+                        lo = mid
+                    else:
+                        hi = mid
+                return lo, STOP_CONTACT
+            step = s_probe - s
+        s = wp.min(s + step, s_max)
     return s, STOP_ITERATIONS
 
 
@@ -306,7 +347,8 @@ def _random_quat(state: wp.uint32) -> wp.quat:
 
 @wp.func
 def _start_wrist(hand: HandData, center: wp.vec3, radius: float, state: wp.uint32, params: TouchParams) -> wp.transform:
-    """A random wrist pose on the explorer's side whose palm faces the object's centre."""
+    """A random wrist pose on the explorer's side whose palm faces the object's centre, the open
+    hand ``start_clearance`` clear of the object's bounding sphere."""
     side = wp.normalize(params.explorer_side)
     helper = wp.vec3(0.0, 0.0, 1.0)
     if wp.abs(side[2]) > 0.9:
@@ -329,7 +371,7 @@ def _start_wrist(hand: HandData, center: wp.vec3, radius: float, state: wp.uint3
     world = wp.matrix_from_cols(right, up, forward)
     local = wp.matrix_from_cols(hand.axes[0], hand.axes[1], hand.axes[2])
     q = wp.normalize(wp.quat_from_matrix(world * wp.transpose(local)))
-    palm = center + u * (radius + params.start_clearance)
+    palm = center + u * (radius + hand.front_extent + params.start_clearance)
     return wp.transform(palm - wp.quat_rotate(q, hand.palm_center), q)
 
 
@@ -400,7 +442,8 @@ def touch_step_kernel(
     (palm normal) up to ``approach_distance`` until the hand meets the object. Otherwise action
     ``action_in[w]`` in [0, 12) moves the wrist: 0..5 translate by ``step_translate`` along
     +right, -right, +up, -up, +forward, -forward; 6..11 rotate by ``step_rotate`` about the same
-    axes (through the palm centre), clipped to the largest safe fraction (object and workspace).
+    axes (through the palm centre), clipped to the largest safe fraction (object and workspace);
+    a negative action touches in place (no move, the step count unchanged).
     Then every finger bends until an FSR region fires or it reaches its threshold, contacts are
     recorded, and the termination is evaluated into ``done_out`` (orientation limit, leaving the
     workspace, more than ``no_contact_limit`` steps without a touch, ``max_steps``).
@@ -439,7 +482,7 @@ def touch_step_kernel(
         step_index = 0
         no_contact_io[w] = 0
         move_fraction_out[w] = alpha
-    else:
+    elif action_in[w] >= 0:
         a = action_in[w]
         axis = wp.transform_vector(X_wrist, hand.axes[(a % 6) // 2])
         sign = 1.0
@@ -458,6 +501,8 @@ def touch_step_kernel(
         X_wrist = _interp_pose(X_wrist, delta, axis, angle, wp.transform_point(X_wrist, hand.palm_center), alpha)
         step_index = step_index + 1
         move_fraction_out[w] = alpha
+    else:
+        move_fraction_out[w] = 0.0
     wrist_io[w] = X_wrist
     step_io[w] = step_index
 

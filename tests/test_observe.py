@@ -9,6 +9,7 @@ from warp_touch.env import TouchConfig, workspace_planes
 from warp_touch.kernels import memory, observe
 
 W, H = 6, 64
+PALM = np.array([0.01, 0.05, 0.02])  # palm centre in the wrist frame
 AXES = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # right, up, forward (right-handed)
 
 
@@ -95,7 +96,7 @@ def test_voxel_memory_and_observations_match_numpy(device):
     mem_radius = 0.06
     wp.launch(
         observe.observe_kernel, W,
-        [wp.array(AXES, dtype=wp.vec3, device=device), wp.array(planes, dtype=wp.vec4, device=device),
+        [wp.array(AXES, dtype=wp.vec3, device=device), wp.vec3(*PALM), wp.array(planes, dtype=wp.vec4, device=device),
          mem_radius, 1.0, 0, wp.array(wrist, dtype=wp.transform, device=device),
          wp.array(start, dtype=wp.transform, device=device), vsum, vcount, vlist, vused],
         outputs=[rot, bnd, mem], device=device,
@@ -114,7 +115,8 @@ def test_voxel_memory_and_observations_match_numpy(device):
         centroids = np.array([np.mean(v, axis=0) for v in cells.values()])
         R = Rotation.from_quat(wrist_q[w]).as_matrix()
         right, up = R @ AXES[0], R @ AXES[1]
-        expected_m = [_numpy_memory(wrist_pos[w], d, centroids, mem_radius) for d in (-right, right, up, -up)]
+        palm = wrist_pos[w] + R @ PALM
+        expected_m = [_numpy_memory(palm, d, centroids, mem_radius) for d in (-right, right, up, -up)]
         np.testing.assert_allclose(mem_np[w], expected_m, atol=1e-5)
         dirs = [s * (R @ AXES[i]) for i in range(3) for s in (1.0, -1.0)]
         expected_b = [_numpy_boundary(wrist_pos[w], d, planes[w]) for d in dirs]

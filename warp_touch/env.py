@@ -49,6 +49,11 @@ REGION_NAMES = ("tip", "bottom", "left", "right")
 class TouchConfig:
     """Settings of the touch simulation (units: metres, radians)."""
 
+    thumb_rotator: float = 0.0
+    """Explorer's thumb rotator angle [rad] when the env builds the hand: 0 keeps the thumb
+    alongside the palm so that all five fingers can reach a surface the palm faces (at the
+    opposing -1.74 rad the open thumb stands 10 cm in front of the wrist, farther than any bent
+    finger reaches, and only the thumb could touch)."""
     step_translate: float = 0.01
     """Translation of one translation action [m]."""
     step_rotate: float = 0.1
@@ -57,15 +62,21 @@ class TouchConfig:
     """An FSR region fires when a proxy of it comes within this distance of the surface [m]."""
     move_margin: float = 0.001
     """Wrist moves stop this far from the surface (closest proxy, fingers open) [m]."""
+    sweep_resolution: float = 0.004
+    """A move is checked at poses at most this far apart in proxy travel [m]."""
     converge_tol: float = 0.0001
     """The finger bend search stops within this distance above ``contact_tol`` [m]."""
+    probe_step: float = 0.01
+    """Where the bend search's safe steps fall below this, it probes this far ahead and bisects
+    a bracketed contact [rad] (a surface thinner than the probe's travel, about 1 mm at the
+    fingertip, could be missed)."""
     max_iterations: int = 64
     """Conservative-advancement iterations per sweep (a finger still short of contact then
     stops with reason ``STOP_ITERATIONS``)."""
     voxel_size: float = 0.005
     """Edge of the contact-memory voxels (M and the curiosity visit counts) [m]."""
     memory_radius: float = 0.1
-    """Contacts within this distance of the wrist enter M [m]."""
+    """Contacts within this distance of the palm centre enter M [m]."""
     max_rotation: float = 1.0
     """Episode ends when the wrist has turned more than this from its start [rad]."""
     max_steps: int = 400
@@ -73,7 +84,7 @@ class TouchConfig:
     """Episode ends after more than this many consecutive steps without a touch."""
     approach_distance: float = 0.3
     start_clearance: float = 0.05
-    """Start gap between the palm centre and the object's bounding sphere [m]."""
+    """Start gap between the open hand and the object's bounding sphere [m]."""
     start_cone_deg: float = 60.0
     """Start directions lie within this angle of ``explorer_side`` [deg]."""
     explorer_side: tuple[float, float, float] = (1.0, 0.0, 0.0)
@@ -148,38 +159,43 @@ class TouchState:
 
 
 def _hand_data(hand: HandModel, device) -> touch_kernels.HandData:
-    """Pack the hand model into the kernels' struct, adding the derived motion bounds."""
-    pos = hand.proxy_pos.numpy()
-    link = hand.proxy_link.numpy()
+    """Pack the hand model into the kernels' struct: proxies reordered into groups (palm, then
+    per finger link 1 and link 2) with their bounding spheres, plus the derived motion bounds."""
     finger = hand.proxy_finger.numpy()
-    start = hand.finger_proxy_start.numpy()
-    open_pos = hand.proxy_positions_open()  # (P, 3) wrist frame, fingers open
+    link = hand.proxy_link.numpy()
+    order = np.lexsort((link, finger))  # palm (finger -1) first, then by finger and link
+    finger, link = finger[order], link[order]
+    pos = hand.proxy_pos.numpy()[order]
+    open_pos = hand.proxy_positions_open()[order]  # (P, 3) wrist frame, fingers open
+    reach = hand.proxy_reach()[order]  # (P,) m/rad
     palm_center = np.asarray(hand.palm_center, dtype=np.float64)
-    reach = hand.proxy_reach()  # (P,) m/rad
-    centers = np.zeros((2 * NUM_FINGERS, 3))
-    radii = np.zeros(2 * NUM_FINGERS)
-    for f in range(NUM_FINGERS):
-        for lk in (1, 2):
-            sel = (finger == f) & (link == lk)
-            if not sel.any():
-                raise InputError(f"hand description: finger {FINGER_NAMES[f]} has no proxies on link {lk}")
-            lo, hi = pos[sel].min(axis=0), pos[sel].max(axis=0)
-            c = 0.5 * (lo + hi)
-            centers[2 * f + lk - 1] = c
-            radii[2 * f + lk - 1] = np.linalg.norm(pos[sel] - c, axis=1).max()
-    lo, hi = open_pos.min(axis=0), open_pos.max(axis=0)
-    hand_center = 0.5 * (lo + hi)
-    finger_reach = np.array([reach[start[f]:start[f + 1]].max() for f in range(NUM_FINGERS)])
+    group = np.where(finger < 0, 0, 1 + 2 * finger + link - 1)
+    n_groups = 1 + 2 * NUM_FINGERS
+    if np.any(np.bincount(group, minlength=n_groups) == 0):
+        raise InputError("hand description: the palm and every finger link need collision geometry")
+    group_start = np.searchsorted(group, np.arange(n_groups + 1)).astype(np.int32)
+    # the mean of a rigid group maps to the mean, so one radius bounds it in both frames
+    center = np.stack([pos[group == g].mean(axis=0) for g in range(n_groups)])
+    open_center = np.stack([open_pos[group == g].mean(axis=0) for g in range(n_groups)])
+    radius = np.array([np.linalg.norm(pos[group == g] - center[g], axis=1).max() for g in range(n_groups)])
+    finger_start = np.searchsorted(finger, np.arange(-1, NUM_FINGERS) + 1).astype(np.int32)
+    finger_reach = np.array([reach[finger == f].max() for f in range(NUM_FINGERS)])
+
+    def arr(a, dtype):
+        return wp.array(a, dtype=dtype, device=device)
 
     d = touch_kernels.HandData()
-    d.proxy_pos = hand.proxy_pos
-    d.proxy_normal = hand.proxy_normal
-    d.proxy_link = hand.proxy_link
-    d.proxy_region = hand.proxy_region
-    d.proxy_open = wp.array(open_pos, dtype=wp.vec3, device=device)
-    d.proxy_lever = wp.array(np.linalg.norm(open_pos - palm_center, axis=1), dtype=float, device=device)
-    d.proxy_reach = wp.array(np.maximum(reach, 1e-4), dtype=float, device=device)
-    d.finger_start = hand.finger_proxy_start
+    d.proxy_pos = arr(pos, wp.vec3)
+    d.proxy_normal = arr(hand.proxy_normal.numpy()[order], wp.vec3)
+    d.proxy_link = arr(link, wp.int32)
+    d.proxy_region = arr(hand.proxy_region.numpy()[order], wp.int32)
+    d.proxy_open = arr(open_pos, wp.vec3)
+    d.proxy_reach = arr(np.maximum(reach, 1e-4), float)
+    d.finger_start = arr(finger_start, wp.int32)
+    d.group_start = arr(group_start, wp.int32)
+    d.group_center = arr(center, wp.vec3)
+    d.group_open_center = arr(open_center, wp.vec3)
+    d.group_radius = arr(radius, float)
     d.finger_X_j1 = hand.finger_X_j1
     d.finger_axis_j1 = hand.finger_axis_j1
     d.finger_X_j2 = hand.finger_X_j2
@@ -190,12 +206,10 @@ def _hand_data(hand: HandModel, device) -> touch_kernels.HandData:
     d.finger_j2_rate = hand.finger_j2_rate
     d.finger_s_open = hand.finger_s_min
     d.finger_s_threshold = hand.finger_s_threshold
-    d.link_sphere_center = wp.array(centers, dtype=wp.vec3, device=device)
-    d.link_sphere_radius = wp.array(radii, dtype=float, device=device)
-    d.finger_reach = wp.array(np.maximum(finger_reach, 1e-4), dtype=float, device=device)
-    d.hand_sphere_center = wp.vec3(*hand_center)
-    d.hand_sphere_radius = float(np.linalg.norm(open_pos - hand_center, axis=1).max())
-    d.axes = wp.array(np.stack([hand.axis_right, hand.axis_up, hand.axis_forward]), dtype=wp.vec3, device=device)
+    d.finger_reach = arr(np.maximum(finger_reach, 1e-4), float)
+    d.max_lever = float(np.linalg.norm(open_pos - palm_center, axis=1).max())
+    d.front_extent = float(max(((open_pos - palm_center) @ hand.axis_forward).max(), 0.0))
+    d.axes = arr(np.stack([hand.axis_right, hand.axis_up, hand.axis_forward]), wp.vec3)
     d.palm_center = wp.vec3(*palm_center)
     return d
 
@@ -259,7 +273,7 @@ class TouchEnv:
             raise InputError("step_translate and step_rotate must be positive")
         if cfg.voxel_capacity & (cfg.voxel_capacity - 1):
             raise InputError(f"voxel_capacity must be a power of two, got {cfg.voxel_capacity}")
-        hand = hand or HandModel.build("right", device=self.device)
+        hand = hand or HandModel.build("right", device=self.device, thumb_rotator=cfg.thumb_rotator)
         if object_index is None:
             object_index = np.arange(num_worlds) % len(objects)
         object_index = np.asarray(object_index, dtype=np.int32)
@@ -278,7 +292,9 @@ class TouchEnv:
         params.step_rotate = cfg.step_rotate
         params.contact_tol = cfg.contact_tol
         params.move_margin = cfg.move_margin
+        params.sweep_resolution = cfg.sweep_resolution
         params.converge_tol = cfg.converge_tol
+        params.probe_step = cfg.probe_step
         params.max_iterations = cfg.max_iterations
         params.voxel_size = cfg.voxel_size
         params.max_rotation = cfg.max_rotation
@@ -310,6 +326,9 @@ class TouchEnv:
         self._reset = wp.ones(num_worlds, dtype=wp.int32, device=dev)
         self._actions = wp.zeros(num_worlds, dtype=wp.int32, device=dev)
         self._fixed_pose = wp.zeros(num_worlds, dtype=wp.int32, device=dev)
+        # compile (or load) the kernels once here, not concurrently in the shard threads
+        wp.load_module(touch_kernels, device=dev)
+        wp.load_module(observe_kernels, device=dev)
         threads = cfg.threads or (os.cpu_count() or 1)
         self._shards = self._make_shards(num_worlds, threads if dev.is_cpu else 1)
         self._pool = ThreadPoolExecutor(len(self._shards)) if len(self._shards) > 1 else None
@@ -364,7 +383,7 @@ class TouchEnv:
             observe_kernels.observe_kernel,
             dim=count,
             inputs=[
-                m.hand_data.axes, m.planes, self.config.memory_radius, self.config.boundary_far, start,
+                m.hand_data.axes, m.hand_data.palm_center, m.planes, self.config.memory_radius, self.config.boundary_far, start,
                 s.wrist, s.wrist_start, s.voxel_sum, s.voxel_count, s.voxel_list, s.voxel_used,
             ],
             outputs=[s.rotation, s.boundary, s.memory],
@@ -401,6 +420,19 @@ class TouchEnv:
             self._reset.zero_()
         self._run(self._reset, actions)
         return self.state.done
+
+    def touch_at(self, wrist_poses) -> None:
+        """Place every wrist at ``wrist_poses`` ((W, 7) x y z qx qy qz qw, xyzw, world) and touch
+        there without moving: the fingers bend, contacts and observations update, the episode's
+        step count stays. The caller is responsible for a pose that does not penetrate."""
+        poses = np.asarray(wrist_poses, dtype=np.float32)
+        if poses.shape != (self.num_worlds, 7) or not np.isfinite(poses).all():
+            raise InputError(f"wrist poses must be finite ({self.num_worlds}, 7) x y z qx qy qz qw rows")
+        poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+        self.state.wrist.assign(poses)
+        self._reset.zero_()
+        self._actions.fill_(-1)
+        self._run(self._reset, self._actions)
 
     def _as_actions(self, actions) -> wp.array:
         if isinstance(actions, wp.array):

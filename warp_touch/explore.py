@@ -91,7 +91,9 @@ def run(args) -> int:
             pose = parse_pose(args.object_pose)
         except ValueError as e:
             raise InputError(f"--object-pose: {e}") from None
-    hand = HandModel.build("right", device=args.device, urdf_path=args.hand_urdf) if args.hand_urdf else None
+    hand = None
+    if args.hand_urdf:
+        hand = HandModel.build("right", device=args.device, urdf_path=args.hand_urdf, thumb_rotator=TouchConfig.thumb_rotator)
     run_data = explore(obj, args.explorer, args.steps, args.seed, pose, device=args.device, hand=hand)
     write_run(out, run_data)
     write_ply(out.with_suffix(".ply"), run_data.points, run_data.normals)

@@ -57,7 +57,7 @@ class GridExplorer:
         hand = env.model.hand
         open_pos = hand.proxy_positions_open()
         finger = hand.proxy_finger.numpy()
-        side = np.array([open_pos[finger == f] @ hand.axis_right for f in range(1, NUM_FINGERS)]).mean(axis=1)
+        side = np.array([(open_pos[finger == f] @ hand.axis_right).mean() for f in range(1, NUM_FINGERS)])
         self.right_fingers = 1 + np.flatnonzero(side > np.median(side))
         self.left_fingers = 1 + np.flatnonzero(side <= np.median(side))
 

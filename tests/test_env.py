@@ -1,0 +1,163 @@
+"""The touch env against independent references: a NumPy bisection on the hand's kinematics for
+a finger closing onto a plane, trimesh for penetration and contact accuracy over random steps,
+determinism, and bad input."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from tests.conftest import YCB_DEV, require_shared
+from warp_touch.env import TouchConfig, TouchEnv
+from warp_touch.errors import InputError
+from warp_touch.explorers import GridExplorer, RandomExplorer
+from warp_touch.objects import load_mesh, make_primitive
+
+
+def _palm_down_pose(hand, height: float) -> np.ndarray:
+    """Wrist pose (7,) whose palm normal points down (-z), fingers along +y, the palm centre at
+    (0, -0.05, height)."""
+    local = np.stack([hand.axis_right, hand.axis_up, hand.axis_forward], axis=1)
+    world = np.stack([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], axis=1)
+    R = world @ local.T
+    palm = np.array([0.0, -0.05, height])  # fingers along +y, over the slab
+    return np.concatenate([palm - R @ hand.palm_center, Rotation.from_matrix(R).as_quat()])
+
+
+def test_finger_stops_where_numpy_bisection_predicts(device):
+    slab = make_primitive("cuboid", (0.3, 0.3, 0.02))
+    cfg = TouchConfig()
+    env = TouchEnv([slab], 1, config=cfg, device=device)
+    env.set_object_poses(np.eye(4)[None])
+    env.reset()
+    hand = env.model.hand
+    top = 0.01  # the slab's top face is z = 0.01
+    # a height at which the open hand clears the slab but the fingers reach it when bending
+    open_pts, _ = hand.proxy_points_world(np.zeros((1, 3)), np.array([[0, 0, 0, 1.0]]), hand.finger_s_min.numpy()[None])
+    pose = _palm_down_pose(hand, 0.0)
+    R = Rotation.from_quat(pose[3:]).as_matrix()
+    lowest = ((open_pts[0] @ R.T)[:, 2] + pose[2]).min()
+    pose[2] += top - lowest + 0.01  # the open hand 1 cm above the slab
+    env.touch_at(pose[None])
+    bend = env.state.finger_bend.numpy()[0]
+    stop = env.state.finger_stop.numpy()[0]
+
+    s_min, s_max = hand.finger_s_min.numpy(), hand.finger_s_threshold.numpy()
+    finger = hand.proxy_finger.numpy()
+    checked = 0
+    for f in range(5):
+        def gap(s):
+            bends = s_min.copy()
+            bends[f] = s
+            pts, _ = hand.proxy_points_world(pose[None, :3], pose[None, 3:], bends[None])
+            return pts[0][finger == f][:, 2].min() - top - cfg.contact_tol
+
+        grid = np.linspace(s_min[f], s_max[f], 400)
+        gaps = np.array([gap(s) for s in grid])
+        if (gaps > 0).all():  # this finger cannot reach the plane: it must stop at its threshold
+            assert bend[f] == pytest.approx(s_max[f], abs=1e-6)
+            continue
+        k = int(np.argmax(gaps <= 0))
+        assert k > 0
+        lo, hi = grid[k - 1], grid[k]
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if gap(mid) > 0 else (lo, mid)
+        assert abs(bend[f] - lo) < np.radians(0.5), (f, bend[f], lo, stop[f])
+        checked += 1
+    assert checked >= 3
+
+
+def _check_steps(obj, steps: int, worlds: int, device, explorer_cls):
+    env = TouchEnv([obj], worlds, seed=1, device=device)
+    env.reset()
+    agent = explorer_cls(env, seed=1)
+    tm = trimesh.Trimesh(obj.vertices, obj.faces, process=False)
+    hand = env.model.hand
+    worst_pen, worst_contact, n_contacts = 0.0, 0.0, 0
+    pts_all = []
+    for _ in range(steps):
+        prev_count = env.state.contact_count.numpy().copy()
+        restarted = env.state.done.numpy().astype(bool)
+        env.step(agent.act())
+        agent.reset(restarted)
+        wrist = env.state.wrist.numpy()
+        poses = env.state.object_pose.numpy()
+        bends = env.state.finger_bend.numpy()
+        open_bends = np.broadcast_to(hand.finger_s_min.numpy(), bends.shape)
+        for b in (open_bends, bends):
+            pts, _ = hand.proxy_points_world(wrist[:, :3], wrist[:, 3:], b)
+            for w in range(worlds):
+                R = Rotation.from_quat(poses[w, 3:]).as_matrix()
+                local = (pts[w] - poses[w, :3]) @ R
+                pts_all.append(local)
+        count = env.state.contact_count.numpy()
+        cps = env.state.contact_point.numpy()
+        for w in range(worlds):
+            new = cps[w, 0 if restarted[w] else prev_count[w]:count[w]]
+            if len(new):
+                R = Rotation.from_quat(poses[w, 3:]).as_matrix()
+                local = (new - poses[w, :3]) @ R
+                dist = np.abs(trimesh.proximity.signed_distance(tm, local))
+                worst_contact = max(worst_contact, dist.max())
+                n_contacts += len(new)
+    pts = np.concatenate(pts_all)
+    lo, hi = tm.bounds
+    near = np.all((pts > lo - 0.002) & (pts < hi + 0.002), axis=1)
+    cand = pts[near]
+    inside = tm.contains(cand)
+    if inside.any():
+        worst_pen = np.abs(trimesh.proximity.signed_distance(tm, cand[inside])).max()
+    env.close()
+    return worst_pen, worst_contact, n_contacts
+
+
+@pytest.mark.parametrize("name", ["box", "cylinder", "ycb"])
+def test_random_steps_never_penetrate_and_contacts_lie_on_the_surface(device, name):
+    if name == "ycb":
+        obj = load_mesh(require_shared(YCB_DEV / "035_power_drill.obj"))
+    elif name == "box":
+        obj = make_primitive("cuboid", (0.08, 0.12, 0.16))
+    else:
+        obj = make_primitive("cylinder", (0.035, 0.14))
+    worlds, steps = 64, 157  # 10,048 env steps
+    pen, contact, n = _check_steps(obj, steps, worlds, device, RandomExplorer)
+    assert n > 100
+    assert pen <= 0.001
+    assert contact <= 0.002
+
+
+def test_same_seed_same_run(device):
+    obj = make_primitive("cuboid", (0.08, 0.12, 0.16))
+
+    def run(seed):
+        env = TouchEnv([obj], 8, seed=seed, device=device)
+        env.reset()
+        agent = GridExplorer(env)
+        for _ in range(20):
+            env.step(agent.act())
+        out = (env.state.wrist.numpy().copy(), env.state.contact_point.numpy().copy(), env.state.touch.numpy().copy())
+        env.close()
+        return out
+
+    a, b, c = run(5), run(5), run(6)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_bad_input(device):
+    obj = make_primitive("cuboid", (0.08, 0.12, 0.16))
+    with pytest.raises(InputError, match="num_worlds"):
+        TouchEnv([obj], 0, device=device)
+    env = TouchEnv([obj], 2, device=device)
+    env.reset()
+    with pytest.raises(InputError, match="actions"):
+        env.step(np.array([0, 12]))
+    with pytest.raises(InputError, match="actions"):
+        env.step(np.array([0.5, 1.0]))
+    bad = np.tile(np.eye(4), (2, 1, 1))
+    bad[0, 0, 3] = np.nan
+    with pytest.raises(InputError, match="finite"):
+        env.set_object_poses(bad)
+    env.close()

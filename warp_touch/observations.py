@@ -1,0 +1,57 @@
+"""Observation terms of the paper's state S_t = {F, R, T, B, M} as small named functions.
+
+Each term maps a :class:`~warp_touch.env.TouchEnv` to a zero-copy torch view (``wp.to_torch``)
+of its state buffer, world-major (W, dim). A state representation is a string of term letters,
+so the paper's ablations are configs: ``"BFTRM"`` (full), ``"FTRM"`` (no boundary), ``"BFTR"``
+(no memory).
+"""
+
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+from warp_touch.env import TouchEnv
+
+
+def finger_angles(env: TouchEnv) -> torch.Tensor:
+    """F (W, 5) [rad]: finger bends at the stop (thumb, index, middle, ring, little)."""
+    return wp.to_torch(env.state.finger_bend)
+
+
+def hand_rotation(env: TouchEnv) -> torch.Tensor:
+    """R (W, 3) [rad]: wrist rotation vector relative to the episode start, about right, up, forward."""
+    return wp.to_torch(env.state.rotation)
+
+
+def touch_state(env: TouchEnv) -> torch.Tensor:
+    """T (W, 20) in {0, 1}: per finger (tip, bottom, left, right)."""
+    return wp.to_torch(env.state.touch)
+
+
+def boundary_distance(env: TouchEnv) -> torch.Tensor:
+    """B (W, 6) [m]: distance to the workspace boundary along +right, -right, +up, -up, +forward, -forward."""
+    return wp.to_torch(env.state.boundary)
+
+
+def local_contact_memory(env: TouchEnv) -> torch.Tensor:
+    """M (W, 4) [m]: local contact memory toward left, right, up, down."""
+    return wp.to_torch(env.state.memory)
+
+
+TERMS = {
+    "B": boundary_distance,
+    "F": finger_angles,
+    "T": touch_state,
+    "R": hand_rotation,
+    "M": local_contact_memory,
+}
+DIMS = {"B": 6, "F": 5, "T": 20, "R": 3, "M": 4}
+
+
+def observe(env: TouchEnv, terms: str = "BFTRM") -> torch.Tensor:
+    """The concatenated observation (W, sum of term dims), terms in the order given."""
+    unknown = set(terms) - set(TERMS)
+    if unknown or not terms:
+        raise ValueError(f"observation terms {terms!r}: use letters of {''.join(TERMS)}")
+    return torch.cat([TERMS[t](env) for t in terms], dim=1)
