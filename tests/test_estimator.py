@@ -1,0 +1,203 @@
+import json
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+from scipy.spatial.transform import Rotation
+
+from conftest import YCB_DEV, require_shared
+from warp_touch.cli import main
+from warp_touch.errors import InputError
+from warp_touch.io import write_run
+from warp_touch.kernels import pose_loss
+from warp_touch.metrics import add_s, sample_model_points
+from warp_touch.pose import estimate
+from warp_touch.pose.estimator import apply_twist, prepare_model, to_transforms
+from warp_touch.pose.reconstruct import reconstruct_surface
+from warp_touch.pose.synthetic import make_cloud
+
+CUBE = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+TERMS = ("point", "normal", "free", "depth")
+
+
+def _vec3(a, device):
+    return wp.array(np.asarray(a, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
+
+
+def _cube_problem(rng):
+    """Residual inputs on a 10 cm cube at a known pose: contacts, free balls and depth rays, all
+    at least 2 cm from an edge, so the piecewise-constant model normals are constant around them."""
+    rot = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
+    trans = np.array([0.01, 0.02, 0.15])
+    pts, nrm = [], []
+    for axis in range(3):
+        uv = rng.uniform(-0.03, 0.03, (6, 2))
+        x = np.insert(uv, axis, 0.05 + rng.uniform(-0.002, 0.002, 6), axis=1)
+        n = np.zeros(3)
+        n[axis] = 1.0
+        pts.append(x)
+        nrm.append(np.tile(n, (6, 1)) + rng.normal(0.0, 0.08, (6, 3)))
+    pts, nrm = np.concatenate(pts), np.concatenate(nrm)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    free = np.concatenate([rng.uniform(-0.03, 0.03, (5, 2)), np.full((5, 1), 0.052)], axis=1)[:, [2, 0, 1]]
+    free_r = np.full((5, 1), 0.004)
+    origin = np.array([0.35, 0.0, 0.0])
+    targets = np.concatenate([np.full((8, 1), 0.05), rng.uniform(-0.03, 0.03, (8, 2))], axis=1)
+    targets += (targets - origin) * rng.uniform(-0.01, 0.01, (8, 1))
+    world = lambda x: x @ rot.T + trans
+    return rot, trans, world(pts), nrm @ rot.T, np.hstack([world(free), free_r]), np.tile(world(origin), (8, 1)), world(targets)
+
+
+def _losses(model, rot, trans, inputs, exact, device):
+    pivot, pts, nrm, free, origins, targets = inputs
+    h = len(rot)
+    loss = wp.zeros((h, pose_loss.NUM_TERMS), dtype=float, device=device)
+    grad = wp.zeros((h, pose_loss.NUM_TERMS), dtype=wp.spatial_vector, device=device)
+    jtj = wp.zeros(h, dtype=wp.spatial_matrix, device=device)
+    pose_loss.pose_system(
+        model.mesh, model.sdf, model.sdf_normal, model.lower, model.cell, exact, 0.05,
+        to_transforms(rot, trans, device), pivot, _vec3(pts, device), _vec3(nrm, device),
+        wp.array(free.astype(np.float32), dtype=wp.vec4, device=device), _vec3(origins, device), _vec3(targets, device),
+        (0.003, 0.2, 0.003, 0.004), (1.0, 1.0, 1.0, 1.0), loss, grad, jtj, device=device,
+    )
+    return loss.numpy().astype(np.float64), grad.numpy().astype(np.float64), jtj.numpy()
+
+
+@pytest.mark.parametrize("exact", [False, True])
+def test_every_loss_term_gradient_matches_central_differences(device, exact):
+    rng = np.random.default_rng(0)
+    model = prepare_model(CUBE.vertices, CUBE.faces, device=device)
+    rot, trans, pts, nrm, free, origins, targets = _cube_problem(rng)
+    inputs = (pts.mean(axis=0), pts, nrm, free, origins, targets)
+    # evaluate slightly off the true pose so that every residual is non-zero
+    rot, trans = apply_twist(rot[None], trans[None], np.array([[0.001, -0.0015, 0.001, 0.01, -0.02, 0.015]]), inputs[0])
+    loss, grad, jtj = _losses(model, rot, trans, inputs, exact, device)
+    step = 1e-4
+    plus = apply_twist(np.repeat(rot, 6, 0), np.repeat(trans, 6, 0), step * np.eye(6), inputs[0])
+    minus = apply_twist(np.repeat(rot, 6, 0), np.repeat(trans, 6, 0), -step * np.eye(6), inputs[0])
+    fd = (_losses(model, *plus, inputs, exact, device)[0] - _losses(model, *minus, inputs, exact, device)[0]) / (2 * step)
+    for term, name in enumerate(TERMS):
+        assert loss[0, term] > 1e-3, f"term {name} is inactive in this set-up"
+        scale = np.abs(fd[:, term]).max()
+        np.testing.assert_allclose(grad[0, term], fd[:, term], rtol=1e-2, atol=1e-2 * scale, err_msg=name)
+    # the Gauss-Newton matrix is symmetric positive semi-definite
+    np.testing.assert_allclose(jtj[0], jtj[0].T, rtol=1e-5, atol=1e-6 * np.abs(jtj[0]).max())
+    assert np.linalg.eigvalsh(jtj[0].astype(np.float64)).min() > -1e-5 * np.abs(jtj[0]).max()
+
+
+def _visible_cloud(vertices, faces, pose, n, rng):
+    """Noise-free contacts: surface samples at ``pose`` whose normals face +x (the explorer's side)."""
+    tm = trimesh.Trimesh(vertices, faces, process=False)
+    samples, face = trimesh.sample.sample_surface(tm, 20000, seed=int(rng.integers(1 << 30)))
+    world = samples @ pose[:3, :3].T + pose[:3, 3]
+    normals = tm.face_normals[face] @ pose[:3, :3].T
+    visible = np.flatnonzero(normals[:, 0] > 0.3)
+    pick = rng.choice(visible, n, replace=False)
+    return world[pick], normals[pick]
+
+
+@pytest.mark.parametrize("name", ["035_power_drill", "011_banana"])
+def test_noise_free_cloud_is_recovered_below_1mm(device, name):
+    mesh = trimesh.load(require_shared(YCB_DEV / f"{name}.obj"), force="mesh")
+    rng = np.random.default_rng(7)
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    pose[:3, 3] = [0.02, -0.01, 0.15]
+    points, normals = _visible_cloud(mesh.vertices, mesh.faces, pose, 150, rng)
+    result = estimate(points, normals, mesh.vertices, mesh.faces, viewpoint_origin=[0.4, 0.0, 0.15], seed=1, device=device)
+    error = add_s(result.pose, pose, sample_model_points(mesh.vertices, mesh.faces))
+    assert error < 1e-3, f"ADD-S {error * 1000:.2f} mm"
+    assert result.pose.shape == (4, 4) and np.allclose(result.pose[:3, :3] @ result.pose[:3, :3].T, np.eye(3), atol=1e-9)
+    assert 0.0 < result.score <= 1.0
+    assert result.ranked[0][1] == result.score and all(a[1] >= b[1] for a, b in zip(result.ranked, result.ranked[1:]))
+
+
+def test_same_seed_gives_the_same_pose(device):
+    cloud = make_cloud(CUBE.vertices, CUBE.faces, "sparse", seed=4)
+    runs = [estimate(cloud.points, cloud.normals, CUBE.vertices, CUBE.faces, cloud.viewpoint_origin, cloud.free_space, seed=2, device=device) for _ in range(2)]
+    assert np.array_equal(runs[0].pose, runs[1].pose)
+
+
+def test_ball_pivoting_surface_and_splat_fallback():
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(10)), -1).reshape(-1, 2) * 0.003
+    plane = np.hstack([g, np.zeros((100, 1))])
+    up = np.tile([0.0, 0.0, 1.0], (100, 1))
+    surface = reconstruct_surface(plane, up, 500, seed=0)
+    assert surface.method == "ball_pivoting" and surface.triangles > 50
+    assert np.allclose(surface.points[:, 2], 0.0, atol=1e-9) and np.allclose(surface.normals, up[:1], atol=1e-9)
+    # inside the grid, up to one splat radius (the spacing, 3 mm) for contacts no triangle uses
+    assert surface.points[:, :2].min() >= -0.003 - 1e-9 and surface.points[:, :2].max() <= 0.030 + 1e-9
+    few, few_n = plane[[0, 33, 66, 99, 9]], up[:5]
+    splats = reconstruct_surface(few, few_n, 100, seed=0)
+    assert splats.method == "splats" and len(splats.points) == 100
+    disc = splats.points.reshape(5, 20, 3) - few[:, None]
+    assert np.allclose(disc[..., 2], 0.0) and np.linalg.norm(disc, axis=2).max() <= 0.004 + 1e-12
+
+
+def _cloud(n=40):
+    rng = np.random.default_rng(0)
+    return rng.uniform(-0.03, 0.03, (n, 3)) + [0.0, 0.0, 0.15], np.tile([1.0, 0.0, 0.0], (n, 1))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda p, n, v: (p[:0], n[:0], v), "empty"),
+        (lambda p, n, v: (p[:5], n[:5], v), "at least 8"),
+        (lambda p, n, v: (np.where(np.arange(len(p))[:, None] == 3, np.nan, p), n, v), "NaN"),
+        (lambda p, n, v: (np.linspace(0, 1, len(p))[:, None] * [0.1, 0.02, 0.0], n, v), "line"),
+        (lambda p, n, v: (p, 2.0 * n, v), "unit"),
+        (lambda p, n, v: (p, n, None), "missing"),
+        (lambda p, n, v: (p, n, 1000.0 * v), "millimetres"),
+    ],
+)
+def test_bad_input_raises_input_error(change, message):
+    points, normals, vertices = change(*_cloud(), CUBE.vertices)
+    with pytest.raises(InputError, match=message):
+        estimate(points, normals, vertices, CUBE.faces)
+
+
+def test_malformed_free_space_and_viewpoint_raise():
+    points, normals = _cloud()
+    with pytest.raises(InputError, match="free_space"):
+        estimate(points, normals, CUBE.vertices, CUBE.faces, free_space=np.zeros((4, 2)))
+    with pytest.raises(InputError, match="viewpoint_origin"):
+        estimate(points, normals, CUBE.vertices, CUBE.faces, viewpoint_origin=[np.inf, 0.0, 0.0])
+
+
+def test_cli_prints_one_json_object_and_writes_pose(tmp_path, capsys):
+    mesh_path = tmp_path / "cube.obj"
+    CUBE.export(mesh_path)
+    cloud = make_cloud(CUBE.vertices, CUBE.faces, "dense", seed=5)
+    write_run(tmp_path / "run.npz", cloud.to_run(mesh=str(mesh_path), seed=5))
+    out = tmp_path / "pose.json"
+    rc = main(["estimate-pose", str(tmp_path / "run.npz"), "--mesh", str(mesh_path), "--json", "--out", str(out), "--plot", str(tmp_path / "p.png")])
+    assert rc == 0
+    record = json.loads(capsys.readouterr().out)
+    assert set(record) == {"pose", "score", "time_s", "add_s_m", "auc_add_s", "add_m"}
+    assert np.array(record["pose"]).shape == (4, 4)
+    assert record["add_s_m"] < 0.005 and record["auc_add_s"] == pytest.approx(1.0 - record["add_s_m"] / 0.1)
+    saved = json.loads(out.read_text())
+    assert saved["pose"] == record["pose"] and len(saved["ranked"]) >= 1
+    assert (tmp_path / "p.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("case", ["no_keys", "too_few", "mm_mesh", "no_mesh"])
+def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, case):
+    mesh_path = tmp_path / "cube.obj"
+    (CUBE if case != "mm_mesh" else CUBE.copy().apply_scale(1000.0)).export(mesh_path)
+    run = tmp_path / "run.npz"
+    points, normals = _cloud()
+    if case == "no_keys":
+        np.savez(run, pts=points)
+    elif case == "too_few":
+        np.savez(run, points=points[:4].astype(np.float32), normals=normals[:4].astype(np.float32))
+    else:
+        np.savez(run, points=points.astype(np.float32), normals=normals.astype(np.float32))
+    rc = main(["estimate-pose", str(run), "--mesh", str(tmp_path / "absent.obj") if case == "no_mesh" else str(mesh_path), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 2
+    assert captured.out == ""
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warp-touch: error:")
