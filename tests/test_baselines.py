@@ -70,7 +70,8 @@ def test_bench_rows_and_json(monkeypatch, capsys, tmp_path):
     args = argparse.Namespace(trials=1, objects="cube", json=True, plot=str(tmp_path / "case.png"), seed=0, device=None)
     assert bench.run(args) == 0
     rows = json.loads(capsys.readouterr().out)["rows"]
-    assert [(r["object"], r["density"]) for r in rows] == [("cube", d) for d in bench.DENSITIES] + [("ALL", d) for d in bench.DENSITIES]
+    expected = [("cube", d) for d in bench.DENSITIES] + [("ALL", d) for d in bench.DENSITIES]
+    assert [(r["object"], r["density"]) for r in rows] == expected
     for r in rows:
         assert r["bench"] == "pose" and r["method"] == "multistart_icp" and r["trials"] == 1
         # one case: the AUC is the closed form of its ADD-S

@@ -8,7 +8,8 @@ from warp_touch.errors import InputError
 
 def _pose(rotvec=(0.0, 0.0, 0.0), t=(0.0, 0.0, 0.0)) -> np.ndarray:
     pose = np.eye(4)
-    pose[:3, :3] = trimesh.transformations.rotation_matrix(np.linalg.norm(rotvec), rotvec if np.any(rotvec) else (1, 0, 0))[:3, :3]
+    axis = rotvec if np.any(rotvec) else (1.0, 0.0, 0.0)
+    pose[:3, :3] = trimesh.transformations.rotation_matrix(np.linalg.norm(rotvec), axis)[:3, :3]
     pose[:3, 3] = t
     return pose
 

@@ -117,7 +117,8 @@ def _array(name: str, value, dtype, shape: tuple) -> np.ndarray:
     if np.dtype(dtype).kind in "iu" and a.size:
         info = np.iinfo(dtype)
         if (a.dtype.kind == "f" and not np.array_equal(a, np.round(a))) or a.min() < info.min or a.max() > info.max:
-            raise InputError(f"'{name}' holds values that are not {np.dtype(dtype).name} integers; store integers in [{info.min}, {info.max}]")
+            raise InputError(f"'{name}' holds values that are not {np.dtype(dtype).name} integers; "
+                             f"store integers in [{info.min}, {info.max}]")
     return a.astype(dtype)
 
 
@@ -130,7 +131,8 @@ def _check_pose(pose: np.ndarray) -> None:
     r = pose[:3, :3]
     if not (np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6) and np.allclose(r @ r.T, np.eye(3), atol=1e-4)
             and np.linalg.det(r) > 0.0):
-        raise InputError("'object_pose' is not a rigid 4x4 transform (rotation + translation, last row 0 0 0 1); pass an object-to-world rigid pose")
+        raise InputError("'object_pose' is not a rigid 4x4 transform (rotation + translation, last row 0 0 0 1); "
+                         "pass an object-to-world rigid pose")
 
 
 def _validated(run: RunData) -> RunData:

@@ -80,7 +80,8 @@ def transform_points(pose, points) -> np.ndarray:
 
 def add(pose_est, pose_gt, model_points) -> float:
     """ADD, metres: mean ||T_est p - T_gt p|| over the model points p (object frame)."""
-    return float(np.linalg.norm(transform_points(pose_est, model_points) - transform_points(pose_gt, model_points), axis=1).mean())
+    diff = transform_points(pose_est, model_points) - transform_points(pose_gt, model_points)
+    return float(np.linalg.norm(diff, axis=1).mean())
 
 
 def add_s(pose_est, pose_gt, model_points) -> float:

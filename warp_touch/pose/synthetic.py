@@ -185,7 +185,8 @@ def make_cloud(vertices, faces, density: str = "sparse", seed: int = 0, object_p
     samples, sample_normals = sample_surface(v_world, faces, SURFACE_SAMPLES, int(rng.integers(2**31)))
     reachable = np.flatnonzero(_reachable(scene, samples, sample_normals))
     if len(reachable) == 0:
-        raise InputError("no surface of this mesh is reachable from the explorer's side; check that the mesh is closed and in metres")
+        raise InputError("no surface of this mesh is reachable from the explorer's side; "
+                         "check that the mesh is closed and in metres")
     k = PATCHES[density]
     anchor = None
     if density == "local":
