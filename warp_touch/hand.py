@@ -46,7 +46,7 @@ axis) belong to the fingertip's sensing surface."""
 BACK_COS = float(np.cos(np.radians(45.0)))
 """Link-2 proxies whose normal is within 45 degrees of the nail side (minus the bottom FSR's
 normal) or of the link's proximal end face no FSR region (-1)."""
-REGION_LENGTH = 0.01
+REGION_LENGTH = 0.005
 """Length [m] that weighs one radian of normal mismatch against distance when a fingertip proxy
 picks the FSR whose area it lies in."""
 
@@ -207,7 +207,8 @@ class HandModel:
             ids = np.flatnonzero(fsr["finger"] == f)
             nrm, reg = _fsr_regions(fsr["pos"][ids], fsr["rot"][ids], c["axis2"])
             fsr_normal[ids], fsr_region[ids] = nrm, reg
-            for lk, p, n, r in ((1, p1, n1, np.full(len(p1), -1, np.int32)), (2, p2, n2, _partition(p2, n2, fsr["pos"][ids], nrm, reg))):
+            spots = _fsr_spots(fsr["pos"][ids], nrm, _sample_link(shapes[c["l2"]], 0.001, seed))
+            for lk, p, n, r in ((1, p1, n1, np.full(len(p1), -1, np.int32)), (2, p2, n2, _partition(p2, n2, fsr["pos"][ids], spots, nrm, reg))):
                 pos.append(p)
                 normal.append(n)
                 link.append(np.full(len(p), lk, np.int32))
@@ -574,15 +575,30 @@ def _fsr_regions(pos, rot, axis2) -> tuple[np.ndarray, np.ndarray]:
     return normals, region
 
 
-def _partition(p, n, fsr_pos, fsr_normal, fsr_region) -> np.ndarray:
-    """Region of every link-2 proxy: the FSR area it lies in (least normal angle + distance /
-    REGION_LENGTH), or -1 on the nail side, the proximal end face and beyond SENSING_MARGIN
-    proximal of the FSRs."""
+def _fsr_spots(pos, normal, surface) -> np.ndarray:
+    """Where each FSR's outward ray leaves the link's collision surface: the surface sample
+    (``surface`` = (points, normals), dense) ahead of the FSR, facing the same way, nearest to
+    its ray. Returns (6, 3) link-2 positions [m]."""
+    points, normals = surface
+    spots = np.zeros_like(pos)
+    for k in range(len(pos)):
+        d = points - pos[k]
+        t = d @ normal[k]
+        off = np.linalg.norm(d - np.outer(t, normal[k]), axis=1)
+        off[(t <= 0.0) | (normals @ normal[k] <= 0.0)] = np.inf
+        spots[k] = points[np.argmin(off)]
+    return spots
+
+
+def _partition(p, n, fsr_pos, fsr_spot, fsr_normal, fsr_region) -> np.ndarray:
+    """Region of every link-2 proxy: the FSR whose area it lies in, the least normal angle [rad]
+    + distance to the FSR's surface spot / REGION_LENGTH; -1 on the nail side, the proximal end
+    face and beyond SENSING_MARGIN proximal of the FSRs."""
     u = fsr_pos.mean(axis=0)
     u /= np.linalg.norm(u)
     bottom = fsr_normal[fsr_region == 1][0]
     angle = np.arccos(np.clip(n @ fsr_normal.T, -1.0, 1.0))
-    dist = np.linalg.norm(p[:, None, :] - fsr_pos[None, :, :], axis=2)
+    dist = np.linalg.norm(p[:, None, :] - fsr_spot[None, :, :], axis=2)
     region = fsr_region[np.argmin(angle + dist / REGION_LENGTH, axis=1)]
     back = (n @ -bottom > BACK_COS) | (n @ -u > BACK_COS) | (p @ u < (fsr_pos @ u).min() - SENSING_MARGIN)
     return np.where(back, -1, region).astype(np.int32)
@@ -592,16 +608,14 @@ def _proxy_reach(pos, link, finger, chains, rate1, rate2) -> np.ndarray:
     """Upper bound of |dp/ds| per proxy: |rate1| * (distance from joint-1 axis) + |rate2| *
     (distance from joint-2 axis), the link-2 distance to axis 1 bounded by |t_j2 perp| + |p|."""
     reach = np.zeros(len(pos))
-    for i in range(len(pos)):
-        f = finger[i]
-        if f < 0:
-            continue
-        a1, a2 = np.asarray(chains[f]["axis1"]), np.asarray(chains[f]["axis2"])
-        p = pos[i]
-        if link[i] == 1:
-            reach[i] = abs(rate1[f]) * np.linalg.norm(p - (p @ a1) * a1)
-        else:
-            t = np.asarray(chains[f]["X_j2"])[0:3]
-            t_perp = np.linalg.norm(t - (t @ a1) * a1)
-            reach[i] = abs(rate1[f]) * (t_perp + np.linalg.norm(p)) + abs(rate2[f]) * np.linalg.norm(p - (p @ a2) * a2)
+    for f, c in enumerate(chains):
+        a1, a2 = np.asarray(c["axis1"]), np.asarray(c["axis2"])
+        t = np.asarray(c["X_j2"])[0:3]
+        on1, on2 = (finger == f) & (link == 1), (finger == f) & (link == 2)
+        p1, p2 = pos[on1], pos[on2]
+        reach[on1] = abs(rate1[f]) * np.linalg.norm(p1 - np.outer(p1 @ a1, a1), axis=1)
+        t_perp = np.linalg.norm(t - (t @ a1) * a1)
+        reach[on2] = abs(rate1[f]) * (t_perp + np.linalg.norm(p2, axis=1)) + abs(rate2[f]) * np.linalg.norm(
+            p2 - np.outer(p2 @ a2, a2), axis=1
+        )
     return reach.astype(np.float32)
