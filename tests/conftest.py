@@ -3,7 +3,7 @@ from pathlib import Path
 import pytest
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
 wp.init()
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"

@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING  # stdout carries only results
     module_name, func_name = args.target.split(":")
     try:
         func = getattr(importlib.import_module(module_name), func_name)

@@ -6,7 +6,8 @@
   after an up move) or meets the workspace boundary, one step right, down to the bottom, one step
   right, up again, ...; with rule-based alignment to the surface: it turns about the up axis
   when the fingers on one side must bend much further than those on the other (the surface is
-  farther on that side), and moves forward to regain contact when nothing touches.
+  farther on that side), moves forward to regain contact when nothing touches, and backs off
+  one step when a sweep move was blocked by the object (less than half of it executed).
 
 An explorer has ``reset(mask)`` (forget the worlds in the boolean (W,) mask; call it for the
 worlds that start a new episode) and ``act() -> (W,) int32`` actions.
@@ -72,6 +73,7 @@ class GridExplorer:
         touch = s.touch.numpy().reshape(-1, NUM_FINGERS, NUM_REGIONS).any(axis=2)
         bend = s.finger_bend.numpy()
         boundary = s.boundary.numpy()
+        blocked = (s.move_fraction.numpy() < 0.5) & (self.last != FORWARD) & (self.last != BACK)
         step = self.env.config.step_translate
         W = self.env.num_worlds
         rows = np.arange(W)
@@ -94,6 +96,7 @@ class GridExplorer:
         action = np.where(align, np.where(imbalance > 0, ROT_UP_NEG, ROT_UP_POS), action)
         sweep = touching & ~turn_row & ~align
         action = np.where(sweep, self.vertical, action)
+        action = np.where(touching & blocked, BACK, action)
         self.last = action
         return action.astype(np.int32)
 
