@@ -80,7 +80,8 @@ def _grid_cell(sdf: ObjectSDFData, obj: int, p: wp.vec3):
 
     Returns (base, stride_i, stride_j, f, h, e): ``sdf.grid`` index of the cell's (0, 0, 0) corner,
     index strides along i and j, q's fractional position in the cell (each in [0, 1]), the
-    spacing and the offset e = p - q (zero inside the box).
+    spacing and the offset e = p - q (zero inside the box; NaN for a NaN point, whose cell
+    indices are clamped so that it never reads out of bounds).
     """
     dims = sdf.grid_dims[obj]
     h = sdf.grid_spacing[obj]
@@ -88,9 +89,9 @@ def _grid_cell(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     hi = lo + h * wp.vec3(float(dims[0] - 1), float(dims[1] - 1), float(dims[2] - 1))
     q = wp.vec3(wp.clamp(p[0], lo[0], hi[0]), wp.clamp(p[1], lo[1], hi[1]), wp.clamp(p[2], lo[2], hi[2]))
     u = (q - lo) / h
-    i = wp.min(int(u[0]), dims[0] - 2)
-    j = wp.min(int(u[1]), dims[1] - 2)
-    k = wp.min(int(u[2]), dims[2] - 2)
+    i = wp.clamp(int(u[0]), 0, dims[0] - 2)
+    j = wp.clamp(int(u[1]), 0, dims[1] - 2)
+    k = wp.clamp(int(u[2]), 0, dims[2] - 2)
     f = wp.vec3(u[0] - float(i), u[1] - float(j), u[2] - float(k))
     base = sdf.grid_start[obj] + (i * dims[1] + j) * dims[2] + k
     return base, dims[1] * dims[2], dims[2], f, h, p - q
@@ -170,7 +171,7 @@ def object_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     a, b = _cell_corners(sdf.grid, base, si, sj)
     d = _trilinear(a, b, f)
     de = wp.length(e)
-    if de > 0.0:
+    if de != 0.0:  # outside the grid box (or a NaN point, which then gives NaN)
         return d + de
     exact, radius = _needs_exact(sdf, d, a, b, f, h)
     if exact != 0:
@@ -192,7 +193,7 @@ def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     d = _trilinear(a, b, f)
     g = _trilinear_grad(a, b, f, h)
     de = wp.length(e)
-    if de > 0.0:
+    if de != 0.0:  # outside the grid box (or a NaN point, which then gives NaN)
         inside = wp.vec3(wp.where(e[0] == 0.0, 1.0, 0.0), wp.where(e[1] == 0.0, 1.0, 0.0), wp.where(e[2] == 0.0, 1.0, 0.0))
         return d + de, wp.normalize(wp.cw_mul(g, inside) + e / de)
     exact, radius = _needs_exact(sdf, d, a, b, f, h)

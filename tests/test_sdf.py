@@ -212,6 +212,22 @@ def test_cache_round_trip_and_key(tmp_path):
     assert not [f for f in sdf.cache_dir().iterdir() if f.suffix != ".npz"]
 
 
+def test_unwritable_cache_warns_and_still_bakes(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv(sdf.CACHE_ENV, str(blocker))
+    mesh = objects.make_primitive("sphere", 0.03)
+    with pytest.warns(UserWarning, match="cannot cache"):
+        grid = sdf.bake_grid(mesh, spacing=SPACING)
+    np.testing.assert_array_equal(grid.values, sdf.bake_grid(mesh, spacing=SPACING, cache=False).values)
+
+
+def test_nan_point_gives_nan_not_a_crash(device):
+    model = sdf.ObjectSDF.build([objects.make_primitive("sphere", 0.03)], spacing=SPACING, device=device)
+    d = model.query_distance(0, [[np.nan, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    assert np.isnan(d[0]) and d[1] == pytest.approx(-0.03, abs=1e-3)
+
+
 def test_grid_layout_pads_and_caps_node_count():
     mesh = objects.make_primitive("cuboid", (0.1, 0.05, 0.02))
     origin, spacing, dims = sdf.grid_layout(mesh, 0.002, 0.03)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -130,7 +131,10 @@ def bake_grid(
     values = sdf_kernels.bake_grid(wp_mesh, origin, step, dims, max_dist)
     grid = SDFGrid(values.numpy(), origin, step)
     if cache:
-        _write_atomic(path, values=grid.values, origin=grid.origin, spacing=np.float64(grid.spacing))
+        try:
+            _write_atomic(path, values=grid.values, origin=grid.origin, spacing=np.float64(grid.spacing))
+        except OSError as e:
+            warnings.warn(f"cannot cache the distance grid in {path.parent} ({e}); set {CACHE_ENV} to a writable folder", stacklevel=2)
     return grid
 
 
