@@ -76,7 +76,11 @@ SIDES = {
         "thumb_anchor": (52.00122724e-3, 28.00869333e-3, 6.98483578e-3),
         "thumb_fsr_z": (-0.001239, 0.006439, 0.01241, -0.001289, 0.01244, 0.00558),
         "hulls": {
-            "base": ("palm_hull_mir.STL", (-24.0476665e-3, 3.78124745e-3, 32.32964923e-3), (3.14148426, -0.08848813, -3.14036612)),
+            "base": (
+                "palm_hull_mir.STL",
+                (-24.0476665e-3, 3.78124745e-3, 32.32964923e-3),
+                (3.14148426, -0.08848813, -3.14036612),
+            ),
             "thumb_L1": ("thumb-F1-MIR-hull.STL", (0.0278284, 0.0, 0.0147507), (1.832596, 0.0, 0.0)),
             "thumb_L2": ("thumb-F2-hull.STL", (0.0651867, 0.0233402, 0.00393483), (-3.141592, 0.0, 0.3438291)),
         },
@@ -93,7 +97,11 @@ SIDES = {
         "thumb_anchor": (52.0012259e-3, 28.0086971e-3, -0.884835778e-3),
         "thumb_fsr_z": (-0.00874, -0.00106, 0.00491, -0.00879, 0.00494, -0.00192),
         "hulls": {
-            "base": ("palm_hull.STL", (24.0476665e-3, 3.78124745e-3, 32.32964923e-3), (3.14148426, 0.08848813, 3.14036612)),
+            "base": (
+                "palm_hull.STL",
+                (24.0476665e-3, 3.78124745e-3, 32.32964923e-3),
+                (3.14148426, 0.08848813, 3.14036612),
+            ),
             "thumb_L1": ("thumb-F1-hull.STL", (0.02783, 0.0, -0.01475), (-1.83260, 0.0, 0.0)),
             "thumb_L2": ("thumb-F2-hull.STL", (0.06519, 0.02334, -0.00393), (3.14159, 0.0, 0.34383)),
         },
@@ -116,7 +124,9 @@ def _matrix(xyz, rpy) -> np.ndarray:
     return m
 
 
-def fit_boxes(mesh: trimesh.Trimesh, slabs: int, layers: int, step: float = 0.001, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def fit_boxes(
+    mesh: trimesh.Trimesh, slabs: int, layers: int, step: float = 0.001, seed: int = 0
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Boxes whose union encloses a hull: a grid of cells in the hull's principal frame.
 
     The hull's convex hull is filled with grid points (``step`` apart); the principal axis is cut
@@ -149,9 +159,8 @@ def fit_boxes(mesh: trimesh.Trimesh, slabs: int, layers: int, step: float = 0.00
     boxes = []
     for i in range(slabs):
         for k in range(layers):
-            cell = inside[
-                (inside[:, 0] >= cut0[i]) & (inside[:, 0] <= cut0[i + 1]) & (inside[:, 2] >= cut2[k]) & (inside[:, 2] <= cut2[k + 1])
-            ]
+            in_slab = (inside[:, 0] >= cut0[i]) & (inside[:, 0] <= cut0[i + 1])
+            cell = inside[in_slab & (inside[:, 2] >= cut2[k]) & (inside[:, 2] <= cut2[k + 1])]
             if len(cell) == 0:
                 continue
             pmin, pmax = cell.min(axis=0) - 0.5 * step, cell.max(axis=0) + 0.5 * step
@@ -244,7 +253,9 @@ def hand_urdf(side: str, reference: Path) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reference", type=Path, required=True, help="folder of PSYONIC's ability_hand URDFs and models/")
+    parser.add_argument(
+        "--reference", type=Path, required=True, help="folder of PSYONIC's ability_hand URDFs and models/"
+    )
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent, help="output folder")
     args = parser.parse_args()
     for side in SIDES:

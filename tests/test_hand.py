@@ -112,6 +112,13 @@ def kernel_links(hand: HandModel, wrist: np.ndarray, q1: np.ndarray, q2: np.ndar
     return X1.numpy(), X2.numpy()
 
 
+def raycasting_scene(mesh: trimesh.Trimesh) -> o3d.t.geometry.RaycastingScene:
+    scene = o3d.t.geometry.RaycastingScene()
+    vertices = o3d.core.Tensor(mesh.vertices.astype(np.float32))
+    scene.add_triangles(vertices, o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    return scene
+
+
 def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     cos = (np.trace(np.swapaxes(Ra, -1, -2) @ Rb, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.arccos(np.clip(cos, -1.0, 1.0))
@@ -147,16 +154,20 @@ def test_fsr_frames_match_reference(side, device):
     _, X2 = kernel_links(hand, wrist, q1, q2)
     fsr_finger = hand.fsr_finger.numpy()
     fsr_X = hand.fsr_link_X.numpy()
-    ours = np.stack([[transform_matrix(X2[w, fsr_finger[k]]) @ transform_matrix(fsr_X[k]) for k in range(30)] for w in range(n)])
+    ours = np.stack(
+        [[transform_matrix(X2[w, fsr_finger[k]]) @ transform_matrix(fsr_X[k]) for k in range(30)] for w in range(n)]
+    )
     assert np.abs(ours[..., :3, 3] - ref_fsr[..., :3, 3]).max() < 1e-3
     assert rotation_angle(ours[..., :3, :3], ref_fsr[..., :3, :3]).max() < 2e-3
 
     # our URDF through Newton
     newton_hand = hand.to_newton_model(n)
     state = newton_hand.model.state()
-    newton.eval_fk(newton_hand.model, newton_hand.joint_q(np.zeros((n, 3)), wrist[:, 3:], joints), newton_hand.model.joint_qd, state)
+    joint_q = newton_hand.joint_q(np.zeros((n, 3)), wrist[:, 3:], joints)
+    newton.eval_fk(newton_hand.model, joint_q, newton_hand.model.joint_qd, state)
     body_q = state.body_q.numpy().reshape(n, newton_hand.bodies_per_world, 7)
-    urdf_fsr = np.stack([[transform_matrix(body_q[w, newton_hand.body_index[f"fsr{k}"]]) for k in range(30)] for w in range(n)])
+    fsr_body = [newton_hand.body_index[f"fsr{k}"] for k in range(30)]
+    urdf_fsr = np.stack([[transform_matrix(body_q[w, b]) for b in fsr_body] for w in range(n)])
     assert np.abs(urdf_fsr[..., :3, 3] - ref_fsr[..., :3, 3]).max() < 1e-3
     assert rotation_angle(urdf_fsr[..., :3, :3], ref_fsr[..., :3, :3]).max() < 2e-3
 
@@ -174,7 +185,8 @@ def test_kernel_fk_matches_newton(side, device):
 
     newton_hand = hand.to_newton_model(n)
     state = newton_hand.model.state()
-    newton.eval_fk(newton_hand.model, newton_hand.joint_q(wrist_pos, wrist_quat, hand.finger_joints(s)), newton_hand.model.joint_qd, state)
+    joint_q = newton_hand.joint_q(wrist_pos, wrist_quat, hand.finger_joints(s))
+    newton.eval_fk(newton_hand.model, joint_q, newton_hand.model.joint_qd, state)
     body_q = state.body_q.numpy().reshape(n, newton_hand.bodies_per_world, 7)
 
     links = [["base", "base"]] + [[f"{name}_L1", f"{name}_L2"] for name in URDF_FINGERS]
@@ -261,13 +273,14 @@ def test_primitives_cover_reference_hulls(side):
     names = ["base"] + [f"{name}_L{k}" for name in URDF_FINGERS for k in (1, 2)]
     selections = [finger == -1] + [(finger == f) & (link == k) for f in range(5) for k in (1, 2)]
     near_all = []
-    for name, sel, (ref_name, mesh) in zip(names, selections, sorted(reference_hulls(side).items(), key=lambda kv: names.index(kv[0]))):
-        assert name == ref_name
+    hulls = reference_hulls(side)
+    assert sorted(hulls) == sorted(names)
+    for name, sel in zip(names, selections):
+        mesh = hulls[name]
         ours = pos[sel]
         samples, _ = trimesh.sample.sample_surface(mesh, 4000, seed=3)
         hull_to_ours = cKDTree(ours).query(samples)[0]
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+        scene = raycasting_scene(mesh)
         ours_to_hull = scene.compute_distance(o3d.core.Tensor(ours.astype(np.float32))).numpy()
         assert np.median(hull_to_ours) < 2.0e-3, name
         assert (hull_to_ours < 3.0e-3).mean() > 0.75, name
@@ -289,8 +302,7 @@ def test_fsr_outward_axis_is_z_on_reference_hull():
             if not joint.get("name").startswith("fsr"):
                 continue
             mesh = hulls[joint.find("parent").get("link")]
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+            scene = raycasting_scene(mesh)
             m = origin_matrix(joint)
             dirs = np.concatenate([m[:3, :3].T, -m[:3, :3].T])
             rays = np.concatenate([np.tile(m[:3, 3], (6, 1)), dirs], axis=1).astype(np.float32)
@@ -334,18 +346,17 @@ def link2_boxes(urdf_path) -> dict[str, trimesh.Trimesh]:
     out = {}
     for name in URDF_FINGERS:
         link = root.find(f"link[@name='{name}_L2']")
-        boxes = [
-            trimesh.creation.box(extents=[float(v) for v in c.find("geometry/box").get("size").split()], transform=origin_matrix(c))
-            for c in link.findall("collision")
-        ]
+        boxes = []
+        for c in link.findall("collision"):
+            size = [float(v) for v in c.find("geometry/box").get("size").split()]
+            boxes.append(trimesh.creation.box(extents=size, transform=origin_matrix(c)))
         out[name] = trimesh.util.concatenate(boxes)
     return out
 
 
 def ray_exit(mesh: trimesh.Trimesh, origin: np.ndarray, direction: np.ndarray) -> float:
     """Distance along a ray from inside a union of boxes to its last intersection (open3d)."""
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene = raycasting_scene(mesh)
     ray = np.concatenate([origin, direction]).astype(np.float32)[None]
     return float(scene.list_intersections(o3d.core.Tensor(ray))["t_hit"].numpy().max())
 
@@ -367,7 +378,8 @@ def test_wrist_axes_convention(side, device):
     assert np.allclose(hand.palm_normal, [0, 1, 0]) and np.allclose(hand.finger_direction, [0, 0, 1])
     assert np.allclose(np.cross(hand.axis_right, hand.axis_up), hand.axis_forward)
     # FSR normals at rest in the wrist frame
-    X2 = kernel_links(hand, np.tile([0.0, 0, 0, 0, 0, 0, 1], (1, 1)), np.zeros((1, 5)) + hand.finger_j1_offset.numpy(), np.zeros((1, 5)))[1][0]
+    rest_q1 = hand.finger_j1_offset.numpy()[None, :]
+    X2 = kernel_links(hand, np.array([[0.0, 0, 0, 0, 0, 0, 1]]), rest_q1, np.zeros((1, 5)))[1][0]
     fsr_finger, fsr_region, fsr_normal = hand.fsr_finger.numpy(), hand.fsr_region.numpy(), hand.fsr_normal.numpy()
     for k in range(30):
         f = fsr_finger[k]
@@ -389,7 +401,11 @@ def test_mimic_and_limits_equal_reference(side, device):
             assert float(mine.find("limit").get(key)) == float(joints[name].find("limit").get(key))
         if joints[name].find("mimic") is not None:
             assert float(mine.find("mimic").get("multiplier")) == float(joints[name].find("mimic").get("multiplier"))
-    limit = {name: [float(joints[name].find("limit").get(k)) for k in ("lower", "upper")] for name in joints if joints[name].find("limit") is not None}
+    limit = {
+        name: [float(j.find("limit").get(k)) for k in ("lower", "upper")]
+        for name, j in joints.items()
+        if j.find("limit") is not None
+    }
     for f, name in enumerate(URDF_FINGERS):
         if name == "thumb":
             assert hand.finger_j1_rate.numpy()[0] == 0.0 and hand.finger_j2_rate.numpy()[0] == 1.0

@@ -9,7 +9,16 @@ and joint names (``urdf_path``, e.g. PSYONIC's own, whose collision meshes are t
 Wrist frame = the hand's base link: +z points along the fingers (``finger_direction``), +y is
 the palm normal (the direction the palm faces, ``palm_normal``), x is lateral; the same for the
 right and the left hand (the left is the right mirrored in x). The 12 exploration actions are
-+- translation along and +- rotation about the wrist x, y and z axes.
++- translation along and +- rotation about the wrist x, y and z axes; ``axis_up`` = +z,
+``axis_forward`` = +y and ``axis_right`` = up x forward = -x (the right as seen from in front of
+the palm, so right x up = forward).
+
+FSR regions (the paper's tip, bottom, left, right) per finger come from the 6 FSR frames of its
+link 2: each FSR's outward normal is its frame's +z; tip = the normal most along the fingertip's
+long axis, bottom = the pad sensor, the other four are sides, "right" facing up x pad normal
+(for index..little at rest: wrist -x = ``axis_right``), "left" the opposite side. Every link-2
+proxy gets the region of the FSR area it lies in (``_partition``); the nail side and the
+proximal end face of link 2 get -1, as do link 1 and the palm (no FSRs there).
 
 Units metres and radians; quaternions are Warp's (x, y, z, w) everywhere.
 """
@@ -45,7 +54,7 @@ SENSING_MARGIN = 0.015
 axis) belong to the fingertip's sensing surface."""
 BACK_COS = float(np.cos(np.radians(45.0)))
 """Link-2 proxies whose normal is within 45 degrees of the nail side (minus the bottom FSR's
-normal) or of the link's proximal end face no FSR region (-1)."""
+normal) or of the link's proximal end face get no FSR region (-1)."""
 REGION_LENGTH = 0.005
 """Length [m] that weighs one radian of normal mismatch against distance when a fingertip proxy
 picks the FSR whose area it lies in."""
@@ -116,7 +125,7 @@ class HandModel:
     finger_j2_rate: wp.array  # (5,) float32
     finger_s_min: wp.array  # (5,) float32: open bend [rad]
     finger_s_max: wp.array  # (5,) float32: largest bend within both joints' limits [rad]
-    finger_s_threshold: wp.array  # (5,) float32: default bend threshold (= finger_s_max) [rad]
+    finger_s_threshold: wp.array  # (5,) float32: default bend threshold = finger_s_max [rad]
     finger_reach: wp.array  # (5,) float32: upper bound of |dp/ds| over the finger's proxies [m/rad]
 
     proxy_pos: wp.array  # (P,) vec3: link frame [m]
@@ -129,7 +138,7 @@ class HandModel:
     fsr_names: tuple[str, ...]  # (30,) "fsr0".."fsr29"
     fsr_finger: wp.array  # (30,) int32: finger 0..4
     fsr_link_X: wp.array  # (30,) transform: FSR frame in its finger's link-2 frame
-    fsr_normal: wp.array  # (30,) vec3: outward unit normal (the FSR axis pointing out of the surface), link-2 frame
+    fsr_normal: wp.array  # (30,) vec3: outward unit normal (the frame's +z), link-2 frame
     fsr_region: wp.array  # (30,) int32: 0 tip, 1 bottom, 2 left, 3 right
 
     @staticmethod
@@ -174,50 +183,20 @@ class HandModel:
         thumb = chains[0]
         rotator = thumb["j1_limit"][0] if thumb_rotator is None else float(thumb_rotator)
         if not thumb["j1_limit"][0] <= rotator <= thumb["j1_limit"][1]:
-            raise InputError(f"thumb rotator {rotator} rad is outside its limits {thumb['j1_limit']}: pick a value inside")
+            limits = thumb["j1_limit"]
+            raise InputError(f"thumb rotator {rotator} rad is outside its limits {limits}: pick a value inside")
         offset1 = np.array([rotator] + [0.0] * 4)
         rate1 = np.array([0.0] + [1.0] * 4)
         offset2 = np.array([0.0] + [c["mimic"][0] for c in chains[1:]])
         rate2 = np.array([1.0] + [c["mimic"][1] for c in chains[1:]])
         s_min, s_max = _bend_range(chains, offset1, rate1, offset2, rate2)
 
+        names = [_label(name) for name in builder.body_label]
         shapes = _collision_shapes(builder)
-        link_bodies = [bodies["base"]]
-        for c in chains:
-            link_bodies += [c["l1"], c["l2"]]
-        groups = [_sample_link(shapes.get(bodies["base"], []), spacing_palm, seed)]
-        for f, c in enumerate(chains):
-            groups.append(_sample_link(shapes.get(c["l1"], []), spacing_link1, seed))
-            groups.append(_sample_link(shapes.get(c["l2"], []), spacing, seed))
-        for g, body in zip(groups, link_bodies):
-            if len(g[0]) == 0:
-                raise InputError(f"hand URDF {path}: link {_label(builder.body_label[body])} has no collision geometry: add one")
-
         fsr = _fsrs(builder, bodies, joint_of, chains)
-        pos, normal, link, finger, region, start = [groups[0][0]], [groups[0][1]], [], [], [], []
-        link.append(np.zeros(len(groups[0][0]), np.int32))
-        finger.append(np.full(len(groups[0][0]), -1, np.int32))
-        region.append(np.full(len(groups[0][0]), -1, np.int32))
-        fsr_normal = np.zeros((NUM_FSR, 3))
-        fsr_region = np.zeros(NUM_FSR, np.int32)
-        count = len(groups[0][0])
-        for f, c in enumerate(chains):
-            start.append(count)
-            (p1, n1), (p2, n2) = groups[1 + 2 * f], groups[2 + 2 * f]
-            ids = np.flatnonzero(fsr["finger"] == f)
-            nrm, reg = _fsr_regions(fsr["pos"][ids], fsr["rot"][ids], c["axis2"])
-            fsr_normal[ids], fsr_region[ids] = nrm, reg
-            spots = _fsr_spots(fsr["pos"][ids], nrm, _sample_link(shapes[c["l2"]], 0.001, seed))
-            for lk, p, n, r in ((1, p1, n1, np.full(len(p1), -1, np.int32)), (2, p2, n2, _partition(p2, n2, fsr["pos"][ids], spots, nrm, reg))):
-                pos.append(p)
-                normal.append(n)
-                link.append(np.full(len(p), lk, np.int32))
-                finger.append(np.full(len(p), f, np.int32))
-                region.append(r)
-                count += len(p)
-        start.append(count)
-        pos, normal, link, finger, region = (np.concatenate(a) for a in (pos, normal, link, finger, region))
-        reach = _proxy_reach(pos, link, finger, chains, rate1, rate2)
+        prx = _proxies(shapes, names, bodies["base"], chains, fsr, (spacing_palm, spacing_link1, spacing), seed)
+        reach = _proxy_reach(prx["pos"], prx["link"], prx["finger"], chains, rate1, rate2)
+        start = prx["start"]
 
         def arr(a, dtype):
             return wp.array(a, dtype=dtype, device=device)
@@ -229,7 +208,7 @@ class HandModel:
             thumb_rotator=rotator,
             palm_normal=wp.vec3(*PALM_NORMAL),
             finger_direction=wp.vec3(*FINGER_DIRECTION),
-            palm_center=groups[0][0].mean(axis=0),
+            palm_center=prx["pos"][: start[0]].mean(axis=0),
             finger_X_j1=arr(np.stack([c["X_j1"] for c in chains]), wp.transform),
             finger_axis_j1=arr(np.stack([c["axis1"] for c in chains]), wp.vec3),
             finger_X_j2=arr(np.stack([c["X_j2"] for c in chains]), wp.transform),
@@ -242,17 +221,17 @@ class HandModel:
             finger_s_max=arr(s_max, float),
             finger_s_threshold=arr(s_max, float),
             finger_reach=arr([reach[start[f] : start[f + 1]].max() for f in range(5)], float),
-            proxy_pos=arr(pos, wp.vec3),
-            proxy_normal=arr(normal, wp.vec3),
-            proxy_link=arr(link, wp.int32),
-            proxy_finger=arr(finger, wp.int32),
-            proxy_region=arr(region, wp.int32),
-            finger_proxy_start=arr(np.array(start, np.int32), wp.int32),
+            proxy_pos=arr(prx["pos"], wp.vec3),
+            proxy_normal=arr(prx["normal"], wp.vec3),
+            proxy_link=arr(prx["link"], wp.int32),
+            proxy_finger=arr(prx["finger"], wp.int32),
+            proxy_region=arr(prx["region"], wp.int32),
+            finger_proxy_start=arr(start, wp.int32),
             fsr_names=tuple(f"fsr{k}" for k in range(NUM_FSR)),
             fsr_finger=arr(fsr["finger"], wp.int32),
             fsr_link_X=arr(fsr["X"], wp.transform),
-            fsr_normal=arr(fsr_normal, wp.vec3),
-            fsr_region=arr(fsr_region, wp.int32),
+            fsr_normal=arr(prx["fsr_normal"], wp.vec3),
+            fsr_region=arr(prx["fsr_region"], wp.int32),
         )
 
     @property
@@ -322,7 +301,8 @@ class HandModel:
     def finger_joints(self, s: np.ndarray) -> dict[str, np.ndarray]:
         """URDF joint angles {"thumb_q1": (W,), ..., "pinky_q2": (W,)} [rad] for bends s (W, 5)."""
         s = np.asarray(s, dtype=np.float64).reshape(-1, 5)
-        o1, r1, o2, r2 = (a.numpy().astype(np.float64) for a in (self.finger_j1_offset, self.finger_j1_rate, self.finger_j2_offset, self.finger_j2_rate))
+        arrays = (self.finger_j1_offset, self.finger_j1_rate, self.finger_j2_offset, self.finger_j2_rate)
+        o1, r1, o2, r2 = (a.numpy().astype(np.float64) for a in arrays)
         joints = {}
         for f, name in enumerate(URDF_FINGERS):
             joints[f"{name}_q1"] = o1[f] + r1[f] * s[:, f]
@@ -365,7 +345,9 @@ def _finger_chain(builder, bodies, joint_of, name: str) -> dict:
     """Joint frames, axes, limits and mimic (offset, multiplier) of one finger's 2 joints."""
     for link in ("L1", "L2"):
         if f"{name}_{link}" not in bodies:
-            raise InputError(f"hand URDF has no link {name}_{link}: use an Ability Hand URDF with the reference's link names")
+            raise InputError(
+                f"hand URDF has no link {name}_{link}: use an Ability Hand URDF with the reference's link names"
+            )
     chain = {"l1": bodies[f"{name}_L1"], "l2": bodies[f"{name}_L2"]}
     for k, body in ((1, chain["l1"]), (2, chain["l2"])):
         j = joint_of[body]
@@ -373,7 +355,9 @@ def _finger_chain(builder, bodies, joint_of, name: str) -> dict:
             raise InputError(f"hand URDF joint {_label(builder.joint_label[j])} is not revolute: fix the URDF")
         X_c = np.asarray(builder.joint_X_c[j])
         if not np.allclose(X_c, [0, 0, 0, 0, 0, 0, 1], atol=1e-7):
-            raise InputError(f"hand URDF joint {_label(builder.joint_label[j])} has a child offset: use URDF joint frames")
+            raise InputError(
+                f"hand URDF joint {_label(builder.joint_label[j])} has a child offset: use URDF joint frames"
+            )
         d = builder.joint_qd_start[j]
         chain[f"X_j{k}"] = np.asarray(builder.joint_X_p[j], dtype=np.float64)
         chain[f"axis{k}"] = np.asarray(builder.joint_axis[d], dtype=np.float64)
@@ -406,7 +390,8 @@ def _collision_shapes(builder) -> dict[int, list[tuple]]:
         if not builder.shape_flags[i] & newton.ShapeFlags.COLLIDE_SHAPES:
             continue
         rot, t = _np_transform(builder.shape_transform[i])
-        shape = (builder.shape_type[i], np.asarray(builder.shape_scale[i], dtype=np.float64), rot, t, builder.shape_source[i])
+        scale = np.asarray(builder.shape_scale[i], dtype=np.float64)
+        shape = (builder.shape_type[i], scale, rot, t, builder.shape_source[i])
         shapes.setdefault(builder.shape_body[i], []).append(shape)
     return shapes
 
@@ -485,12 +470,15 @@ def _sample_shape(shape, spacing: float, seed: int) -> tuple[np.ndarray, np.ndar
                 parts.append((cap_p + [0.0, 0.0, z], cap_n))
         p, n = (np.concatenate(x) for x in zip(*parts))
     elif geo == newton.GeoType.MESH:
-        mesh = trimesh.Trimesh(np.asarray(source.vertices) * scale, np.asarray(source.indices).reshape(-1, 3), process=True)
+        faces = np.asarray(source.indices).reshape(-1, 3)
+        mesh = trimesh.Trimesh(np.asarray(source.vertices) * scale, faces, process=True)
         count = max(1, round(mesh.area / spacing**2))
         p, face = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
         n = mesh.face_normals[face]
     else:
-        raise InputError(f"hand collision shape type {geo} is not supported: use boxes, spheres, cylinders, capsules or meshes")
+        raise InputError(
+            f"hand collision shape type {geo} is not supported: use boxes, spheres, cylinders, capsules or meshes"
+        )
     return p @ rot.T + t, n @ rot.T
 
 
@@ -530,6 +518,42 @@ def _sample_link(shapes: list, spacing: float, seed: int) -> tuple[np.ndarray, n
     return np.concatenate(pos), np.concatenate(normal)
 
 
+def _proxies(shapes, names, palm_body, chains, fsr, spacings, seed) -> dict:
+    """Proxies of the palm, then of each finger's link 1 and link 2, with the FSR regions.
+
+    Returns a dict of NumPy arrays: pos, normal (P, 3) link frame; link, finger, region (P,)
+    int32; start (6,) int32; fsr_normal (30, 3) link-2 frame; fsr_region (30,) int32.
+    """
+    spacing_palm, spacing_link1, spacing_link2 = spacings
+    parts = [(palm_body, 0, -1, spacing_palm)]
+    for f, c in enumerate(chains):
+        parts += [(c["l1"], 1, f, spacing_link1), (c["l2"], 2, f, spacing_link2)]
+    out = {key: [] for key in ("pos", "normal", "link", "finger", "region")}
+    start = []
+    fsr_normal, fsr_region = np.zeros((NUM_FSR, 3)), np.zeros(NUM_FSR, np.int32)
+    for body, link, f, spacing in parts:
+        p, n = _sample_link(shapes.get(body, []), spacing, seed)
+        if len(p) == 0:
+            raise InputError(f"hand URDF link {names[body]} has no collision geometry: add one")
+        region = np.full(len(p), -1, np.int32)
+        if link == 1:
+            start.append(sum(len(x) for x in out["pos"]))
+        if link == 2:
+            ids = np.flatnonzero(fsr["finger"] == f)
+            fsr_normal[ids], fsr_region[ids] = _fsr_regions(fsr["pos"][ids], fsr["rot"][ids], chains[f]["axis2"])
+            spots = _fsr_spots(fsr["pos"][ids], fsr_normal[ids], _sample_link(shapes[body], 0.001, seed))
+            region = _partition(p, n, fsr["pos"][ids], spots, fsr_normal[ids], fsr_region[ids])
+        for key, value in (("pos", p), ("normal", n), ("link", np.full(len(p), link)), ("finger", np.full(len(p), f))):
+            out[key].append(value)
+        out["region"].append(region)
+    out = {key: np.concatenate(value) for key, value in out.items()}
+    for key in ("link", "finger", "region"):
+        out[key] = out[key].astype(np.int32)
+    out["start"] = np.array(start + [len(out["pos"])], np.int32)
+    out["fsr_normal"], out["fsr_region"] = fsr_normal, fsr_region
+    return out
+
+
 def _fsrs(builder, bodies, joint_of, chains) -> dict:
     """The 30 FSR frames: finger (30,), transform in link 2 (30, 7), rotation (30, 3, 3), position (30, 3)."""
     l2_finger = {c["l2"]: f for f, c in enumerate(chains)}
@@ -537,7 +561,9 @@ def _fsrs(builder, bodies, joint_of, chains) -> dict:
     for k in range(NUM_FSR):
         body = bodies.get(f"fsr{k}")
         if body is None:
-            raise InputError(f"hand URDF has no link fsr{k}: use an Ability Hand URDF with the reference's 30 FSR frames")
+            raise InputError(
+                f"hand URDF has no link fsr{k}: use an Ability Hand URDF with the reference's 30 FSR frames"
+            )
         j = joint_of[body]
         parent = builder.joint_parent[j]
         if builder.joint_type[j] != newton.JointType.FIXED or parent not in l2_finger:
@@ -552,10 +578,11 @@ def _fsr_regions(pos, rot, axis2) -> tuple[np.ndarray, np.ndarray]:
     in link 2) from their frames.
 
     The outward normal is the FSR frame's +z axis (the reference's convention; of the frame's
-    six axis directions it is the one whose ray leaves the reference hull soonest). Tip: the normal most along the fingertip's
-    long axis (link-2 origin to the FSRs' centroid); bottom: of the others, the normal most
-    perpendicular to the flexion axis; the rest are sides, right when the normal points along
-    long axis x bottom normal (the right as seen facing the pad with the tip up), else left.
+    six axis directions it is the one whose ray leaves the reference hull soonest). Tip: the
+    normal most along the fingertip's long axis (link-2 origin to the FSRs' centroid); bottom: of
+    the others, the normal most perpendicular to the flexion axis; the rest are sides, right
+    when the normal points along long axis x bottom normal (the right as seen facing the pad
+    with the tip up), else left.
     """
     normals = rot[:, :, 2]
     u = pos.mean(axis=0)
@@ -571,7 +598,9 @@ def _fsr_regions(pos, rot, axis2) -> tuple[np.ndarray, np.ndarray]:
         if k != bottom:
             region[k] = 3 if normals[k] @ right > 0.0 else 2
     if sorted(set(region.tolist())) != [0, 1, 2, 3]:
-        raise InputError("hand URDF FSR frames do not form the tip/bottom/left/right regions: check the FSR orientations")
+        raise InputError(
+            "hand URDF FSR frames do not form the tip/bottom/left/right regions: check the FSR orientations"
+        )
     return normals, region
 
 
