@@ -132,8 +132,8 @@ def _trilinear_grad(a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
 
 @wp.func
 def _corner_bounds(a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
-    """Lower and upper bounds on |distance| at the point: |d| is 1-Lipschitz, so
-    |d(c)| - |p - c| <= |d(p)| <= |d(c)| + |p - c| for every corner c."""
+    """Interval (lower, upper) holding the signed distance at the point: d is 1-Lipschitz, so
+    d(c) - |p - c| <= d(p) <= d(c) + |p - c| for every corner c of its cell."""
     lower = float(-1.0e30)
     upper = float(1.0e30)
     for corner in range(8):
@@ -144,8 +144,8 @@ def _corner_bounds(a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
         if ci == 1:
             value = b[corner & 3]
         r = h * wp.length(wp.vec3(f[0] - float(ci), f[1] - float(cj), f[2] - float(ck)))
-        lower = wp.max(lower, wp.abs(value) - r)
-        upper = wp.min(upper, wp.abs(value) + r)
+        lower = wp.max(lower, value - r)
+        upper = wp.min(upper, value + r)
     return lower, upper
 
 
@@ -155,9 +155,27 @@ def _needs_exact(sdf: ObjectSDFData, d: float, a: wp.vec4, b: wp.vec4, f: wp.vec
     if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:
         return 0, 0.0
     lower, upper = _corner_bounds(a, b, f, h)
-    if lower >= sdf.band:
+    if lower >= sdf.band or upper <= -sdf.band:
         return 0, 0.0
-    return 1, upper + 1.0e-5
+    return 1, wp.max(wp.abs(lower), wp.abs(upper)) + 1.0e-5
+
+
+@wp.func
+def object_distance_bounds(sdf: ObjectSDFData, obj: int, p: wp.vec3):
+    """Grid-only interval (lower, upper), metres, holding the exact signed distance of p (object
+    frame) to object ``obj`` (up to float32 rounding). Never queries the mesh: a cheap,
+    conservative test for broad phases (e.g. skip a proxy group while lower > its radius + margin).
+
+    From the cell's corners (see ``_corner_bounds``); outside the grid box, the clamp's interval
+    widened by the distance e to the box, and lower >= e since the mesh lies inside the box.
+    """
+    base, si, sj, f, h, e = _grid_cell(sdf, obj, p)
+    a, b = _cell_corners(sdf.grid, base, si, sj)
+    lower, upper = _corner_bounds(a, b, f, h)
+    de = wp.length(e)
+    if de != 0.0:
+        return wp.max(lower - de, de), upper + de
+    return lower, upper
 
 
 @wp.func
@@ -271,6 +289,27 @@ def _query_distance_grad_kernel(
     grad_out[n] = g
 
 
+@wp.kernel
+def _query_distance_bounds_kernel(
+    # model
+    sdf: ObjectSDFData,
+    # data in
+    object_index_in: wp.array(dtype=wp.int32),
+    points_in: wp.array(dtype=wp.vec3),
+    # data out
+    lower_out: wp.array(dtype=wp.float32),
+    upper_out: wp.array(dtype=wp.float32),
+):
+    """object_distance_bounds for each point: lower_out, upper_out (N,) float32, metres.
+
+    object_index_in: (N,) int32 in [0, O); points_in: (N,) vec3, object frame, metres.
+    """
+    n = wp.tid()
+    lower, upper = object_distance_bounds(sdf, object_index_in[n], points_in[n])
+    lower_out[n] = lower
+    upper_out[n] = upper
+
+
 def bake_grid(mesh: wp.Mesh, origin, spacing: float, dims, max_dist: float) -> wp.array:
     """Launch ``_bake_grid_kernel`` on the mesh's device; returns the (nx, ny, nz) float32 grid.
 
@@ -313,3 +352,17 @@ def query_distance_grad(sdf: ObjectSDFData, object_index: wp.array, points: wp.a
         device=points.device,
     )
     return distance, grad
+
+
+def query_distance_bounds(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> tuple[wp.array, wp.array]:
+    """Launch ``_query_distance_bounds_kernel``; returns lower (N,) and upper (N,) float32 bounds."""
+    lower = wp.empty(points.shape[0], dtype=wp.float32, device=points.device)
+    upper = wp.empty(points.shape[0], dtype=wp.float32, device=points.device)
+    wp.launch(
+        _query_distance_bounds_kernel,
+        dim=points.shape[0],
+        inputs=[sdf, object_index, points],
+        outputs=[lower, upper],
+        device=points.device,
+    )
+    return lower, upper

@@ -17,6 +17,11 @@ def _cache(tmp_path, monkeypatch):
     monkeypatch.setenv(sdf.CACHE_ENV, str(tmp_path / "cache"))
 
 
+def _wp_inputs(points, device, index=0):
+    points = wp.array(np.asarray(points, dtype=np.float32), dtype=wp.vec3, device=device)
+    return wp.full(points.shape[0], index, dtype=wp.int32, device=device), points
+
+
 def _box_sdf(p, half):
     q = np.abs(p) - half
     return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
@@ -58,6 +63,9 @@ def test_box_matches_analytic_distance(device):
         bound = GRID_ERROR + outside_grid + 1e-6
         assert np.all(np.abs(d - ref) <= bound), name
         assert np.all(d[outside_grid > 0] >= ref[outside_grid > 0] - GRID_ERROR), name
+        lower, upper = (b.numpy() for b in sdf_kernels.query_distance_bounds(model.data, *_wp_inputs(p, device)))
+        assert np.all(lower <= ref + 1e-6) and np.all(ref <= upper + 1e-6), name
+        assert np.all((upper - lower)[outside_grid == 0] <= 2 * GRID_ERROR + 1e-6), name
     assert name == "far" and np.all(outside_grid > 0)
 
 
@@ -142,6 +150,8 @@ def test_ycb_mesh_matches_reference_near_surface(device):
     assert np.abs(d[exact] - ref[exact]).max() < 2e-4
     clear = np.abs(ref) > 1e-4
     np.testing.assert_array_equal(np.sign(d[clear]), np.sign(ref[clear]))
+    lower, upper = (b.numpy() for b in sdf_kernels.query_distance_bounds(model.data, *_wp_inputs(p, device)))
+    assert np.all(lower <= ref + 1e-6) and np.all(ref <= upper + 1e-6)
     brute = _brute_force_distance(mesh, p[:200])
     np.testing.assert_allclose(np.abs(d[:200]), brute, atol=2e-6)
     np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-4)
