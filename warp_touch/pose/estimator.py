@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +37,7 @@ from warp_touch.kernels import pose_loss, render
 from warp_touch.pose.reconstruct import reconstruct_surface
 
 MIN_POINTS = 8
+MIN_SHARD = 64
 MAX_MESH_EXTENT_M = 2.0
 MIN_MESH_EXTENT_M = 1.0e-3
 
@@ -64,6 +66,7 @@ class PoseConfig:
     image_size: int = 48
     n_surface_samples: int = 1500
     max_rays: int = 256
+    cpu_threads: int = 2
     coarse_points: int = 32
     model_samples: int = 256
     sdf_nodes: int = 48
@@ -284,8 +287,10 @@ def _farthest_points(points, k, rng):
 class _Problem:
     """The Warp arrays of one estimate and the batched Levenberg-Marquardt refinement."""
 
-    def __init__(self, model, config, points, normals, free, rays, device):
+    def __init__(self, model, config, points, normals, free, rays, device, pool=None):
         self.model, self.config, self.device = model, config, device
+        self.pool = pool
+        self.threads = config.cpu_threads if device.is_cpu and pool is not None else 1
         self.pivot = points.mean(axis=0)
         vec3 = lambda a: wp.array(np.asarray(a, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
         self.points_all, self.normals_all = vec3(points), vec3(normals)
@@ -311,15 +316,24 @@ class _Problem:
             c.weight_depth / max(n_rays, 1),
         )
         sigma = (stage.sigma_point, stage.sigma_normal, c.sigma_free, c.sigma_depth)
-        loss = wp.zeros((h, pose_loss.NUM_TERMS), dtype=float, device=self.device)
-        grad = wp.zeros((h, pose_loss.NUM_TERMS), dtype=wp.spatial_vector, device=self.device)
-        jtj = wp.zeros(h, dtype=wp.spatial_matrix, device=self.device)
-        pose_loss.pose_system(
-            m.mesh, m.sdf, m.sdf_normal, m.lower, m.cell, stage.exact, c.exact_max_dist,
-            to_transforms(rot, trans, self.device), self.pivot, pts, nrm, self.free, rays[0], rays[1],
-            sigma, weight, loss, grad, jtj, device=self.device,
-        )
-        return loss.numpy().astype(np.float64), grad.numpy().astype(np.float64), jtj.numpy().astype(np.float64)
+
+        def launch(part):
+            r, t = part
+            loss = wp.zeros((len(r), pose_loss.NUM_TERMS), dtype=float, device=self.device)
+            grad = wp.zeros((len(r), pose_loss.NUM_TERMS), dtype=wp.spatial_vector, device=self.device)
+            jtj = wp.zeros(len(r), dtype=wp.spatial_matrix, device=self.device)
+            pose_loss.pose_system(
+                m.mesh, m.sdf, m.sdf_normal, m.lower, m.cell, stage.exact, c.exact_max_dist,
+                to_transforms(r, t, self.device), self.pivot, pts, nrm, self.free, rays[0], rays[1],
+                sigma, weight, loss, grad, jtj, device=self.device,
+            )
+            return loss.numpy(), grad.numpy(), jtj.numpy()
+
+        # a CPU launch runs on one thread and releases the GIL: shard large batches over threads
+        shards = self.threads if h >= MIN_SHARD * self.threads else 1
+        parts = list(zip(np.array_split(rot, shards), np.array_split(trans, shards)))
+        results = list(self.pool.map(launch, parts)) if shards > 1 else [launch(parts[0])]
+        return tuple(np.concatenate([res[k] for res in results]).astype(np.float64) for k in range(3))
 
     def refine(self, rot, trans, stage):
         """``stage.iterations`` damped Gauss-Newton steps on every hypothesis; returns rot, trans, loss (H, 4)."""
@@ -418,6 +432,34 @@ def _observed_rays(surface, viewpoint_origin, config, device):
     return origins, targets
 
 
+def _search(problem, model, config, points, normals, seed):
+    """Rotation-grid hypotheses refined stage by stage; returns ranked poses (K, 4, 4), scores (K,), best terms (4,)."""
+    rot = rotation_grid(config.grid_viewpoints, config.grid_inplane, seed)
+    rot, trans = _hypotheses(rot, model, points, normals, config.anchors, np.random.default_rng(seed))
+    *search, final = config.stages
+    loss = None
+    for stage in search:
+        if loss is not None:
+            order = distinct_best(rot, trans, loss.sum(axis=1), stage.keep, np.radians(config.distinct_deg), config.distinct_m)
+            rot, trans = rot[order], trans[order]
+        rot, trans, loss = problem.refine(rot, trans, stage)
+
+    # refine the best further; rank it among the other finalists under the final stage's loss
+    best = int(np.argmin(loss.sum(axis=1)))
+    rot_best, trans_best, loss_best = problem.refine(rot[best : best + 1], trans[best : best + 1], final)
+    others = np.delete(np.arange(len(rot)), best)
+    loss_others = problem.evaluate(rot[others], trans[others], final)[0]
+    rot_all = np.concatenate([rot_best, rot[others]])
+    trans_all = np.concatenate([trans_best, trans[others]])
+    terms = np.concatenate([loss_best, loss_others])
+    total = terms.sum(axis=1)
+    order = np.argsort(total, kind="stable")
+    poses = np.tile(np.eye(4), (len(order), 1, 1))
+    poses[:, :3, :3], poses[:, :3, 3] = rot_all[order], trans_all[order]
+    scores = np.exp(-total[order])
+    return poses, scores, terms[order[0]]
+
+
 def default_viewpoint(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """A viewpoint on the side the normals face, 4 cloud radii (at least 0.3 m) from the centre."""
     centre = points.mean(axis=0)
@@ -475,36 +517,13 @@ def estimate(
 
     surface = reconstruct_surface(points, normals, config.n_surface_samples, seed)
     rays = _observed_rays(surface, viewpoint_origin, config, device)
-    problem = _Problem(model, config, points, normals, free, rays, device)
-
-    rot = rotation_grid(config.grid_viewpoints, config.grid_inplane, seed)
-    rot, trans = _hypotheses(rot, model, points, normals, config.anchors, np.random.default_rng(seed))
-    *search, final = config.stages
-    loss = None
-    for stage in search:
-        if loss is not None:
-            order = distinct_best(rot, trans, loss.sum(axis=1), stage.keep, np.radians(config.distinct_deg), config.distinct_m)
-            rot, trans = rot[order], trans[order]
-        rot, trans, loss = problem.refine(rot, trans, stage)
-
-    # refine the best further; rank it among the other finalists under the final stage's loss
-    best = int(np.argmin(loss.sum(axis=1)))
-    rot_best, trans_best, loss_best = problem.refine(rot[best : best + 1], trans[best : best + 1], final)
-    others = np.delete(np.arange(len(rot)), best)
-    loss_others = problem.evaluate(rot[others], trans[others], final)[0]
-    rot_all = np.concatenate([rot_best, rot[others]])
-    trans_all = np.concatenate([trans_best, trans[others]])
-    terms = np.concatenate([loss_best, loss_others])
-    total = terms.sum(axis=1)
-    order = np.argsort(total, kind="stable")
-    poses = np.tile(np.eye(4), (len(order), 1, 1))
-    poses[:, :3, :3], poses[:, :3, 3] = rot_all[order], trans_all[order]
-    scores = np.exp(-total[order])
-    best_terms = terms[order[0]]
+    with ThreadPoolExecutor(max_workers=config.cpu_threads) as pool:
+        problem = _Problem(model, config, points, normals, free, rays, device, pool)
+        poses, scores, best_terms = _search(problem, model, config, points, normals, seed)
     return PoseEstimate(
         pose=poses[0],
         score=float(scores[0]),
-        ranked=[(poses[i], float(scores[i])) for i in range(len(order))],
+        ranked=[(p, float(sc)) for p, sc in zip(poses, scores)],
         time_s=time.perf_counter() - start,
         loss_terms=dict(zip(("point", "normal", "free", "depth"), map(float, best_terms))),
         surface=surface.method,
