@@ -80,7 +80,7 @@ class PoseConfig:
     weight_point: float = 1.0
     weight_normal: float = 0.3
     weight_free: float = 1.0
-    weight_depth: float = 0.3
+    weight_depth: float = 0.1
     stages: tuple = field(
         default_factory=lambda: (
             Stage(keep=0, iterations=3, sigma_point=0.010, sigma_normal=0.5, exact=False, all_points=False),
