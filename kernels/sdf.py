@@ -25,10 +25,11 @@ Query (``object_distance``):
   result is an exact ``wp.mesh_query_point_sign_normal`` query searched up to the upper bound.
   The value jumps by at most the grid error at that switch.
 
-Signs: the grid is baked with the generalised winding number (robust, also for open meshes); the
-exact query takes the sign from the angle-weighted normal of the closest feature, which is
-reliable near a closed surface (not near the rim of a hole in an open mesh). The winding-number
-query is kept out of ``object_distance``: its inlined code made the grid-only path 2.5x slower.
+Signs: the grid's are robust (see ``warp_touch.sdf.bake_grid``: normal test, winding number where
+a node breaks the Lipschitz property, winding number throughout for open meshes); the exact
+query takes the sign from the angle-weighted normal of the closest feature, which is reliable
+near a closed surface (not near the rim of a hole in an open mesh). The winding-number query is
+kept out of ``object_distance``: its inlined code made the grid-only path 2.5x slower.
 """
 
 import warp as wp
@@ -226,27 +227,43 @@ def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
 def _bake_grid_kernel(
     # model
     mesh_id: wp.uint64,
-    origin: wp.vec3,
-    spacing: float,
     max_dist: float,
+    # data in
+    nodes_in: wp.array(dtype=wp.vec3),
     # data out
-    values_out: wp.array3d(dtype=wp.float32),
+    values_out: wp.array(dtype=wp.float32),
 ):
-    """Exact signed distance at every grid node, signed by the winding number.
+    """Exact signed distance at grid nodes, signed by the angle-weighted normal test.
 
-    The winding number (mesh built with ``support_winding_number=True``) is used even for closed
-    meshes: the normal test returns the wrong sign where opposite faces are equidistant within
-    its tolerance, which happens on the symmetry planes of primitives, where grid nodes lie.
-    values_out: (nx, ny, nz) float32, metres; node (i, j, k) at origin + spacing * (i, j, k).
-    max_dist bounds the search (metres); nodes with no surface within it get +max_dist.
+    nodes_in: (N,) vec3 node positions, object frame, metres; values_out: (N,) float32, metres,
+    negative inside; max_dist bounds the search (metres), nodes with no surface within it get
+    +max_dist.
     """
-    i, j, k = wp.tid()
-    p = origin + spacing * wp.vec3(float(i), float(j), float(k))
+    n = wp.tid()
+    found, d, g = mesh_signed_distance(mesh_id, nodes_in[n], max_dist)
+    values_out[n] = d
+
+
+@wp.kernel
+def _bake_grid_winding_kernel(
+    # model
+    mesh_id: wp.uint64,
+    max_dist: float,
+    # data in
+    nodes_in: wp.array(dtype=wp.vec3),
+    # data out
+    values_out: wp.array(dtype=wp.float32),
+):
+    """As ``_bake_grid_kernel``, signed by the generalised winding number (threshold 0.5): robust
+    for open meshes and ties; the mesh needs ``support_winding_number=True``. (Node positions
+    come in an array: computing them in the kernel made this query 5x slower on CPU.)"""
+    n = wp.tid()
+    p = nodes_in[n]
     q = wp.mesh_query_point_sign_winding_number(mesh_id, p, max_dist, 2.0, 0.5)
     d = max_dist
     if q.result:
         d = q.sign * wp.length(p - wp.mesh_eval_position(mesh_id, q.face, q.u, q.v))
-    values_out[i, j, k] = d
+    values_out[n] = d
 
 
 @wp.kernel
@@ -310,16 +327,14 @@ def _query_distance_bounds_kernel(
     upper_out[n] = upper
 
 
-def bake_grid(mesh: wp.Mesh, origin, spacing: float, dims, max_dist: float) -> wp.array:
-    """Launch ``_bake_grid_kernel`` on the mesh's device; returns the (nx, ny, nz) float32 grid.
-
-    ``mesh`` must have been built with ``support_winding_number=True``.
-    """
-    values = wp.empty(tuple(int(n) for n in dims), dtype=wp.float32, device=mesh.device)
+def bake_grid(mesh: wp.Mesh, nodes: wp.array, max_dist: float, winding: bool = False) -> wp.array:
+    """Launch ``_bake_grid_kernel`` (or ``_bake_grid_winding_kernel``) on the mesh's device;
+    returns the (N,) float32 values at nodes (N,) vec3."""
+    values = wp.empty(nodes.shape[0], dtype=wp.float32, device=mesh.device)
     wp.launch(
-        _bake_grid_kernel,
-        dim=values.shape,
-        inputs=[mesh.id, wp.vec3(*origin), float(spacing), float(max_dist)],
+        _bake_grid_winding_kernel if winding else _bake_grid_kernel,
+        dim=nodes.shape[0],
+        inputs=[mesh.id, float(max_dist), nodes],
         outputs=[values],
         device=mesh.device,
     )

@@ -157,6 +157,26 @@ def test_ycb_mesh_matches_reference_near_surface(device):
     np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-4)
 
 
+@pytest.mark.parametrize("name", ["box", "035_power_drill"])
+def test_baked_signs_match_winding_number(name, device):
+    """The fast normal test gets some node signs wrong on both meshes; the Lipschitz repair must
+    leave exactly the winding number's signs."""
+    mesh = objects.load_object(name, ycb_root=require_shared(YCB_DEV))
+    wp_mesh = sdf.make_wp_mesh(mesh, device)
+    origin, step, dims = sdf.grid_layout(mesh, 0.004)
+    axes = [origin[a] + step * np.arange(dims[a]) for a in range(3)]
+    nodes = wp.array(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3), dtype=wp.vec3, device=device)
+    max_dist = 1.0
+    normal = sdf_kernels.bake_grid(wp_mesh, nodes, max_dist).numpy()
+    winding = sdf_kernels.bake_grid(wp_mesh, nodes, max_dist, winding=True).numpy()
+    clear = np.abs(winding) > 1e-5
+    assert np.any(np.sign(normal[clear]) != np.sign(winding[clear]))
+    np.testing.assert_allclose(np.abs(normal), np.abs(winding), atol=1e-6)
+    baked = sdf.bake_grid(mesh, 0.004, device=device, cache=False).values.reshape(-1)
+    np.testing.assert_array_equal(np.sign(baked[clear]), np.sign(winding[clear]))
+    np.testing.assert_allclose(baked, winding, atol=1e-6)
+
+
 def test_several_objects_by_index(device):
     box = objects.make_primitive("cuboid", (0.05, 0.07, 0.09))
     ball = objects.make_primitive("sphere", 0.03)

@@ -35,7 +35,7 @@ DEFAULT_PADDING = 0.03
 DEFAULT_BAND = 0.003
 MAX_NODES_PER_AXIS = 256
 CACHE_ENV = "WARP_TOUCH_CACHE"
-_CACHE_FORMAT = 3
+_CACHE_FORMAT = 5
 
 
 def cache_dir() -> Path:
@@ -106,6 +106,24 @@ def _read_cached(path: Path) -> SDFGrid | None:
         return None
 
 
+def _lipschitz_violations(values: np.ndarray, spacing: float) -> np.ndarray:
+    """(nx, ny, nz) bool: nodes whose value differs from a neighbour's by more than the spacing.
+
+    A signed distance is 1-Lipschitz, so exact node values never do that; a wrong sign does.
+    """
+    tol = spacing * (1.0 + 1e-4) + 1e-6
+    bad = np.zeros(values.shape, dtype=bool)
+    for axis in range(3):
+        jump = np.abs(np.diff(values, axis=axis)) > tol
+        lower = [slice(None)] * 3
+        upper = [slice(None)] * 3
+        lower[axis] = slice(None, -1)
+        upper[axis] = slice(1, None)
+        bad[tuple(lower)] |= jump
+        bad[tuple(upper)] |= jump
+    return bad
+
+
 def bake_grid(
     mesh: ObjectMesh,
     spacing: float = DEFAULT_SPACING,
@@ -116,8 +134,13 @@ def bake_grid(
 ) -> SDFGrid:
     """Bake (or read from the cache) the signed-distance grid of one mesh.
 
-    Every node gets the exact signed distance, signed by the winding number (one mesh query per
-    node, searched up to the grid's diagonal). ``wp_mesh`` reuses an existing ``wp.Mesh`` of this mesh.
+    Every node gets the exact distance (one mesh query per node, searched up to the grid's
+    diagonal). Signs: the angle-weighted normal test, which fails where opposite faces are
+    equidistant within its tolerance (the symmetry planes of a box, where grid nodes lie);
+    nodes that break the 1-Lipschitz property against a neighbour are re-queried with the
+    generalised winding number (robust, but O(faces) per node on meshes of few large triangles)
+    until none is left. Open meshes use the winding number everywhere. ``wp_mesh`` reuses an
+    existing ``wp.Mesh`` of this mesh (built with ``support_winding_number=True``).
     """
     path = cache_dir() / f"{grid_key(mesh, spacing, padding)}.npz"
     if cache and path.is_file():
@@ -128,8 +151,22 @@ def bake_grid(
     if wp_mesh is None:
         wp_mesh = make_wp_mesh(mesh, device)
     max_dist = float(step * np.linalg.norm(dims - 1)) + 1e-3
-    values = sdf_kernels.bake_grid(wp_mesh, origin, step, dims, max_dist)
-    grid = SDFGrid(values.numpy(), origin, step)
+    axes = [origin[a] + step * np.arange(dims[a]) for a in range(3)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+
+    def bake(points: np.ndarray, winding: bool) -> np.ndarray:
+        points = wp.array(points, dtype=wp.vec3, device=wp_mesh.device)
+        return sdf_kernels.bake_grid(wp_mesh, points, max_dist, winding).numpy()
+
+    values = bake(nodes, winding=not mesh.watertight)
+    redone = np.zeros(values.size, dtype=bool)
+    while True:
+        suspect = np.flatnonzero(_lipschitz_violations(values.reshape(tuple(dims)), step).reshape(-1) & ~redone)
+        if suspect.size == 0:
+            break
+        values[suspect] = bake(nodes[suspect], winding=True)
+        redone[suspect] = True
+    grid = SDFGrid(values.reshape(tuple(dims)), origin, step)
     if cache:
         try:
             _write_atomic(path, values=grid.values, origin=grid.origin, spacing=np.float64(grid.spacing))
