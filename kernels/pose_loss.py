@@ -25,7 +25,8 @@ Terms (index into the ``(H, NUM_TERMS)`` outputs):
 
 The model's distance comes from a baked signed-distance grid (trilinear; normals from the
 nearest grid node), or, with ``exact`` set, from ``wp.mesh_query_point_sign_normal`` within
-``max_dist`` (the grid is the fallback beyond it). The grid's values are defined at the nodes
+``max_dist`` (the grid is the fallback beyond it); the free-space term always uses the grid.
+The grid's values are defined at the nodes
 ``lower + (i, j, k) * cell``; outside the grid the distance grows by the distance to the grid box.
 """
 

@@ -7,12 +7,14 @@ Pipeline (paper, Sec. Pose Estimation, with our own refinement in place of Found
    start position (``viewpoint_origin``), facing the cloud centre (``kernels/render.py``). Each
    front-most pixel becomes an observed depth ray.
 3. Hypotheses: a rotation grid (``grid_viewpoints`` directions on a Fibonacci sphere x
-   ``grid_inplane`` in-plane angles, rotated by a seeded random rotation), each with a translation
-   that puts the model's explorer-facing side onto the cloud.
+   ``grid_inplane`` in-plane angles, rotated by a seeded random rotation), each with
+   1 + ``anchors`` translations (``_hypotheses``): 42 x 12 x 4 = 2016 by default.
 4. Refine all hypotheses in one batch by damped Gauss-Newton (Levenberg-Marquardt with
    per-hypothesis accept/reject) on an SE(3) twist, with analytic Jacobians
-   (``kernels/pose_loss.py``): coarse stages on a baked signed-distance grid, pruning to the best,
-   then the full loss with exact mesh distances and the render-and-compare depth rays.
+   (``kernels/pose_loss.py``): coarse stages on a baked signed-distance grid, pruning to the best
+   distinct hypotheses, then the full loss with exact mesh distances and the render-and-compare
+   depth rays. On the CPU a large batch is split over ``cpu_threads`` threads (one Warp launch
+   runs on one thread); the split does not change any hypothesis's arithmetic.
 5. Select the lowest loss, refine it further, return it with a ranked list.
 
 Poses are 4x4 object-to-world matrices (float64) at this interface; Warp transforms (quaternion
@@ -44,7 +46,14 @@ MIN_MESH_EXTENT_M = 1.0e-3
 
 @dataclass(frozen=True)
 class Stage:
-    """One refinement stage: how many hypotheses enter, iterations, residual scales, which model."""
+    """One refinement stage.
+
+    keep: number of best distinct hypotheses entering the stage (ignored for the first stage);
+    iterations: Gauss-Newton steps; sigma_point: scale of the point residuals, metres;
+    sigma_normal: scale of the normal residuals; exact: exact mesh distances and the depth rays
+    (else the baked grid, no rays); all_points: every contact (else the farthest-point subset of
+    ``PoseConfig.coarse_points``).
+    """
 
     keep: int
     iterations: int
@@ -65,9 +74,9 @@ class PoseConfig:
     view_spread_deg: float = 25.0
     image_size: int = 48
     n_surface_samples: int = 1500
-    max_rays: int = 256
+    max_rays: int = 128
     cpu_threads: int = 2
-    coarse_points: int = 32
+    coarse_points: int = 24
     model_samples: int = 256
     sdf_nodes: int = 48
     sdf_margin: float = 0.03
@@ -269,7 +278,7 @@ def to_transforms(rot: np.ndarray, trans: np.ndarray, device=None) -> wp.array:
 def apply_twist(rot, trans, xi, pivot):
     """Left twist update about a world pivot: R' = Rot(w) R, t' = c + Rot(w) (t - c) + v; xi (H, 6) = (v, w)."""
     dr = Rotation.from_rotvec(xi[:, 3:]).as_matrix()
-    return np.einsum("hij,hjk->hik", dr, rot), pivot + np.einsum("hij,hj->hi", dr, trans - pivot) + xi[:, :3]
+    return dr @ rot, pivot + (dr @ (trans - pivot)[:, :, None])[:, :, 0] + xi[:, :3]
 
 
 def _farthest_points(points, k, rng):
@@ -361,17 +370,21 @@ def distinct_best(rot, trans, loss, keep: int, min_angle: float, min_dist: float
     A hypothesis is a duplicate of an accepted one when both its rotation differs by less than
     ``min_angle`` radians and its translation by less than ``min_dist`` metres.
     """
-    accepted: list[int] = []
-    for i in np.argsort(loss, kind="stable"):
-        if accepted:
-            cos = (np.einsum("hij,ij->h", rot[accepted], rot[i]) - 1.0) / 2.0
-            near = (cos > np.cos(min_angle)) & (np.linalg.norm(trans[accepted] - trans[i], axis=1) < min_dist)
-            if near.any():
-                continue
-        accepted.append(int(i))
-        if len(accepted) == keep:
+    order = np.argsort(loss, kind="stable")
+    quat = Rotation.from_matrix(rot[order]).as_quat()
+    t = trans[order]
+    cos_half = np.cos(0.5 * min_angle)
+    accepted = np.zeros(keep, dtype=np.int64)
+    count = 0
+    for i in range(len(order)):
+        a = accepted[:count]
+        if count and np.any((np.abs(quat[a] @ quat[i]) > cos_half) & (((t[a] - t[i]) ** 2).sum(axis=1) < min_dist**2)):
+            continue
+        accepted[count] = i
+        count += 1
+        if count == keep:
             break
-    return np.array(accepted)
+    return order[accepted[:count]]
 
 
 def _free_balls(free_space, radius) -> np.ndarray:
@@ -393,8 +406,8 @@ def _hypotheses(rot, model, points, normals, n_anchors, rng):
     mean_n = normals.sum(axis=0)
     mean_n = mean_n / np.linalg.norm(mean_n) if np.linalg.norm(mean_n) > 1e-6 else np.array([0.0, 0.0, 1.0])
     centroid = points.mean(axis=0)
-    samples = np.einsum("hij,sj->hsi", rot, model.samples)
-    cos = np.einsum("hij,sj->hsi", rot, model.sample_normals) @ mean_n
+    samples = model.samples @ rot.transpose(0, 2, 1)
+    cos = (model.sample_normals @ rot.transpose(0, 2, 1)) @ mean_n
     w = (cos > 0.0) + 1e-3
     centre = (samples * w[..., None]).sum(axis=1) / w.sum(axis=1, keepdims=True)
     lateral = centroid - centre
