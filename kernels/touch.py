@@ -16,7 +16,7 @@ import warp as wp
 from warp_touch.kernels.hand import finger_link_transforms
 from warp_touch.kernels.memory import NUM_FINGERS, voxel_clear, voxel_insert
 from warp_touch.kernels.observe import boundary_distance
-from warp_touch.kernels.sdf import ObjectSDFData, object_distance
+from warp_touch.kernels.sdf import ObjectSDFData, object_distance, object_distance_bounds
 
 NUM_REGIONS = wp.constant(4)
 NUM_ACTIONS = wp.constant(12)
@@ -33,22 +33,33 @@ STOP_ITERATIONS = wp.constant(4)
 class HandData:
     """Static hand arrays for the touch kernels (one hand shared by all worlds).
 
-    Proxies are surface samples of the link collision geometry, ordered by group: the palm
-    first, then per finger f its link 1 and link 2; finger f's proxies lie in
-    [finger_start[f], finger_start[f + 1]).
+    Proxies are surface samples of the link collision geometry in two sets, each ordered into
+    small spatial clusters (bounding spheres); a cluster whose sphere is clear of the surface
+    (grid-only distance bound) stands in for its proxies.
+
+    - sweep proxies: all of the hand with the fingers open, in the wrist frame; they check the
+      wrist moves.
+    - bend proxies: the finger proxies that lead while their finger bends (outward normal not
+      facing away from their motion at some bend); only these can make a finger's first
+      contact. Per finger, link 1's clusters, then link 2's.
     """
 
-    proxy_pos: wp.array(dtype=wp.vec3)  # (P,) in the proxy's link frame [m]
+    sweep_pos: wp.array(dtype=wp.vec3)  # (S,) every proxy (palm and fingers) in the wrist frame, fingers open [m]
+    sweep_cluster_start: wp.array(dtype=wp.int32)  # (Ks + 1,) sweep proxies of cluster k in [start[k], start[k + 1])
+    sweep_cluster_center: wp.array(dtype=wp.vec3)  # (Ks,) bounding-sphere centre, wrist frame [m]
+    sweep_cluster_radius: wp.array(dtype=float)  # (Ks,) [m]
+    proxy_pos: wp.array(dtype=wp.vec3)  # (P,) bend proxy in its link frame [m]
     proxy_normal: wp.array(dtype=wp.vec3)  # (P,) outward unit normal, link frame
-    proxy_link: wp.array(dtype=wp.int32)  # (P,) 0 palm (wrist frame), 1 finger link 1, 2 finger link 2
+    proxy_link: wp.array(dtype=wp.int32)  # (P,) 1 finger link 1, 2 finger link 2
     proxy_region: wp.array(dtype=wp.int32)  # (P,) -1 no FSR, 0 tip, 1 bottom, 2 left, 3 right
-    proxy_open: wp.array(dtype=wp.vec3)  # (P,) position in the wrist frame with the fingers open [m]
     proxy_reach: wp.array(dtype=float)  # (P,) bound of |dp/ds| over the finger's range [m/rad]
-    finger_start: wp.array(dtype=wp.int32)  # (6,)
-    group_start: wp.array(dtype=wp.int32)  # (12,) proxies of group g (0 palm, 1 + 2 f + link - 1) in [group_start[g], group_start[g + 1])
-    group_center: wp.array(dtype=wp.vec3)  # (11,) bounding-sphere centre of each group, its link frame [m]
-    group_open_center: wp.array(dtype=wp.vec3)  # (11,) the same centre in the wrist frame, fingers open [m]
-    group_radius: wp.array(dtype=float)  # (11,) bounding-sphere radius [m]
+    finger_start: wp.array(dtype=wp.int32)  # (6,) finger f's bend proxies in [finger_start[f], finger_start[f + 1])
+    cluster_start: wp.array(dtype=wp.int32)  # (K + 1,) bend proxies of cluster k in [cluster_start[k], cluster_start[k + 1])
+    cluster_link: wp.array(dtype=wp.int32)  # (K,) 1 or 2
+    cluster_center: wp.array(dtype=wp.vec3)  # (K,) bounding-sphere centre, link frame [m]
+    cluster_radius: wp.array(dtype=float)  # (K,) [m]
+    cluster_reach: wp.array(dtype=float)  # (K,) max proxy_reach of the cluster [m/rad]
+    finger_cluster_start: wp.array(dtype=wp.int32)  # (6,) finger f's clusters in [start[f], start[f + 1])
     finger_X_j1: wp.array(dtype=wp.transform)  # (5,) joint-1 frame in the wrist frame
     finger_axis_j1: wp.array(dtype=wp.vec3)  # (5,)
     finger_X_j2: wp.array(dtype=wp.transform)  # (5,) joint-2 frame in the link-1 frame
@@ -59,7 +70,6 @@ class HandData:
     finger_j2_rate: wp.array(dtype=float)
     finger_s_open: wp.array(dtype=float)  # (5,) bend with the finger open [rad]
     finger_s_threshold: wp.array(dtype=float)  # (5,) bend threshold [rad]
-    finger_reach: wp.array(dtype=float)  # (5,) max of proxy_reach over the finger [m/rad]
     max_lever: float  # largest distance of an open-hand proxy from the palm centre [m]
     front_extent: float  # farthest reach of the open hand in front of the palm centre (along forward) [m]
     axes: wp.array(dtype=wp.vec3)  # (3,) right, up, forward in the wrist frame
@@ -76,7 +86,9 @@ class TouchParams:
     move_margin: float  # wrist moves keep every proxy this far from the surface [m]
     sweep_resolution: float  # largest proxy displacement between two checked poses of a move [m]
     converge_tol: float  # bend search stops this close above contact_tol [m]
-    probe_step: float  # bend probe ahead where conservative advancement slows down [rad]
+    cluster_refine: float  # bend clusters nearer than this to contact are resolved into their proxies [m]
+    probe_step: float  # first bend probe where conservative advancement slows down [rad]
+    probe_max: float  # longest bend probe [rad]
     max_iterations: int  # conservative-advancement iterations per sweep
     voxel_size: float  # memory voxel edge [m]
     max_rotation: float  # orientation limit relative to the episode start [rad]
@@ -105,14 +117,32 @@ def _interp_pose(X: wp.transform, delta: wp.vec3, axis: wp.vec3, angle: float, p
 
 
 @wp.func
+def _lower_distance(sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, p_world: wp.vec3) -> float:
+    """A cheap lower bound of the signed distance (grid only, no mesh query) [m]."""
+    lower, upper = object_distance_bounds(sdf, obj, wp.transform_point(X_obj_inv, p_world))
+    return lower
+
+
+@wp.func
+def _proxy_distance(sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, p_world: wp.vec3, exact_within: float) -> float:
+    """The signed distance where its grid lower bound is within ``exact_within``, else that
+    lower bound [m]: exact near contact, cheap and conservative elsewhere."""
+    p = wp.transform_point(X_obj_inv, p_world)
+    lower, upper = object_distance_bounds(sdf, obj, p)
+    if lower > exact_within:
+        return lower
+    return object_distance(sdf, obj, p)
+
+
+@wp.func
 def _pose_clear(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X: wp.transform, margin: float) -> bool:
     """True when every proxy of the open hand at wrist pose X is at least ``margin`` from the
-    surface (groups whose bounding sphere clears the margin are skipped)."""
-    for g in range(hand.group_start.shape[0] - 1):
-        c = wp.transform_point(X, hand.group_open_center[g])
-        if _distance(sdf, obj, X_obj_inv, c) - hand.group_radius[g] < margin:
-            for i in range(hand.group_start[g], hand.group_start[g + 1]):
-                if _distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_open[i])) < margin:
+    surface (clusters whose bounding sphere clears the margin are skipped)."""
+    for k in range(hand.sweep_cluster_radius.shape[0]):
+        c = wp.transform_point(X, hand.sweep_cluster_center[k])
+        if _lower_distance(sdf, obj, X_obj_inv, c) - hand.sweep_cluster_radius[k] < margin:
+            for i in range(hand.sweep_cluster_start[k], hand.sweep_cluster_start[k + 1]):
+                if _proxy_distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.sweep_pos[i]), margin) < margin:
                     return False
     return True
 
@@ -154,27 +184,14 @@ def _sweep_wrist(
 
 
 @wp.func
-def _finger_min_distance(
-    hand: HandData,
-    sdf: ObjectSDFData,
-    obj: int,
-    X_obj_inv: wp.transform,
-    X1: wp.transform,
-    X2: wp.transform,
-    f: int,
-    params: TouchParams,
-):
-    """(min gap to the surface over finger f's proxies [m], safe bend step [rad])."""
-    dmin = float(_BIG)
-    step = float(_BIG)
-    for i in range(hand.finger_start[f], hand.finger_start[f + 1]):
-        X = X1
-        if hand.proxy_link[i] == 2:
-            X = X2
-        d = _distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_pos[i]))
-        dmin = wp.min(dmin, d)
-        step = wp.min(step, (d - params.contact_tol) / hand.proxy_reach[i])
-    return dmin, step
+def _finger_proxy_distance(
+    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X1: wp.transform, X2: wp.transform, i: int
+) -> float:
+    """Exact signed distance of proxy i of a finger whose links are at X1, X2 [m]."""
+    X = X1
+    if hand.proxy_link[i] == 2:
+        X = X2
+    return _distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_pos[i]))
 
 
 @wp.func
@@ -188,20 +205,61 @@ def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
 
 @wp.func
 def _finger_gap(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s: float, params: TouchParams):
-    """(min proxy distance to the surface [m], safe bend step [rad]) of finger f at bend s; the
-    links' bounding spheres stand in for the proxies while they are clear of the surface."""
+    """(min proxy distance to the surface [m], safe bend step [rad]) of finger f at bend s.
+
+    A cluster whose sphere is more than ``cluster_refine`` clear of contact contributes its
+    sphere's lower bound and the step its sphere allows; a nearer one its proxies' distances
+    and steps."""
     X1, X2 = _finger_links(hand, X_wrist, f, s)
-    gap = float(_BIG)
-    for link in range(2):
+    near = params.contact_tol + params.cluster_refine
+    exact_within = params.contact_tol + params.converge_tol
+    dmin = float(_BIG)
+    step = float(_BIG)
+    for k in range(hand.finger_cluster_start[f], hand.finger_cluster_start[f + 1]):
         X = X1
-        if link == 1:
+        if hand.cluster_link[k] == 2:
             X = X2
-        g = 1 + 2 * f + link
-        c = wp.transform_point(X, hand.group_center[g])
-        gap = wp.min(gap, _distance(sdf, obj, X_obj_inv, c) - hand.group_radius[g])
-    if gap > params.contact_tol + 4.0 * params.converge_tol:
-        return gap, (gap - params.contact_tol) / hand.finger_reach[f]
-    return _finger_min_distance(hand, sdf, obj, X_obj_inv, X1, X2, f, params)
+        gap = _lower_distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.cluster_center[k])) - hand.cluster_radius[k]
+        if gap > near:
+            dmin = wp.min(dmin, gap)
+            step = wp.min(step, (gap - params.contact_tol) / hand.cluster_reach[k])
+        else:
+            for i in range(hand.cluster_start[k], hand.cluster_start[k + 1]):
+                d = _proxy_distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_pos[i]), exact_within)
+                dmin = wp.min(dmin, d)
+                step = wp.min(step, (d - params.contact_tol) / hand.proxy_reach[i])
+    return dmin, step
+
+
+@wp.func
+def _bracketed_contact(
+    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int,
+    lo: float, g_lo: float, hi: float, g_hi: float, params: TouchParams,
+) -> float:
+    """The bend in [lo, hi] where finger f's gap minus ``contact_tol`` crosses zero (g_lo > 0 >=
+    g_hi), by the Illinois variant of regula falsi; returns the last bend with a positive gap,
+    within ``converge_tol`` of contact or after 12 iterations."""
+    side = int(0)
+    for _it in range(12):
+        mid = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
+        mid = wp.clamp(mid, lo + 0.01 * (hi - lo), hi - 0.01 * (hi - lo))
+        d, _unused = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, params)
+        g = d - params.contact_tol
+        if g > 0.0:
+            lo = mid
+            g_lo = g
+            if g <= params.converge_tol:
+                return lo
+            if side == 1:
+                g_hi = 0.5 * g_hi
+            side = 1
+        else:
+            hi = mid
+            g_hi = g
+            if side == -1:
+                g_lo = 0.5 * g_lo
+            side = -1
+    return lo
 
 
 @wp.func
@@ -217,33 +275,28 @@ def _close_finger(
     """Bend finger f from open until it comes within ``contact_tol`` of the surface or reaches its
     threshold. Returns (bend s [rad], stop reason).
 
-    Conservative advancement (steps that no proxy can cross ``contact_tol`` in); where it slows
-    down below ``probe_step`` (a grazing approach), a probe ``probe_step`` ahead brackets the
-    contact, which bisection then locates to within 2^-16 of the probe step."""
+    Conservative advancement (steps in which no proxy can cross ``contact_tol``); where those
+    steps are shorter than the probe (near contact or a grazing approach), the bend probes ahead
+    instead: a probe that finds contact brackets it for regula falsi, one that does not doubles
+    the next probe, from ``probe_step`` up to ``probe_max``."""
     s = hand.finger_s_open[f]
     s_max = hand.finger_s_threshold[f]
+    probe = params.probe_step
     for _it in range(params.max_iterations):
         d, step = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params)
         if d <= params.contact_tol + params.converge_tol:
             return s, STOP_CONTACT
         if s >= s_max:
             return s_max, STOP_THRESHOLD
-        step = wp.max(step, 0.0)
-        if step < params.probe_step:
-            s_probe = wp.min(s + params.probe_step, s_max)
+        if step >= probe:
+            probe = params.probe_step
+        else:
+            s_probe = wp.min(s + probe, s_max)
             d_probe, _unused = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s_probe, params)
             if d_probe <= params.contact_tol:
-                lo = s
-                hi = s_probe
-                for _b in range(16):
-                    mid = 0.5 * (lo + hi)
-                    d_mid, _unused2 = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, params)
-                    if d_mid > params.contact_tol:
-                        lo = mid
-                    else:
-                        hi = mid
-                return lo, STOP_CONTACT
+                return _bracketed_contact(hand, sdf, obj, X_obj_inv, X_wrist, f, s, d - params.contact_tol, s_probe, d_probe - params.contact_tol, params), STOP_CONTACT
             step = s_probe - s
+            probe = wp.min(2.0 * probe, params.probe_max)
         s = wp.min(s + step, s_max)
     return s, STOP_ITERATIONS
 
@@ -293,10 +346,7 @@ def _touch_finger(
         for i in range(hand.finger_start[f], hand.finger_start[f + 1]):
             r = hand.proxy_region[i]
             if r >= 0:
-                X = X1
-                if hand.proxy_link[i] == 2:
-                    X = X2
-                d = _distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_pos[i]))
+                d = _finger_proxy_distance(hand, sdf, obj, X_obj_inv, X1, X2, i)
                 if d <= params.contact_tol + params.converge_tol and d < best_d[r]:
                     best_d[r] = d
                     best_i[r] = i

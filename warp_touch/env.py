@@ -60,16 +60,24 @@ class TouchConfig:
     """Rotation of one rotation action about the palm centre [rad] (about 5.7 degrees)."""
     contact_tol: float = 0.0015
     """An FSR region fires when a proxy of it comes within this distance of the surface [m]."""
+    exact_band: float = 0.0025
+    """Signed distances within this band of the surface are exact mesh queries, grid
+    interpolation elsewhere [m]; it must exceed ``contact_tol`` and ``move_margin``."""
     move_margin: float = 0.001
     """Wrist moves stop this far from the surface (closest proxy, fingers open) [m]."""
     sweep_resolution: float = 0.004
     """A move is checked at poses at most this far apart in proxy travel [m]."""
     converge_tol: float = 0.0001
     """The finger bend search stops within this distance above ``contact_tol`` [m]."""
+    cluster_refine: float = 0.01
+    """Proxy clusters whose bounding sphere is nearer than this to contact are resolved into
+    their proxies in the bend search (a cost trade-off) [m]."""
     probe_step: float = 0.01
-    """Where the bend search's safe steps fall below this, it probes this far ahead and bisects
-    a bracketed contact [rad] (a surface thinner than the probe's travel, about 1 mm at the
-    fingertip, could be missed)."""
+    """Where the bend search's safe steps fall below the probe, it probes ahead, starting with
+    this [rad], and locates a bracketed contact by regula falsi."""
+    probe_max: float = 0.06
+    """Probes that find nothing double up to this [rad]; a surface thinner than a probe's travel
+    (up to about 8 mm at a fingertip) could be passed over."""
     max_iterations: int = 64
     """Conservative-advancement iterations per sweep (a finger still short of contact then
     stops with reason ``STOP_ITERATIONS``)."""
@@ -158,44 +166,105 @@ class TouchState:
     done: wp.array  # (W,) int32
 
 
-def _hand_data(hand: HandModel, device) -> touch_kernels.HandData:
-    """Pack the hand model into the kernels' struct: proxies reordered into groups (palm, then
-    per finger link 1 and link 2) with their bounding spheres, plus the derived motion bounds."""
+def _split_clusters(points: np.ndarray, max_size: int) -> list[np.ndarray]:
+    """Index sets of at most ``max_size`` points by recursive median splits along the widest axis."""
+    todo, done = [np.arange(len(points))], []
+    while todo:
+        idx = todo.pop()
+        if len(idx) <= max_size:
+            done.append(idx)
+            continue
+        p = points[idx]
+        axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
+        order = idx[np.argsort(p[:, axis], kind="stable")]
+        todo += [order[len(order) // 2:], order[: len(order) // 2]]
+    return done
+
+
+def _clustered(points: np.ndarray, groups: np.ndarray, max_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Order points into clusters of at most ``max_size`` that never mix groups (groups in
+    ascending order). Returns (order, cluster_start)."""
+    clusters = []
+    for g in np.unique(groups):
+        members = np.flatnonzero(groups == g)
+        clusters += [members[c] for c in _split_clusters(points[members], max_size)]
+    sizes = np.array([len(c) for c in clusters])
+    return np.concatenate(clusters), np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
+
+
+def _spheres(points: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding spheres (centre = mean, radius) of the clusters [start[k], start[k + 1])."""
+    centers, radii = [], []
+    for a, b in zip(start[:-1], start[1:]):
+        c = points[a:b].mean(axis=0)
+        centers.append(c)
+        radii.append(np.linalg.norm(points[a:b] - c, axis=1).max())
+    return np.array(centers), np.array(radii)
+
+
+def leading_proxies(hand: HandModel, samples: int = 16, cos_limit: float = -0.3) -> np.ndarray:
+    """(P,) bool: finger proxies whose outward normal n satisfies n . v / |v| > ``cos_limit``
+    for their motion v = dp/ds at some bend of their finger's range (central differences at
+    ``samples`` bends). A proxy that trails at every bend cannot make its finger's first
+    contact on the way in."""
     finger = hand.proxy_finger.numpy()
-    link = hand.proxy_link.numpy()
-    order = np.lexsort((link, finger))  # palm (finger -1) first, then by finger and link
-    finger, link = finger[order], link[order]
-    pos = hand.proxy_pos.numpy()[order]
-    open_pos = hand.proxy_positions_open()[order]  # (P, 3) wrist frame, fingers open
-    reach = hand.proxy_reach()[order]  # (P,) m/rad
-    palm_center = np.asarray(hand.palm_center, dtype=np.float64)
-    group = np.where(finger < 0, 0, 1 + 2 * finger + link - 1)
-    n_groups = 1 + 2 * NUM_FINGERS
-    if np.any(np.bincount(group, minlength=n_groups) == 0):
+    lo, hi = hand.finger_s_min.numpy(), hand.finger_s_threshold.numpy()
+    eps = 1e-3
+    lead = np.zeros(len(finger), dtype=bool)
+    for t in np.linspace(0.0, 1.0, samples):
+        s = lo + t * (hi - lo)
+        ident = (np.zeros((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)))
+        pts, nrm = hand.proxy_points_world(*ident, np.stack([s - eps, s, s + eps]))
+        v = (pts[2] - pts[0]) / (2 * eps)
+        speed = np.linalg.norm(v, axis=1)
+        lead |= (speed > 1e-9) & (np.einsum("ij,ij->i", nrm[1], v) > cos_limit * speed)
+    return lead & (finger >= 0)
+
+
+def _hand_data(hand: HandModel, device, cluster_size: int = 16) -> touch_kernels.HandData:
+    """Pack the hand model into the kernels' struct: the sweep proxies (all, wrist frame, open)
+    and the bend proxies (leading finger proxies, link frames), each ordered into spatial
+    clusters of at most ``cluster_size`` with bounding spheres, plus the derived motion bounds."""
+    finger_all = hand.proxy_finger.numpy()
+    link_all = hand.proxy_link.numpy()
+    open_all = hand.proxy_positions_open()  # (P, 3) wrist frame, fingers open
+    reach_all = np.maximum(hand.proxy_reach(), 1e-4)  # (P,) m/rad
+    group_all = np.where(finger_all < 0, 0, 1 + 2 * finger_all + link_all - 1)
+    if np.any(np.bincount(group_all, minlength=1 + 2 * NUM_FINGERS) == 0):
         raise InputError("hand description: the palm and every finger link need collision geometry")
-    group_start = np.searchsorted(group, np.arange(n_groups + 1)).astype(np.int32)
-    # the mean of a rigid group maps to the mean, so one radius bounds it in both frames
-    center = np.stack([pos[group == g].mean(axis=0) for g in range(n_groups)])
-    open_center = np.stack([open_pos[group == g].mean(axis=0) for g in range(n_groups)])
-    radius = np.array([np.linalg.norm(pos[group == g] - center[g], axis=1).max() for g in range(n_groups)])
-    finger_start = np.searchsorted(finger, np.arange(-1, NUM_FINGERS) + 1).astype(np.int32)
-    finger_reach = np.array([reach[finger == f].max() for f in range(NUM_FINGERS)])
+
+    sweep_order, sweep_start = _clustered(open_all, group_all, cluster_size)
+    sweep_pos = open_all[sweep_order]
+    sweep_center, sweep_radius = _spheres(sweep_pos, sweep_start)
+
+    bend = np.flatnonzero(leading_proxies(hand))
+    local_order, start = _clustered(hand.proxy_pos.numpy()[bend], group_all[bend], cluster_size)
+    order = bend[local_order]
+    pos, link, finger, reach = hand.proxy_pos.numpy()[order], link_all[order], finger_all[order], reach_all[order]
+    center, radius = _spheres(pos, start)  # a rigid cluster's mean maps to its mean
+    cluster_finger = finger[start[:-1]]
+    palm_center = np.asarray(hand.palm_center, dtype=np.float64)
 
     def arr(a, dtype):
         return wp.array(a, dtype=dtype, device=device)
 
     d = touch_kernels.HandData()
+    d.sweep_pos = arr(sweep_pos, wp.vec3)
+    d.sweep_cluster_start = arr(sweep_start, wp.int32)
+    d.sweep_cluster_center = arr(sweep_center, wp.vec3)
+    d.sweep_cluster_radius = arr(sweep_radius, float)
     d.proxy_pos = arr(pos, wp.vec3)
     d.proxy_normal = arr(hand.proxy_normal.numpy()[order], wp.vec3)
     d.proxy_link = arr(link, wp.int32)
     d.proxy_region = arr(hand.proxy_region.numpy()[order], wp.int32)
-    d.proxy_open = arr(open_pos, wp.vec3)
-    d.proxy_reach = arr(np.maximum(reach, 1e-4), float)
-    d.finger_start = arr(finger_start, wp.int32)
-    d.group_start = arr(group_start, wp.int32)
-    d.group_center = arr(center, wp.vec3)
-    d.group_open_center = arr(open_center, wp.vec3)
-    d.group_radius = arr(radius, float)
+    d.proxy_reach = arr(reach, float)
+    d.finger_start = arr(np.searchsorted(finger, np.arange(NUM_FINGERS + 1)), wp.int32)
+    d.cluster_start = arr(start, wp.int32)
+    d.cluster_link = arr(link[start[:-1]], wp.int32)
+    d.cluster_center = arr(center, wp.vec3)
+    d.cluster_radius = arr(radius, float)
+    d.cluster_reach = arr(np.array([reach[a:b].max() for a, b in zip(start[:-1], start[1:])]), float)
+    d.finger_cluster_start = arr(np.searchsorted(cluster_finger, np.arange(NUM_FINGERS + 1)), wp.int32)
     d.finger_X_j1 = hand.finger_X_j1
     d.finger_axis_j1 = hand.finger_axis_j1
     d.finger_X_j2 = hand.finger_X_j2
@@ -206,9 +275,8 @@ def _hand_data(hand: HandModel, device) -> touch_kernels.HandData:
     d.finger_j2_rate = hand.finger_j2_rate
     d.finger_s_open = hand.finger_s_min
     d.finger_s_threshold = hand.finger_s_threshold
-    d.finger_reach = arr(np.maximum(finger_reach, 1e-4), float)
-    d.max_lever = float(np.linalg.norm(open_pos - palm_center, axis=1).max())
-    d.front_extent = float(max(((open_pos - palm_center) @ hand.axis_forward).max(), 0.0))
+    d.max_lever = float(np.linalg.norm(open_all - palm_center, axis=1).max())
+    d.front_extent = float(max(((open_all - palm_center) @ hand.axis_forward).max(), 0.0))
     d.axes = arr(np.stack([hand.axis_right, hand.axis_up, hand.axis_forward]), wp.vec3)
     d.palm_center = wp.vec3(*palm_center)
     return d
@@ -295,6 +363,8 @@ class TouchEnv:
         params.sweep_resolution = cfg.sweep_resolution
         params.converge_tol = cfg.converge_tol
         params.probe_step = cfg.probe_step
+        params.cluster_refine = cfg.cluster_refine
+        params.probe_max = cfg.probe_max
         params.max_iterations = cfg.max_iterations
         params.voxel_size = cfg.voxel_size
         params.max_rotation = cfg.max_rotation
@@ -310,7 +380,7 @@ class TouchEnv:
         self.model = TouchModel(
             hand=hand,
             hand_data=_hand_data(hand, dev),
-            sdf=ObjectSDF.build(objects, device=dev),
+            sdf=ObjectSDF.build(objects, device=dev, band=cfg.exact_band),
             params=params,
             object_index=wp.array(object_index, dtype=wp.int32, device=dev),
             object_centroid=wp.array(centroids, dtype=wp.vec3, device=dev),
