@@ -20,10 +20,11 @@ Query (``object_distance``):
 - outside the grid box, the value at the point's clamp onto the box plus its distance to the box:
   continuous, an upper bound of the true distance up to the grid error, and always positive
   (the grid is padded beyond the mesh by more than ``band``);
-- exact near the surface: |d| is 1-Lipschitz, so each corner c of the point's cell bounds it,
-  |d(c)| - |p - c| <= |d(p)| <= |d(c)| + |p - c|. Where the lower bound is below ``band``, the
-  result is an exact ``wp.mesh_query_point_sign_normal`` query searched up to the upper bound.
-  The value jumps by at most the grid error at that switch.
+- exact near the surface: d is 1-Lipschitz, so each corner c of the point's cell bounds it,
+  d(c) - |p - c| <= d(p) <= d(c) + |p - c|. Where that interval comes within ``band`` of zero,
+  the result is an exact ``wp.mesh_query_point_sign_normal`` query searched up to the interval's
+  largest magnitude. The value jumps by at most the grid error where that switch happens.
+- ``object_distance_bounds`` returns the interval itself (grid only, never the mesh).
 
 Signs: the grid's are robust (see ``warp_touch.sdf.bake_grid``: normal test, winding number where
 a node breaks the Lipschitz property, winding number throughout for open meshes); the exact
@@ -119,7 +120,7 @@ def _trilinear(a: wp.vec4, b: wp.vec4, f: wp.vec3):
 
 @wp.func
 def _trilinear_grad(a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
-    """Gradient (1/metre units of the values) of ``_trilinear`` with respect to the position."""
+    """Gradient of ``_trilinear`` with respect to the position (value units per metre)."""
     a0 = a[0] + f[2] * (a[1] - a[0])
     a1 = a[2] + f[2] * (a[3] - a[2])
     b0 = b[0] + f[2] * (b[1] - b[0])

@@ -145,6 +145,17 @@ def test_small_hole_is_repaired(tmp_path):
     assert mesh.volume == pytest.approx(tm.volume, rel=1e-9)
 
 
+def test_inside_out_mesh_is_turned_outward(tmp_path):
+    tm = _box()
+    path = tmp_path / "inverted.stl"
+    trimesh.Trimesh(tm.vertices, tm.faces[:, ::-1], process=False).export(path)
+    raw = trimesh.load(path, force="mesh", process=False)
+    assert raw.volume < 0 and not raw.is_watertight  # STL: inverted, one vertex copy per face corner
+    mesh = objects.load_mesh(path)
+    assert mesh.watertight and len(mesh.vertices) == 8
+    assert mesh.volume == pytest.approx(tm.volume, rel=1e-6)  # STL stores float32
+
+
 def test_open_mesh_loads_with_warning(tmp_path):
     tm = trimesh.creation.cylinder(radius=0.03, height=0.1, sections=32)
     keep = np.abs(tm.triangles_center[:, 2]) < 0.049
