@@ -151,8 +151,8 @@ def bake_grid(
     if wp_mesh is None:
         wp_mesh = make_wp_mesh(mesh, device)
     max_dist = float(step * np.linalg.norm(dims - 1)) + 1e-3
-    axes = [origin[a] + step * np.arange(dims[a]) for a in range(3)]
-    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+    axes = [(origin[a] + step * np.arange(dims[a])).astype(np.float32) for a in range(3)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
     def bake(points: np.ndarray, winding: bool) -> np.ndarray:
         points = wp.array(points, dtype=wp.vec3, device=wp_mesh.device)
