@@ -1,6 +1,8 @@
 """Signed distance to objects (negative inside), for use inside other Warp kernels.
 
-Import: ``from warp_touch.kernels import sdf``. All positions are in the object's frame, metres.
+Import: ``from warp_touch.kernels import sdf``. All positions are in the object's frame, metres
+(transform world points first, e.g. ``wp.transform_point(wp.transform_inverse(X_wo), p)``, Warp
+quaternions x, y, z, w). Object indices must lie in [0, O): they are not range-checked in kernels.
 
 Model (``ObjectSDFData``, one struct argument; O objects, each world picks one by index):
     mesh_id       (O,) uint64      ``wp.Mesh.id`` of each object's triangle mesh
