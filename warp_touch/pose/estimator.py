@@ -76,7 +76,7 @@ class PoseConfig:
     n_surface_samples: int = 1500
     max_rays: int = 128
     cpu_threads: int = 2
-    coarse_points: int = 24
+    coarse_points: int = 32
     model_samples: int = 256
     sdf_nodes: int = 48
     sdf_margin: float = 0.03
@@ -296,10 +296,10 @@ def _farthest_points(points, k, rng):
 class _Problem:
     """The Warp arrays of one estimate and the batched Levenberg-Marquardt refinement."""
 
-    def __init__(self, model, config, points, normals, free, rays, device, pool=None):
+    def __init__(self, model, config, points, normals, free, rays, device, pool):
         self.model, self.config, self.device = model, config, device
         self.pool = pool
-        self.threads = config.cpu_threads if device.is_cpu and pool is not None else 1
+        self.threads = config.cpu_threads if device.is_cpu else 1
         self.pivot = points.mean(axis=0)
         vec3 = lambda a: wp.array(np.asarray(a, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
         self.points_all, self.normals_all = vec3(points), vec3(normals)
@@ -538,6 +538,11 @@ def estimate(
         score=float(scores[0]),
         ranked=[(p, float(sc)) for p, sc in zip(poses, scores)],
         time_s=time.perf_counter() - start,
-        loss_terms=dict(zip(("point", "normal", "free", "depth"), map(float, best_terms))),
+        loss_terms={
+            "point": float(best_terms[pose_loss.TERM_POINT]),
+            "normal": float(best_terms[pose_loss.TERM_NORMAL]),
+            "free": float(best_terms[pose_loss.TERM_FREE]),
+            "depth": float(best_terms[pose_loss.TERM_DEPTH]),
+        },
         surface=surface.method,
     )

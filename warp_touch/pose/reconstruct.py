@@ -17,6 +17,8 @@ from scipy.spatial import cKDTree
 
 MIN_BPA_POINTS = 12
 BPA_RADIUS_FACTORS = (1.5, 3.0, 6.0)
+MIN_SPACING = 1.0e-4
+"""Smallest point spacing the pivoting radii are derived from (duplicated contacts), metres."""
 
 
 @dataclass
@@ -94,7 +96,10 @@ def reconstruct_surface(points: np.ndarray, normals: np.ndarray, n_samples: int 
     rng = np.random.default_rng(seed)
     spacing = point_spacing(points)
     splat_radius = float(np.clip(spacing, 1.0e-3, 4.0e-3))
-    triangles = ball_pivoting(points, normals, spacing) if len(points) >= MIN_BPA_POINTS else np.zeros((0, 3), np.int64)
+    enough = len(points) >= MIN_BPA_POINTS
+    triangles = ball_pivoting(points, normals, max(spacing, MIN_SPACING)) if enough else np.zeros((0, 3), np.int64)
+    edges = points[triangles[:, 1:]] - points[triangles[:, :1]]
+    triangles = triangles[np.linalg.norm(np.cross(edges[:, 0], edges[:, 1]), axis=1) > 1e-12]
     if len(triangles) == 0:
         per_point = max(1, n_samples // len(points))
         pts, nrm = splats(points, normals, splat_radius, per_point, rng)
