@@ -183,7 +183,7 @@ def test_cli_prints_one_json_object_and_writes_pose(tmp_path, capsys):
     assert (tmp_path / "p.png").stat().st_size > 0
 
 
-@pytest.mark.parametrize("case", ["no_keys", "too_few", "mm_mesh", "no_mesh"])
+@pytest.mark.parametrize("case", ["no_keys", "too_few", "mm_mesh", "no_mesh", "bad_device"])
 def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, case):
     mesh_path = tmp_path / "cube.obj"
     (CUBE if case != "mm_mesh" else CUBE.copy().apply_scale(1000.0)).export(mesh_path)
@@ -195,7 +195,8 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, case):
         np.savez(run, points=points[:4].astype(np.float32), normals=normals[:4].astype(np.float32))
     else:
         np.savez(run, points=points.astype(np.float32), normals=normals.astype(np.float32))
-    rc = main(["estimate-pose", str(run), "--mesh", str(tmp_path / "absent.obj") if case == "no_mesh" else str(mesh_path), "--json"])
+    argv = ["estimate-pose", str(run), "--mesh", str(tmp_path / "absent.obj") if case == "no_mesh" else str(mesh_path), "--json"]
+    rc = main(argv + (["--device", "nodevice:7"] if case == "bad_device" else []))
     captured = capsys.readouterr()
     assert rc == 2
     assert captured.out == ""

@@ -15,6 +15,7 @@ import json
 import numpy as np
 import warp as wp
 
+from warp_touch.errors import InputError
 from warp_touch.io import atomic_write_text, read_cloud
 from warp_touch.metrics import add, add_s, auc_add_s, sample_model_points, transform_points
 from warp_touch.objects import load_mesh
@@ -46,11 +47,15 @@ def _plot(path, cloud, vertices, faces, pose, record) -> None:
 def run_estimate_pose(args) -> int:
     """Run the ``estimate-pose`` command (arguments as defined in ``warp_touch.cli``)."""
     wp.config.log_level = wp.LOG_WARNING  # stdout carries only the result (one JSON object with --json)
+    try:
+        device = wp.get_device(args.device)
+    except ValueError as e:
+        raise InputError(f"--device {args.device}: {e}; pass cpu or an available cuda:N") from None
     cloud = read_cloud(args.run)
     mesh = load_mesh(args.mesh, args.scale)
     result = estimate(
         cloud.points, cloud.normals, mesh.vertices, mesh.faces,
-        viewpoint_origin=cloud.viewpoint_origin, free_space=cloud.free_space, seed=args.seed, device=args.device,
+        viewpoint_origin=cloud.viewpoint_origin, free_space=cloud.free_space, seed=args.seed, device=device,
     )
     record = {"pose": result.pose.tolist(), "score": result.score, "time_s": result.time_s,
               "add_s_m": None, "auc_add_s": None, "add_m": None}
