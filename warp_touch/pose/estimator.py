@@ -130,7 +130,6 @@ class PoseModel:
     cell: float
     samples: np.ndarray
     sample_normals: np.ndarray
-    extent: float
 
 
 _MODEL_CACHE: dict = {}
@@ -198,7 +197,7 @@ def prepare_model(vertices: np.ndarray, faces: np.ndarray, config: PoseConfig | 
     max_dist = float(np.linalg.norm(hi - lo))
     sdf, sdf_normal = pose_loss.bake_sdf(mesh, lo, cell, shape, max_dist, device=device)
     samples, sample_normals = _sample_mesh(vertices, faces, config.model_samples)
-    model = PoseModel(mesh, sdf, sdf_normal, lo, cell, samples, sample_normals, float(np.max(hi - lo) - 2 * config.sdf_margin))
+    model = PoseModel(mesh, sdf, sdf_normal, lo, cell, samples, sample_normals)
     if len(_MODEL_CACHE) >= _MODEL_CACHE_SIZE:
         _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
     _MODEL_CACHE[key] = model
