@@ -115,7 +115,10 @@ def test_noise_free_cloud_is_recovered_below_1mm(device, name):
 
 def test_same_seed_gives_the_same_pose(device):
     cloud = make_cloud(CUBE.vertices, CUBE.faces, "sparse", seed=4)
-    runs = [estimate(cloud.points, cloud.normals, CUBE.vertices, CUBE.faces, cloud.viewpoint_origin, cloud.free_space, seed=2, device=device) for _ in range(2)]
+    runs = [
+        estimate(cloud.points, cloud.normals, CUBE.vertices, CUBE.faces, cloud.viewpoint_origin, cloud.free_space, seed=2, device=device)
+        for _ in range(2)
+    ]
     assert np.array_equal(runs[0].pose, runs[1].pose)
 
 
@@ -172,7 +175,8 @@ def test_cli_prints_one_json_object_and_writes_pose(tmp_path, capsys):
     cloud = make_cloud(CUBE.vertices, CUBE.faces, "dense", seed=5)
     write_run(tmp_path / "run.npz", cloud.to_run(mesh=str(mesh_path), seed=5))
     out = tmp_path / "pose.json"
-    rc = main(["estimate-pose", str(tmp_path / "run.npz"), "--mesh", str(mesh_path), "--json", "--out", str(out), "--plot", str(tmp_path / "p.png")])
+    plot = tmp_path / "p.png"
+    rc = main(["estimate-pose", str(tmp_path / "run.npz"), "--mesh", str(mesh_path), "--json", "--out", str(out), "--plot", str(plot)])
     assert rc == 0
     record = json.loads(capsys.readouterr().out)
     assert set(record) == {"pose", "score", "time_s", "add_s_m", "auc_add_s", "add_m"}
@@ -180,7 +184,7 @@ def test_cli_prints_one_json_object_and_writes_pose(tmp_path, capsys):
     assert record["add_s_m"] < 0.005 and record["auc_add_s"] == pytest.approx(1.0 - record["add_s_m"] / 0.1)
     saved = json.loads(out.read_text())
     assert saved["pose"] == record["pose"] and len(saved["ranked"]) >= 1
-    assert (tmp_path / "p.png").stat().st_size > 0
+    assert plot.stat().st_size > 0
 
 
 @pytest.mark.parametrize("case", ["no_keys", "too_few", "mm_mesh", "no_mesh", "bad_device"])

@@ -314,7 +314,10 @@ class _Problem:
     def evaluate(self, rot, trans, stage):
         """Per-hypothesis loss per term (H, 4), gradient (H, 4, 6) and Gauss-Newton matrix (H, 6, 6)."""
         c, m, h = self.config, self.model, len(rot)
-        pts, nrm, n = (self.points_all, self.normals_all, self.counts["all"]) if stage.all_points else (self.points_coarse, self.normals_coarse, self.counts["coarse"])
+        if stage.all_points:
+            pts, nrm, n = self.points_all, self.normals_all, self.counts["all"]
+        else:
+            pts, nrm, n = self.points_coarse, self.normals_coarse, self.counts["coarse"]
         rays = (self.ray_origin, self.ray_target) if stage.exact and self.n_rays else (self.empty_rays, self.empty_rays)
         n_rays = self.n_rays if stage.exact else 0
         weight = (
