@@ -199,8 +199,20 @@ def object_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     if exact != 0:
         found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], p, radius)
         if found != 0:
+            dm, n = _grid_consistent(dm, n, a, b, f, h)
             return dm
     return d
+
+
+@wp.func
+def _grid_consistent(dm: float, n: wp.vec3, a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
+    """The exact query's (distance, direction), its sign overruled where the grid's bounds are
+    one-signed: the angle-weighted normal test can flip the sign near sharp concave features,
+    while the baked grid's signs are checked with the winding number."""
+    lower, upper = _corner_bounds(a, b, f, h)
+    if (lower > 0.0 and dm < 0.0) or (upper < 0.0 and dm > 0.0):
+        return -dm, -n
+    return dm, n
 
 
 @wp.func
@@ -222,7 +234,7 @@ def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     if exact != 0:
         found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], p, radius)
         if found != 0:
-            return dm, n
+            return _grid_consistent(dm, n, a, b, f, h)
     return d, wp.normalize(g)
 
 

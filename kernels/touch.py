@@ -39,9 +39,8 @@ class HandData:
 
     - sweep proxies: all of the hand with the fingers open, in the wrist frame; they check the
       wrist moves.
-    - bend proxies: the finger proxies that lead while their finger bends (outward normal not
-      facing away from their motion at some bend); only these can make a finger's first
-      contact. Per finger, link 1's clusters, then link 2's.
+    - bend proxies: the finger proxies in their link frames, for the finger bends; per finger,
+      link 1's clusters, then link 2's.
     """
 
     sweep_pos: wp.array(dtype=wp.vec3)  # (S,) every proxy (palm and fingers) in the wrist frame, fingers open [m]

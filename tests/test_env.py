@@ -1,13 +1,13 @@
 """The touch env against independent references: a NumPy bisection on the hand's kinematics for
-a finger closing onto a plane, trimesh for penetration and contact accuracy over random steps,
-determinism, and bad input."""
+a finger closing onto a plane, Open3D's exact signed distance (not ours) for penetration and
+contact accuracy over random steps, determinism, and bad input."""
 
 import numpy as np
 import pytest
-import trimesh
+import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from tests.conftest import YCB_DEV, require_shared
+from conftest import YCB_DEV, require_shared
 from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.explorers import GridExplorer, RandomExplorer
@@ -68,48 +68,49 @@ def test_finger_stops_where_numpy_bisection_predicts(device):
     assert checked >= 3
 
 
-def _check_steps(obj, steps: int, worlds: int, device, explorer_cls):
+def _signed_distance_scene(obj):
+    """Open3D's ray-casting scene of the object: an exact signed distance independent of ours
+    (its sign by a vote of 5 rays: a single axis-aligned ray can graze a box edge)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(obj.vertices, o3d.core.float32), o3d.core.Tensor(obj.faces, o3d.core.uint32))
+    return scene
+
+
+def _to_object_frame(points_world, pose_xyzw):
+    """(W, N, 3) world points to each world's object frame; pose (W, 7) x y z qx qy qz qw."""
+    R = Rotation.from_quat(pose_xyzw[:, 3:]).as_matrix()
+    return np.einsum("wnj,wjk->wnk", points_world - pose_xyzw[:, None, :3], R)
+
+
+def _check_steps(obj, steps: int, worlds: int, device):
+    """Deepest penetration of any hand proxy (fingers open after each move and bent at each
+    stop) and the largest distance of a recorded contact from the surface, over random steps."""
     env = TouchEnv([obj], worlds, seed=1, device=device)
     env.reset()
-    agent = explorer_cls(env, seed=1)
-    tm = trimesh.Trimesh(obj.vertices, obj.faces, process=False)
+    agent = RandomExplorer(env, seed=1)
+    scene = _signed_distance_scene(obj)
     hand = env.model.hand
-    worst_pen, worst_contact, n_contacts = 0.0, 0.0, 0
-    pts_all = []
+    s_open = np.broadcast_to(hand.finger_s_min.numpy(), (worlds, 5))
+    deepest, farthest, n_contacts = 0.0, 0.0, 0
     for _ in range(steps):
         prev_count = env.state.contact_count.numpy().copy()
         restarted = env.state.done.numpy().astype(bool)
         env.step(agent.act())
-        agent.reset(restarted)
-        wrist = env.state.wrist.numpy()
-        poses = env.state.object_pose.numpy()
-        bends = env.state.finger_bend.numpy()
-        open_bends = np.broadcast_to(hand.finger_s_min.numpy(), bends.shape)
-        for b in (open_bends, bends):
-            pts, _ = hand.proxy_points_world(wrist[:, :3], wrist[:, 3:], b)
-            for w in range(worlds):
-                R = Rotation.from_quat(poses[w, 3:]).as_matrix()
-                local = (pts[w] - poses[w, :3]) @ R
-                pts_all.append(local)
-        count = env.state.contact_count.numpy()
-        cps = env.state.contact_point.numpy()
+        wrist, pose = env.state.wrist.numpy(), env.state.object_pose.numpy()
+        for bends in (s_open, env.state.finger_bend.numpy()):
+            pts, _ = hand.proxy_points_world(wrist[:, :3], wrist[:, 3:], bends)
+            local = _to_object_frame(pts, pose).reshape(-1, 3).astype(np.float32)
+            d = scene.compute_signed_distance(o3d.core.Tensor(local), nsamples=5).numpy()
+            deepest = max(deepest, -d.min())
+        count, points = env.state.contact_count.numpy(), env.state.contact_point.numpy()
         for w in range(worlds):
-            new = cps[w, 0 if restarted[w] else prev_count[w]:count[w]]
+            new = points[w, 0 if restarted[w] else prev_count[w]:count[w]]
             if len(new):
-                R = Rotation.from_quat(poses[w, 3:]).as_matrix()
-                local = (new - poses[w, :3]) @ R
-                dist = np.abs(trimesh.proximity.signed_distance(tm, local))
-                worst_contact = max(worst_contact, dist.max())
+                local = _to_object_frame(new[None], pose[w:w + 1])[0].astype(np.float32)
+                farthest = max(farthest, scene.compute_distance(o3d.core.Tensor(local)).numpy().max())
                 n_contacts += len(new)
-    pts = np.concatenate(pts_all)
-    lo, hi = tm.bounds
-    near = np.all((pts > lo - 0.002) & (pts < hi + 0.002), axis=1)
-    cand = pts[near]
-    inside = tm.contains(cand)
-    if inside.any():
-        worst_pen = np.abs(trimesh.proximity.signed_distance(tm, cand[inside])).max()
     env.close()
-    return worst_pen, worst_contact, n_contacts
+    return deepest, farthest, n_contacts
 
 
 @pytest.mark.parametrize("name", ["box", "cylinder", "ycb"])
@@ -121,7 +122,7 @@ def test_random_steps_never_penetrate_and_contacts_lie_on_the_surface(device, na
     else:
         obj = make_primitive("cylinder", (0.035, 0.14))
     worlds, steps = 64, 157  # 10,048 env steps
-    pen, contact, n = _check_steps(obj, steps, worlds, device, RandomExplorer)
+    pen, contact, n = _check_steps(obj, steps, worlds, device)
     assert n > 100
     assert pen <= 0.001
     assert contact <= 0.002

@@ -267,3 +267,28 @@ def test_grid_layout_pads_and_caps_node_count():
     big = objects.make_primitive("cuboid", (1.5, 0.1, 0.1))
     _, spacing, dims = sdf.grid_layout(big, 0.002, 0.03)
     assert dims.max() <= sdf.MAX_NODES_PER_AXIS and spacing > 0.002
+
+
+def test_exact_sign_near_concave_features_agrees_with_containment(device):
+    """Points near the drill's concave edges get the sign that trimesh's independent ray
+    containment test gives them (the angle-weighted normal test alone flips some there)."""
+    mesh = objects.load_mesh(require_shared(YCB_DEV / "035_power_drill.obj"))
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    rng = np.random.default_rng(11)
+    concave = tm.face_adjacency_edges[~tm.face_adjacency_convex]
+    mid = tm.vertices[concave].mean(axis=1)
+    mid = mid[rng.choice(len(mid), min(len(mid), 4000), replace=False)]
+    direction = rng.normal(size=mid.shape)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    pts = mid + rng.uniform(0.0005, 0.003, (len(mid), 1)) * direction
+    # and around two places where the simulator once recorded such a flipped sign
+    for centre in ([-0.0626, -0.0208, -0.0704], [-0.0615, -0.0240, 0.0588]):
+        pts = np.concatenate([pts, centre + rng.uniform(-0.006, 0.006, (2000, 3))])
+    pts = pts.astype(np.float32)
+    grid = sdf.ObjectSDF.build([mesh], band=0.0025, device=device)
+    d = grid.query_distance(np.zeros(len(pts), dtype=np.int32), pts)
+    inside = tm.contains(pts)
+    # within 0.5 mm of a crease the exact query's sign may still flip (the grid cannot tell
+    # there); that is inside the simulator's contact tolerance
+    far_enough = np.abs(d) > 5e-4
+    assert np.array_equal((d < 0)[far_enough], inside[far_enough])

@@ -202,29 +202,10 @@ def _spheres(points: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndar
     return np.array(centers), np.array(radii)
 
 
-def leading_proxies(hand: HandModel, samples: int = 16, cos_limit: float = -0.3) -> np.ndarray:
-    """(P,) bool: finger proxies whose outward normal n satisfies n . v / |v| > ``cos_limit``
-    for their motion v = dp/ds at some bend of their finger's range (central differences at
-    ``samples`` bends). A proxy that trails at every bend cannot make its finger's first
-    contact on the way in."""
-    finger = hand.proxy_finger.numpy()
-    lo, hi = hand.finger_s_min.numpy(), hand.finger_s_threshold.numpy()
-    eps = 1e-3
-    lead = np.zeros(len(finger), dtype=bool)
-    for t in np.linspace(0.0, 1.0, samples):
-        s = lo + t * (hi - lo)
-        ident = (np.zeros((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)))
-        pts, nrm = hand.proxy_points_world(*ident, np.stack([s - eps, s, s + eps]))
-        v = (pts[2] - pts[0]) / (2 * eps)
-        speed = np.linalg.norm(v, axis=1)
-        lead |= (speed > 1e-9) & (np.einsum("ij,ij->i", nrm[1], v) > cos_limit * speed)
-    return lead & (finger >= 0)
-
-
 def _hand_data(hand: HandModel, device, cluster_size: int = 16) -> touch_kernels.HandData:
     """Pack the hand model into the kernels' struct: the sweep proxies (all, wrist frame, open)
-    and the bend proxies (leading finger proxies, link frames), each ordered into spatial
-    clusters of at most ``cluster_size`` with bounding spheres, plus the derived motion bounds."""
+    and the bend proxies (the finger proxies, link frames), each ordered into spatial clusters
+    of at most ``cluster_size`` with bounding spheres, plus the derived motion bounds."""
     finger_all = hand.proxy_finger.numpy()
     link_all = hand.proxy_link.numpy()
     open_all = hand.proxy_positions_open()  # (P, 3) wrist frame, fingers open
@@ -237,7 +218,7 @@ def _hand_data(hand: HandModel, device, cluster_size: int = 16) -> touch_kernels
     sweep_pos = open_all[sweep_order]
     sweep_center, sweep_radius = _spheres(sweep_pos, sweep_start)
 
-    bend = np.flatnonzero(leading_proxies(hand))
+    bend = np.flatnonzero(finger_all >= 0)
     local_order, start = _clustered(hand.proxy_pos.numpy()[bend], group_all[bend], cluster_size)
     order = bend[local_order]
     pos, link, finger, reach = hand.proxy_pos.numpy()[order], link_all[order], finger_all[order], reach_all[order]

@@ -1,0 +1,83 @@
+"""The simulator's command line: explore writes a valid run, bad input exits 2 with one line and
+writes nothing, and the demo runs on its embedded defaults."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from warp_touch.cli import main
+from warp_touch.io import read_run
+from warp_touch.objects import load_object
+
+
+def _one_line_error(capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warp-touch: error:"), err
+    return err[0]
+
+
+def test_explore_writes_a_run_that_lies_on_the_object(tmp_path, capsys):
+    out = tmp_path / "run.npz"
+    pose = "0.01 -0.02 0.0 0.0 0.0 0.3826834 0.9238795"
+    code = main(["explore", "--object", "cylinder", "--explorer", "random", "--steps", "8", "--seed", "3",
+                 "--object-pose", pose, "--out", str(out), "--plot", str(tmp_path / "run.png")])
+    assert code == 0
+    run = read_run(out)
+    assert (tmp_path / "run.ply").exists() and (tmp_path / "run.png").exists()
+    assert len(run.points) > 0 and run.wrist_poses.shape[1] == 7
+    np.testing.assert_allclose(run.object_pose[:3, 3], [0.01, -0.02, 0.0], atol=1e-6)
+    obj = load_object("cylinder")
+    local = (run.points - run.object_pose[:3, 3]) @ run.object_pose[:3, :3]
+    dist = np.abs(trimesh.proximity.signed_distance(trimesh.Trimesh(obj.vertices, obj.faces), local))
+    assert dist.max() < 0.002
+    assert np.all((run.finger >= 0) & (run.finger < 5)) and np.all((run.region >= 0) & (run.region < 4))
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--mesh", "no/such/mesh.obj"], "does not exist"),
+        (["--object", "cylinder", "--object-pose", "nan 0 0 0 0 0 1"], "NaN"),
+        (["--object", "cylinder", "--object-pose", "0 0 0 1"], "7 numbers"),
+        (["--object", "cylinder", "--steps", "0"], "--steps"),
+        (["--object", "no_such_object"], "unknown object"),
+    ],
+)
+def test_explore_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, fragment):
+    out = tmp_path / "run.npz"
+    assert main(["explore", *args, "--out", str(out)]) == 2
+    assert fragment in _one_line_error(capsys)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_explore_refuses_a_millimetre_mesh(tmp_path, capsys):
+    mesh = tmp_path / "big.stl"
+    trimesh.creation.box((80.0, 120.0, 160.0)).export(mesh)
+    out = tmp_path / "run.npz"
+    assert main(["explore", "--mesh", str(mesh), "--out", str(out)]) == 2
+    assert "--scale 0.001" in _one_line_error(capsys)
+    assert not out.exists()
+
+
+def test_explore_out_must_be_npz(tmp_path, capsys):
+    assert main(["explore", "--object", "cylinder", "--out", str(tmp_path / "run.txt")]) == 2
+    assert ".npz" in _one_line_error(capsys)
+
+
+def test_bench_sim_bad_worlds(capsys):
+    assert main(["bench", "sim", "--worlds", "0"]) == 2
+    assert "--worlds" in _one_line_error(capsys)
+    assert main(["bench", "sim", "--worlds", "a,b"]) == 2
+    assert "--worlds" in _one_line_error(capsys)
+
+
+def test_demo_runs_on_embedded_defaults(tmp_path, capsys):
+    png = tmp_path / "demo.png"
+    assert main(["demo", "--out", str(png)]) == 0
+    out = capsys.readouterr().out
+    result = json.loads(out[: out.rindex("}") + 1])
+    assert result["contacts"] > 0 and 0.0 < result["iou"] <= 1.0
+    assert result["auc_add_s"] is not None and 0.0 <= result["auc_add_s"] <= 1.0
+    assert png.exists()
