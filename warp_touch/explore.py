@@ -28,11 +28,12 @@ def explore(
     config: TouchConfig | None = None,
     progress: bool = True,
 ) -> RunData:
-    """Run one episode of up to ``steps`` actions on ``obj`` and return its contacts.
+    """Run ``steps`` actions on ``obj`` in one world and return its contacts.
 
     ``object_pose``: (4, 4) object-to-world, or None for a random rotation about the workspace
-    centre (seeded). The episode ends early when the env terminates it (orientation limit,
-    contact lost for more than ``no_contact_limit`` steps, horizon).
+    centre (seeded). The env's termination conditions (orientation limit, contact lost for more
+    than ``no_contact_limit`` steps), which reset episodes in training, do not stop the run: the
+    steps at which they held are listed in ``meta["terminations"]``.
     """
     if steps < 1:
         raise InputError(f"--steps must be at least 1, got {steps}")
@@ -47,13 +48,11 @@ def explore(
         env.reset()
         agent = make_explorer(explorer, env, seed=seed)
         wrists = [env.state.wrist.numpy()[0].copy()]
-        ended = "steps"
-        for _ in tqdm(range(steps), desc=f"explore {obj.name}", unit="step", disable=not progress):
-            done = env.step(agent.act(), auto_reset=False).numpy()
+        terminations = []
+        for step in tqdm(range(1, steps + 1), desc=f"explore {obj.name}", unit="step", disable=not progress):
+            if env.step(agent.act(), auto_reset=False).numpy()[0]:
+                terminations.append(step)
             wrists.append(env.state.wrist.numpy()[0].copy())
-            if done[0]:
-                ended = "terminated"
-                break
         contacts = env.contacts(0)
         meta = {
             "version": __version__,
@@ -61,7 +60,7 @@ def explore(
             "explorer": explorer,
             "object": obj.name,
             "steps": len(wrists) - 1,
-            "ended": ended,
+            "terminations": terminations,
             "config": {k: v for k, v in vars(config).items()},
         }
         return RunData(
@@ -97,10 +96,7 @@ def run(args) -> int:
     run_data = explore(obj, args.explorer, args.steps, args.seed, pose, device=args.device, hand=hand)
     write_run(out, run_data)
     write_ply(out.with_suffix(".ply"), run_data.points, run_data.normals)
-    print(
-        f"explored {obj.name}: {run_data.meta['steps']} steps ({run_data.meta['ended']}), "
-        f"{len(run_data.points)} contacts -> {out} and {out.with_suffix('.ply')}"
-    )
+    print(f"explored {obj.name}: {run_data.meta['steps']} steps, {len(run_data.points)} contacts -> {out} and {out.with_suffix('.ply')}")
     if args.plot:
         plot_run(run_data, obj, args.plot)
         print(f"picture -> {args.plot}")
@@ -110,12 +106,12 @@ def run(args) -> int:
 def plot_run(run_data: RunData, obj: ObjectMesh, path) -> None:
     """Picture of a run: the object at its pose, contacts coloured by step, the wrist path;
     three views."""
+    from warp_touch.metrics import sample_surface
     from warp_touch.plotting import VIEWS, figure_3d, save_figure, scatter_3d, set_equal_3d
 
     pose = run_data.object_pose if run_data.object_pose is not None else np.eye(4)
     verts = obj.vertices @ pose[:3, :3].T + pose[:3, 3]
-    rng = np.random.default_rng(0)
-    surface = verts[rng.choice(len(verts), min(len(verts), 3000), replace=False)]
+    surface = sample_surface(verts, obj.faces, 3000, seed=0)[0]
     wrist = run_data.wrist_poses[:, :3]
     fig, axes = figure_3d(len(VIEWS), title=f"{obj.name}: {len(run_data.points)} contacts, {len(wrist) - 1} steps")
     for ax, view in zip(axes, VIEWS):

@@ -4,10 +4,12 @@
 - :class:`GridExplorer`: the paper's grid-search baseline. Each world sweeps a two-dimensional
   grid in its wrist frame: up until the hand passes the top of the object (the touch is lost
   after an up move) or meets the workspace boundary, one step right, down to the bottom, one step
-  right, up again, ...; with rule-based alignment to the surface: it turns about the up axis
+  right, up again, ... (a row also ends when the hand rests on the object with no finger
+  touching, i.e. at an edge); with rule-based alignment to the surface: it turns about the up axis
   when the fingers on one side must bend much further than those on the other (the surface is
-  farther on that side), moves forward to regain contact when nothing touches, and backs off
-  one step when a sweep move was blocked by the object (less than half of it executed).
+  farther on that side), moves forward to regain contact when nothing touches, and, when the
+  object blocks a sweep move (less than half of it executed), backs off one step and repeats
+  the move, starting the next row after ``max_retries`` such tries.
 
 An explorer has ``reset(mask)`` (forget the worlds in the boolean (W,) mask; call it for the
 worlds that start a new episode) and ``act() -> (W,) int32`` actions.
@@ -46,14 +48,17 @@ class GridExplorer:
             turn about the up axis [rad].
     """
 
-    def __init__(self, env: TouchEnv, align_threshold: float = 0.35, seed: int = 0):
+    def __init__(self, env: TouchEnv, align_threshold: float = 0.35, max_retries: int = 2, seed: int = 0):
         self.env = env
         self.align_threshold = align_threshold
+        self.max_retries = max_retries
         W = env.num_worlds
         self.vertical = np.full(W, UP)
         self.lateral = np.full(W, RIGHT)
         self.lost = np.zeros(W, dtype=np.int64)
         self.last = np.full(W, FORWARD)
+        self.retry = np.full(W, -1)  # the sweep move to repeat after backing off, -1 none
+        self.retries = np.zeros(W, dtype=np.int64)
         # which of index..little lie on the +right side of the hand (wrist frame)
         hand = env.model.hand
         open_pos = hand.proxy_positions_open()
@@ -67,13 +72,18 @@ class GridExplorer:
         self.lateral[mask] = RIGHT
         self.lost[mask] = 0
         self.last[mask] = FORWARD
+        self.retry[mask] = -1
+        self.retries[mask] = 0
 
     def act(self) -> np.ndarray:
         s = self.env.state
         touch = s.touch.numpy().reshape(-1, NUM_FINGERS, NUM_REGIONS).any(axis=2)
         bend = s.finger_bend.numpy()
         boundary = s.boundary.numpy()
-        blocked = (s.move_fraction.numpy() < 0.5) & (self.last != FORWARD) & (self.last != BACK)
+        sweep_move = self.last < FORWARD  # right, left, up, down
+        short = s.move_fraction.numpy() < 0.5
+        blocked = short & sweep_move
+        self.retries = np.where(sweep_move & ~blocked, 0, self.retries)
         step = self.env.config.step_translate
         W = self.env.num_worlds
         rows = np.arange(W)
@@ -83,12 +93,16 @@ class GridExplorer:
         self.lost = np.where(touching, 0, self.lost + 1)
         was_vertical = (self.last == UP) | (self.last == DOWN)
         passed_edge = ~touching & (self.lost == 1) & was_vertical
+        # resting on the object with no finger touching: the hand is at an edge
+        on_edge = ~touching & (self.last == FORWARD) & short
         at_boundary = touching & (boundary[rows, self.vertical] < step)
-        turn_row = passed_edge | at_boundary
+        stuck = blocked & (self.retries >= self.max_retries)
+        turn_row = passed_edge | on_edge | at_boundary | stuck
         lateral_blocked = boundary[rows, self.lateral] < step
         self.lateral = np.where(turn_row & lateral_blocked, self.lateral ^ 1, self.lateral)
         action = np.where(turn_row, self.lateral, action)
         self.vertical = np.where(turn_row, self.vertical ^ 1, self.vertical)
+        self.retries = np.where(stuck, 0, self.retries)
 
         imbalance = bend[:, self.right_fingers].mean(axis=1) - bend[:, self.left_fingers].mean(axis=1)
         align = touching & ~turn_row & (np.abs(imbalance) > self.align_threshold) & (self.last < 6)
@@ -96,7 +110,13 @@ class GridExplorer:
         action = np.where(align, np.where(imbalance > 0, ROT_UP_NEG, ROT_UP_POS), action)
         sweep = touching & ~turn_row & ~align
         action = np.where(sweep, self.vertical, action)
-        action = np.where(touching & blocked, BACK, action)
+        # a sweep move the object blocked: back off one step, then repeat it
+        back_off = blocked & ~stuck
+        action = np.where(back_off, BACK, action)
+        repeat = self.retry >= 0
+        action = np.where(repeat, self.retry, action)
+        self.retry = np.where(back_off, self.last, -1)
+        self.retries = np.where(back_off, self.retries + 1, self.retries)
         self.last = action
         return action.astype(np.int32)
 
