@@ -38,7 +38,7 @@ def test_explore_writes_a_run_that_lies_on_the_object(tmp_path, capsys):
 @pytest.mark.parametrize(
     "args, fragment",
     [
-        (["--mesh", "no/such/mesh.obj"], "does not exist"),
+        (["--mesh", "no/such/mesh.obj"], "not found"),
         (["--object", "cylinder", "--object-pose", "nan 0 0 0 0 0 1"], "NaN"),
         (["--object", "cylinder", "--object-pose", "0 0 0 1"], "7 numbers"),
         (["--object", "cylinder", "--steps", "0"], "--steps"),

@@ -270,8 +270,8 @@ def test_grid_layout_pads_and_caps_node_count():
 
 
 def test_exact_sign_near_concave_features_agrees_with_containment(device):
-    """Points near the drill's concave edges get the sign that trimesh's independent ray
-    containment test gives them (the angle-weighted normal test alone flips some there)."""
+    """Points near the drill's concave edges get the sign of Open3D's independent ray-casting
+    occupancy (a vote of 7 rays); the angle-weighted normal test alone flips some there."""
     mesh = objects.load_mesh(require_shared(YCB_DEV / "035_power_drill.obj"))
     tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     rng = np.random.default_rng(11)
@@ -287,7 +287,9 @@ def test_exact_sign_near_concave_features_agrees_with_containment(device):
     pts = pts.astype(np.float32)
     grid = sdf.ObjectSDF.build([mesh], band=0.0025, device=device)
     d = grid.query_distance(np.zeros(len(pts), dtype=np.int32), pts)
-    inside = tm.contains(pts)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices, o3d.core.float32), o3d.core.Tensor(mesh.faces, o3d.core.uint32))
+    inside = scene.compute_occupancy(o3d.core.Tensor(pts), nsamples=7).numpy() > 0.5
     # within 0.5 mm of a crease the exact query's sign may still flip (the grid cannot tell
     # there); that is inside the simulator's contact tolerance
     far_enough = np.abs(d) > 5e-4
