@@ -206,12 +206,12 @@ def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
 def _finger_gap(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s: float, params: TouchParams):
     """(min proxy distance to the surface [m], safe bend step [rad]) of finger f at bend s.
 
-    A cluster whose sphere is more than ``cluster_refine`` clear of contact contributes its
-    sphere's lower bound and the step its sphere allows; a nearer one its proxies' distances
-    and steps."""
+    A cluster whose sphere is more than ``cluster_refine`` clear of the contact band
+    (``contact_tol + converge_tol``) contributes its sphere's lower bound and the step its sphere
+    allows; a nearer one its proxies' distances and steps, so only proxies decide contact."""
     X1, X2 = _finger_links(hand, X_wrist, f, s)
-    near = params.contact_tol + params.cluster_refine
     exact_within = params.contact_tol + params.converge_tol
+    near = exact_within + params.cluster_refine
     dmin = float(_BIG)
     step = float(_BIG)
     for k in range(hand.finger_cluster_start[f], hand.finger_cluster_start[f + 1]):

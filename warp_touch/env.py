@@ -69,9 +69,10 @@ class TouchConfig:
     """A move is checked at poses at most this far apart in proxy travel [m]."""
     converge_tol: float = 0.0001
     """The finger bend search stops within this distance above ``contact_tol`` [m]."""
-    cluster_refine: float = 0.01
-    """Proxy clusters whose bounding sphere is nearer than this to contact are resolved into
-    their proxies in the bend search (a cost trade-off) [m]."""
+    cluster_refine: float = 0.002
+    """Proxy clusters whose bounding sphere comes within this of the contact band are resolved
+    into their proxies in the bend search [m]: smaller is cheaper per iteration, larger takes
+    longer safe steps (2 mm measured fastest here)."""
     probe_step: float = 0.01
     """Where the bend search's safe steps fall below the probe, it probes ahead, starting with
     this [rad], and locates a bracketed contact by regula falsi."""
