@@ -7,7 +7,7 @@ directions are ordered as the actions 0..5: +right, -right, +up, -up, +forward, 
 
 import warp as wp
 
-from warp_touch.kernels.memory import local_contact_memory
+from warp_touch.kernels.memory import VoxelMemory, local_contact_memory
 
 
 @wp.func
@@ -41,10 +41,7 @@ def observe_kernel(
     # data in
     wrist_in: wp.array(dtype=wp.transform),
     wrist_start_in: wp.array(dtype=wp.transform),
-    voxel_sum_in: wp.array2d(dtype=wp.vec3),
-    voxel_count_in: wp.array2d(dtype=wp.int32),
-    voxel_list_in: wp.array2d(dtype=wp.int32),
-    voxel_used_in: wp.array(dtype=wp.int32),
+    voxels_in: VoxelMemory,
     # data out
     rotation_out: wp.array2d(dtype=float),
     boundary_out: wp.array2d(dtype=float),
@@ -77,7 +74,7 @@ def observe_kernel(
     right = wp.quat_rotate(q, axes[0])
     up = wp.quat_rotate(q, axes[1])
     c = wp.transform_point(X, palm_center)
-    memory_out[w, 0] = local_contact_memory(w, c, -right, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
-    memory_out[w, 1] = local_contact_memory(w, c, right, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
-    memory_out[w, 2] = local_contact_memory(w, c, up, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
-    memory_out[w, 3] = local_contact_memory(w, c, -up, memory_radius, voxel_sum_in, voxel_count_in, voxel_list_in, voxel_used_in)
+    memory_out[w, 0] = local_contact_memory(w, voxels_in, c, -right, memory_radius)
+    memory_out[w, 1] = local_contact_memory(w, voxels_in, c, right, memory_radius)
+    memory_out[w, 2] = local_contact_memory(w, voxels_in, c, up, memory_radius)
+    memory_out[w, 3] = local_contact_memory(w, voxels_in, c, -up, memory_radius)

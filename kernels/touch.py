@@ -14,7 +14,7 @@ forward = palm normal; right-handed: right x up = forward) in the wrist frame. T
 import warp as wp
 
 from warp_touch.kernels.hand import finger_link_transforms
-from warp_touch.kernels.memory import NUM_FINGERS, voxel_clear, voxel_insert
+from warp_touch.kernels.memory import NUM_FINGERS, ContactBuffer, VoxelMemory, contact_append, contact_clear, voxel_clear, voxel_insert
 from warp_touch.kernels.observe import boundary_distance
 from warp_touch.kernels.sdf import ObjectSDFData, object_distance, object_distance_bounds
 
@@ -316,19 +316,8 @@ def _touch_finger(
     finger_stop_out: wp.array2d(dtype=wp.int32),
     touch_out: wp.array2d(dtype=float),
     visits_out: wp.array2d(dtype=wp.int32),
-    contact_point_io: wp.array2d(dtype=wp.vec3),
-    contact_normal_io: wp.array2d(dtype=wp.vec3),
-    contact_step_io: wp.array2d(dtype=wp.int32),
-    contact_finger_io: wp.array2d(dtype=wp.int32),
-    contact_region_io: wp.array2d(dtype=wp.int32),
-    contact_count_io: wp.array(dtype=wp.int32),
-    contact_dropped_io: wp.array(dtype=wp.int32),
-    voxel_key_io: wp.array2d(dtype=wp.int64),
-    voxel_sum_io: wp.array2d(dtype=wp.vec3),
-    voxel_count_io: wp.array2d(dtype=wp.int32),
-    voxel_visits_io: wp.array2d(dtype=wp.int32),
-    voxel_list_io: wp.array2d(dtype=wp.int32),
-    voxel_used_io: wp.array(dtype=wp.int32),
+    contacts_io: ContactBuffer,
+    voxels_io: VoxelMemory,
 ) -> int:
     """Close finger f, record its touch states and one contact per firing region, reopen.
     Returns 1 when a region fired."""
@@ -362,21 +351,9 @@ def _touch_finger(
                 if fired == 0:
                     first_point = p
                 fired = 1
-                c = contact_count_io[w]
-                if c < contact_point_io.shape[1]:
-                    contact_point_io[w, c] = p
-                    contact_normal_io[w, c] = n
-                    contact_step_io[w, c] = step_index
-                    contact_finger_io[w, c] = f
-                    contact_region_io[w, c] = r
-                    contact_count_io[w] = c + 1
-                else:
-                    contact_dropped_io[w] = contact_dropped_io[w] + 1
+                contact_append(w, contacts_io, p, n, step_index, f, r)
         if fired == 1:
-            visits_out[w, f] = voxel_insert(
-                w, first_point, f, voxel_origin, params.voxel_size,
-                voxel_key_io, voxel_sum_io, voxel_count_io, voxel_visits_io, voxel_list_io, voxel_used_io,
-            )
+            visits_out[w, f] = voxel_insert(w, voxels_io, first_point, f, voxel_origin, params.voxel_size)
         else:
             stop = STOP_BLOCKED
     finger_stop_out[w, f] = stop
@@ -457,19 +434,8 @@ def touch_step_kernel(
     object_pose_io: wp.array(dtype=wp.transform),
     wrist_io: wp.array(dtype=wp.transform),
     wrist_start_io: wp.array(dtype=wp.transform),
-    contact_point_io: wp.array2d(dtype=wp.vec3),
-    contact_normal_io: wp.array2d(dtype=wp.vec3),
-    contact_step_io: wp.array2d(dtype=wp.int32),
-    contact_finger_io: wp.array2d(dtype=wp.int32),
-    contact_region_io: wp.array2d(dtype=wp.int32),
-    contact_count_io: wp.array(dtype=wp.int32),
-    contact_dropped_io: wp.array(dtype=wp.int32),
-    voxel_key_io: wp.array2d(dtype=wp.int64),
-    voxel_sum_io: wp.array2d(dtype=wp.vec3),
-    voxel_count_io: wp.array2d(dtype=wp.int32),
-    voxel_visits_io: wp.array2d(dtype=wp.int32),
-    voxel_list_io: wp.array2d(dtype=wp.int32),
-    voxel_used_io: wp.array(dtype=wp.int32),
+    contacts_io: ContactBuffer,
+    voxels_io: VoxelMemory,
     # data out
     move_fraction_out: wp.array(dtype=float),
     finger_bend_out: wp.array2d(dtype=float),
@@ -499,7 +465,7 @@ def touch_step_kernel(
 
     Shapes: W worlds, C contact capacity, H voxel slots; ``planes`` (W, 6) vec4; ``touch_out``
     (W, 20) in {0, 1}, finger-major (tip, bottom, left, right per finger); ``finger_bend_out``,
-    ``finger_stop_out``, ``visits_out`` (W, 5); the contact and voxel arrays as in
+    ``finger_stop_out``, ``visits_out`` (W, 5); ``contacts_io`` and ``voxels_io`` as in
     ``warp_touch.kernels.memory``.
     """
     w = world_start + wp.tid()
@@ -517,11 +483,8 @@ def touch_step_kernel(
             X_obj = object_pose_io[w]
         object_pose_io[w] = X_obj
         X_wrist = _start_wrist(hand, object_center[w], object_radius[w], state, params)
-        for i in range(contact_count_io[w]):
-            contact_point_io[w, i] = wp.vec3(0.0)
-        contact_count_io[w] = 0
-        contact_dropped_io[w] = 0
-        voxel_clear(w, voxel_key_io, voxel_sum_io, voxel_count_io, voxel_visits_io, voxel_used_io, voxel_list_io)
+        contact_clear(w, contacts_io)
+        voxel_clear(w, voxels_io)
         forward = wp.transform_vector(X_wrist, hand.axes[2])
         delta = forward * params.approach_distance
         X_obj_inv = wp.transform_inverse(X_obj)
@@ -559,10 +522,7 @@ def touch_step_kernel(
     for f in range(NUM_FINGERS):
         touched += _touch_finger(
             w, hand, sdf, obj, X_obj_inv, X_wrist, f, step_index, params, voxel_origin[w],
-            finger_bend_out, finger_stop_out, touch_out, visits_out,
-            contact_point_io, contact_normal_io, contact_step_io, contact_finger_io, contact_region_io,
-            contact_count_io, contact_dropped_io,
-            voxel_key_io, voxel_sum_io, voxel_count_io, voxel_visits_io, voxel_list_io, voxel_used_io,
+            finger_bend_out, finger_stop_out, touch_out, visits_out, contacts_io, voxels_io,
         )
     if touched > 0:
         no_contact_io[w] = 0

@@ -93,7 +93,7 @@ def _check_steps(obj, steps: int, worlds: int, device):
     s_open = np.broadcast_to(hand.finger_s_min.numpy(), (worlds, 5))
     deepest, farthest, n_contacts = 0.0, 0.0, 0
     for _ in range(steps):
-        prev_count = env.state.contact_count.numpy().copy()
+        prev_count = env.state.contacts.count.numpy().copy()
         restarted = env.state.done.numpy().astype(bool)
         env.step(agent.act())
         wrist, pose = env.state.wrist.numpy(), env.state.object_pose.numpy()
@@ -102,7 +102,7 @@ def _check_steps(obj, steps: int, worlds: int, device):
             local = _to_object_frame(pts, pose).reshape(-1, 3).astype(np.float32)
             d = scene.compute_signed_distance(o3d.core.Tensor(local), nsamples=5).numpy()
             deepest = max(deepest, -d.min())
-        count, points = env.state.contact_count.numpy(), env.state.contact_point.numpy()
+        count, points = env.state.contacts.count.numpy(), env.state.contacts.point.numpy()
         for w in range(worlds):
             new = points[w, 0 if restarted[w] else prev_count[w]:count[w]]
             if len(new):
@@ -137,7 +137,7 @@ def test_same_seed_same_run(device):
         agent = GridExplorer(env)
         for _ in range(20):
             env.step(agent.act())
-        out = (env.state.wrist.numpy().copy(), env.state.contact_point.numpy().copy(), env.state.touch.numpy().copy())
+        out = (env.state.wrist.numpy().copy(), env.state.contacts.point.numpy().copy(), env.state.touch.numpy().copy())
         env.close()
         return out
 

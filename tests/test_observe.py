@@ -19,20 +19,12 @@ def _insert_kernel(
     fingers: wp.array2d(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3),
     voxel_size: float,
-    voxel_key: wp.array2d(dtype=wp.int64),
-    voxel_sum: wp.array2d(dtype=wp.vec3),
-    voxel_count: wp.array2d(dtype=wp.int32),
-    voxel_visits: wp.array2d(dtype=wp.int32),
-    voxel_list: wp.array2d(dtype=wp.int32),
-    voxel_used: wp.array(dtype=wp.int32),
+    voxels: memory.VoxelMemory,
     visits_out: wp.array2d(dtype=wp.int32),
 ):
     w = wp.tid()
     for i in range(points.shape[1]):
-        visits_out[w, i] = memory.voxel_insert(
-            w, points[w, i], fingers[w, i], origin[w], voxel_size,
-            voxel_key, voxel_sum, voxel_count, voxel_visits, voxel_list, voxel_used,
-        )
+        visits_out[w, i] = memory.voxel_insert(w, voxels, points[w, i], fingers[w, i], origin[w], voxel_size)
 
 
 def _numpy_voxels(points, size, origin):
@@ -67,17 +59,18 @@ def test_voxel_memory_and_observations_match_numpy(device):
     pts = rng.normal(0.0, 0.03, (W, n_points, 3)).round(2) + rng.uniform(-0.004, 0.004, (W, n_points, 3))
     fingers = rng.integers(0, 5, (W, n_points))
     origin = np.full((W, 3), -0.5)
-    key = wp.full((W, H), -1, dtype=wp.int64, device=device)
-    vsum = wp.zeros((W, H), dtype=wp.vec3, device=device)
-    vcount = wp.zeros((W, H), dtype=wp.int32, device=device)
-    vvisits = wp.zeros((W, H * 5), dtype=wp.int32, device=device)
-    vlist = wp.zeros((W, H), dtype=wp.int32, device=device)
-    vused = wp.zeros(W, dtype=wp.int32, device=device)
+    voxels = memory.VoxelMemory()
+    voxels.key = wp.full((W, H), -1, dtype=wp.int64, device=device)
+    voxels.sum = wp.zeros((W, H), dtype=wp.vec3, device=device)
+    voxels.count = wp.zeros((W, H), dtype=wp.int32, device=device)
+    voxels.visits = wp.zeros((W, H * 5), dtype=wp.int32, device=device)
+    voxels.slots = wp.zeros((W, H), dtype=wp.int32, device=device)
+    voxels.used = wp.zeros(W, dtype=wp.int32, device=device)
     visits = wp.zeros((W, n_points), dtype=wp.int32, device=device)
     wp.launch(
         _insert_kernel, W,
         [wp.array(pts, dtype=wp.vec3, device=device), wp.array(fingers, dtype=wp.int32, device=device),
-         wp.array(origin, dtype=wp.vec3, device=device), size, key, vsum, vcount, vvisits, vlist, vused, visits],
+         wp.array(origin, dtype=wp.vec3, device=device), size, voxels, visits],
         device=device,
     )
 
@@ -98,10 +91,10 @@ def test_voxel_memory_and_observations_match_numpy(device):
         observe.observe_kernel, W,
         [wp.array(AXES, dtype=wp.vec3, device=device), wp.vec3(*PALM), wp.array(planes, dtype=wp.vec4, device=device),
          mem_radius, 1.0, 0, wp.array(wrist, dtype=wp.transform, device=device),
-         wp.array(start, dtype=wp.transform, device=device), vsum, vcount, vlist, vused],
+         wp.array(start, dtype=wp.transform, device=device), voxels],
         outputs=[rot, bnd, mem], device=device,
     )
-    visits_np, used_np = visits.numpy(), vused.numpy()
+    visits_np, used_np = visits.numpy(), voxels.used.numpy()
     rot_np, bnd_np, mem_np = rot.numpy(), bnd.numpy(), mem.numpy()
     for w in range(W):
         cells = _numpy_voxels(pts[w], size, origin[w])

@@ -56,7 +56,10 @@ def _subdivided(mesh: ObjectMesh, triangles: int) -> ObjectMesh:
 
 
 def _state_mb(env: TouchEnv) -> float:
-    return sum(a.capacity for a in vars(env.state).values()) / 2**20
+    s = env.state
+    arrays = [a for a in vars(s).values() if isinstance(a, wp.array)]
+    arrays += [a for struct in (s.contacts, s.voxels) for a in vars(struct).values() if isinstance(a, wp.array)]
+    return sum(a.capacity for a in arrays) / 2**20
 
 
 def bench_one(obj: ObjectMesh, worlds: int, steps: int, device=None, seed: int = 0) -> dict:

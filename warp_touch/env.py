@@ -28,6 +28,7 @@ import warp as wp
 
 from warp_touch.errors import InputError
 from warp_touch.hand import HandModel
+from warp_touch.kernels import memory as memory_kernels
 from warp_touch.kernels import observe as observe_kernels
 from warp_touch.kernels import touch as touch_kernels
 from warp_touch.objects import ObjectMesh
@@ -143,19 +144,8 @@ class TouchState:
     object_pose: wp.array  # (W,) transform, object-to-world (xyzw)
     wrist: wp.array  # (W,) transform, wrist (hand base) to world
     wrist_start: wp.array  # (W,) transform, the wrist after the episode's approach
-    contact_point: wp.array  # (W, C) vec3 world [m]
-    contact_normal: wp.array  # (W, C) vec3 unit
-    contact_step: wp.array  # (W, C) int32
-    contact_finger: wp.array  # (W, C) int32
-    contact_region: wp.array  # (W, C) int32
-    contact_count: wp.array  # (W,) int32
-    contact_dropped: wp.array  # (W,) int32
-    voxel_key: wp.array  # (W, H) int64
-    voxel_sum: wp.array  # (W, H) vec3
-    voxel_count: wp.array  # (W, H) int32
-    voxel_visits: wp.array  # (W, H * 5) int32
-    voxel_list: wp.array  # (W, H) int32
-    voxel_used: wp.array  # (W,) int32
+    contacts: memory_kernels.ContactBuffer  # (W, C) contacts of the episode (kernels/memory.py)
+    voxels: memory_kernels.VoxelMemory  # (W, H) voxel table: M and the visit counts
     move_fraction: wp.array  # (W,) float32, executed fraction of the last move
     finger_bend: wp.array  # (W, 5) float32, F [rad]
     finger_stop: wp.array  # (W, 5) int32, touch_kernels.STOP_*
@@ -392,17 +382,21 @@ class TouchEnv:
         def z(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=dev)
 
+        contacts = memory_kernels.ContactBuffer()
+        contacts.point, contacts.normal = z((W, C), wp.vec3), z((W, C), wp.vec3)
+        contacts.step, contacts.finger, contacts.region = z((W, C), wp.int32), z((W, C), wp.int32), z((W, C), wp.int32)
+        contacts.count, contacts.dropped = z(W, wp.int32), z(W, wp.int32)
+        voxels = memory_kernels.VoxelMemory()
+        voxels.key = wp.full((W, H), -1, dtype=wp.int64, device=dev)
+        voxels.sum, voxels.count = z((W, H), wp.vec3), z((W, H), wp.int32)
+        voxels.visits, voxels.slots, voxels.used = z((W, H * NUM_FINGERS), wp.int32), z((W, H), wp.int32), z(W, wp.int32)
+
         return TouchState(
             episode=z(W, wp.int32), step=z(W, wp.int32), no_contact=z(W, wp.int32),
             object_pose=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
             wrist=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
             wrist_start=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
-            contact_point=z((W, C), wp.vec3), contact_normal=z((W, C), wp.vec3),
-            contact_step=z((W, C), wp.int32), contact_finger=z((W, C), wp.int32),
-            contact_region=z((W, C), wp.int32), contact_count=z(W, wp.int32), contact_dropped=z(W, wp.int32),
-            voxel_key=wp.full((W, H), -1, dtype=wp.int64, device=dev), voxel_sum=z((W, H), wp.vec3),
-            voxel_count=z((W, H), wp.int32), voxel_visits=z((W, H * NUM_FINGERS), wp.int32),
-            voxel_list=z((W, H), wp.int32), voxel_used=z(W, wp.int32),
+            contacts=contacts, voxels=voxels,
             move_fraction=z(W, float), finger_bend=z((W, NUM_FINGERS), float),
             finger_stop=z((W, NUM_FINGERS), wp.int32), touch=z((W, NUM_FINGERS * NUM_REGIONS), float),
             visits=z((W, NUM_FINGERS), wp.int32), rotation=z((W, 3), float), boundary=z((W, 6), float),
@@ -424,9 +418,7 @@ class TouchEnv:
                 m.hand_data, m.sdf.data, m.params, start, m.object_index, m.object_centroid, m.object_center,
                 m.object_radius, m.planes, m.voxel_origin, actions, reset, self._fixed_pose,
                 s.episode, s.step, s.no_contact, s.object_pose, s.wrist, s.wrist_start,
-                s.contact_point, s.contact_normal, s.contact_step, s.contact_finger, s.contact_region,
-                s.contact_count, s.contact_dropped,
-                s.voxel_key, s.voxel_sum, s.voxel_count, s.voxel_visits, s.voxel_list, s.voxel_used,
+                s.contacts, s.voxels,
             ],
             outputs=[s.move_fraction, s.finger_bend, s.finger_stop, s.touch, s.visits, s.done],
             device=self.device,
@@ -436,7 +428,7 @@ class TouchEnv:
             dim=count,
             inputs=[
                 m.hand_data.axes, m.hand_data.palm_center, m.planes, self.config.memory_radius, self.config.boundary_far, start,
-                s.wrist, s.wrist_start, s.voxel_sum, s.voxel_count, s.voxel_list, s.voxel_used,
+                s.wrist, s.wrist_start, s.voxels,
             ],
             outputs=[s.rotation, s.boundary, s.memory],
             device=self.device,
@@ -506,14 +498,14 @@ class TouchEnv:
 
     def contacts(self, world: int) -> dict[str, np.ndarray]:
         """The contacts of world ``world`` so far this episode (NumPy copies)."""
-        s = self.state
-        n = int(s.contact_count.numpy()[world])
+        c = self.state.contacts
+        n = int(c.count.numpy()[world])
         return {
-            "points": s.contact_point.numpy()[world, :n].astype(np.float32),
-            "normals": s.contact_normal.numpy()[world, :n].astype(np.float32),
-            "step": s.contact_step.numpy()[world, :n].astype(np.int32),
-            "finger": s.contact_finger.numpy()[world, :n].astype(np.int8),
-            "region": s.contact_region.numpy()[world, :n].astype(np.int8),
+            "points": c.point.numpy()[world, :n].astype(np.float32),
+            "normals": c.normal.numpy()[world, :n].astype(np.float32),
+            "step": c.step.numpy()[world, :n].astype(np.int32),
+            "finger": c.finger.numpy()[world, :n].astype(np.int8),
+            "region": c.region.numpy()[world, :n].astype(np.int8),
         }
 
     def set_object_poses(self, poses) -> None:
