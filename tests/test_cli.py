@@ -20,14 +20,14 @@ def _one_line_error(capsys):
 
 def test_explore_writes_a_run_that_lies_on_the_object(tmp_path, capsys):
     out = tmp_path / "run.npz"
-    pose = "0.01 -0.02 0.0 0.0 0.0 0.3826834 0.9238795"
+    pose = "0.4 -0.3 0.2 0.0 0.0 0.3826834 0.9238795"  # far from the origin: the workspace follows
     code = main(["explore", "--object", "cylinder", "--explorer", "random", "--steps", "8", "--seed", "3",
                  "--object-pose", pose, "--out", str(out), "--plot", str(tmp_path / "run.png")])
     assert code == 0
     run = read_run(out)
     assert (tmp_path / "run.ply").exists() and (tmp_path / "run.png").exists()
     assert len(run.points) > 0 and run.wrist_poses.shape[1] == 7
-    np.testing.assert_allclose(run.object_pose[:3, 3], [0.01, -0.02, 0.0], atol=1e-6)
+    np.testing.assert_allclose(run.object_pose[:3, 3], [0.4, -0.3, 0.2], atol=1e-6)
     obj = load_object("cylinder")
     local = (run.points - run.object_pose[:3, 3]) @ run.object_pose[:3, :3]
     dist = np.abs(trimesh.proximity.signed_distance(trimesh.Trimesh(obj.vertices, obj.faces), local))

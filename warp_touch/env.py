@@ -320,12 +320,12 @@ class TouchEnv:
         if object_index.shape != (num_worlds,) or object_index.min() < 0 or object_index.max() >= len(objects):
             raise InputError(f"object_index must hold {num_worlds} indices in [0, {len(objects)})")
 
+        if cfg.exact_band <= cfg.contact_tol + cfg.converge_tol or cfg.exact_band <= cfg.move_margin:
+            raise InputError("exact_band must exceed contact_tol + converge_tol and move_margin")
         centroids = np.stack([o.centroid for o in objects])
         radii_o = np.array([np.linalg.norm(o.vertices - o.centroid, axis=1).max() for o in objects])
         center = np.zeros((num_worlds, 3))
         radius = radii_o[object_index]
-        planes = workspace_planes(center, radius, cfg)
-        voxel_origin = center - (radius + cfg.workspace_margin + 0.3)[:, None]
 
         params = touch_kernels.TouchParams()
         params.step_translate = cfg.step_translate
@@ -356,15 +356,16 @@ class TouchEnv:
             params=params,
             object_index=wp.array(object_index, dtype=wp.int32, device=dev),
             object_centroid=wp.array(centroids, dtype=wp.vec3, device=dev),
-            object_center=wp.array(center, dtype=wp.vec3, device=dev),
+            object_center=wp.zeros(num_worlds, dtype=wp.vec3, device=dev),
             object_radius=wp.array(radius, dtype=float, device=dev),
-            planes=wp.array(planes, dtype=wp.vec4, device=dev),
-            voxel_origin=wp.array(voxel_origin, dtype=wp.vec3, device=dev),
+            planes=wp.zeros((num_worlds, 6), dtype=wp.vec4, device=dev),
+            voxel_origin=wp.zeros(num_worlds, dtype=wp.vec3, device=dev),
             objects=list(objects),
             config=cfg,
         )
         self.state = self._make_state(num_worlds)
         self.num_worlds = num_worlds
+        self._place_workspaces(center)
         self._reset = wp.ones(num_worlds, dtype=wp.int32, device=dev)
         self._actions = wp.zeros(num_worlds, dtype=wp.int32, device=dev)
         self._fixed_pose = wp.zeros(num_worlds, dtype=wp.int32, device=dev)
@@ -508,11 +509,21 @@ class TouchEnv:
             "region": c.region.numpy()[world, :n].astype(np.int8),
         }
 
+    def _place_workspaces(self, center: np.ndarray) -> None:
+        """Centre each world's object placement, workspace planes and voxel grid on ``center`` (W, 3)."""
+        m, cfg = self.model, self.config
+        radius = m.object_radius.numpy().astype(np.float64)
+        m.object_center.assign(center)
+        m.planes.assign(workspace_planes(center, radius, cfg))
+        m.voxel_origin.assign(center - (radius + cfg.workspace_margin + 0.3)[:, None])
+
     def set_object_poses(self, poses) -> None:
         """Fix the object pose of every world for all later episodes: ``poses`` (W, 4, 4)
-        object-to-world matrices (rotation orthonormal), or None to go back to random poses."""
+        object-to-world matrices (rotation orthonormal), or None to go back to random poses. The
+        workspace (start poses, planes, memory grid) follows the object's centroid."""
         if poses is None:
             self._fixed_pose.zero_()
+            self._place_workspaces(np.zeros((self.num_worlds, 3)))
             return
         poses = np.asarray(poses, dtype=np.float64)
         if poses.shape != (self.num_worlds, 4, 4) or not np.isfinite(poses).all():
@@ -522,6 +533,8 @@ class TouchEnv:
             raise InputError("object pose rotations must be orthonormal")
         self.state.object_pose.assign(matrix_to_transform(poses))
         self._fixed_pose.fill_(1)
+        centroids = self.model.object_centroid.numpy()[self.model.object_index.numpy()]
+        self._place_workspaces(np.einsum("wij,wj->wi", poses[:, :3, :3], centroids) + poses[:, :3, 3])
 
     def object_pose_matrix(self, world: int) -> np.ndarray:
         """(4, 4) float64 object-to-world pose of ``world``."""
