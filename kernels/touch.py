@@ -86,8 +86,7 @@ class TouchParams:
     sweep_resolution: float  # largest proxy displacement between two checked poses of a move [m]
     converge_tol: float  # bend search stops this close above contact_tol [m]
     cluster_refine: float  # bend clusters nearer than this to contact are resolved into their proxies [m]
-    probe_step: float  # first bend probe where conservative advancement slows down [rad]
-    probe_max: float  # longest bend probe [rad]
+    probe_travel: float  # a bend probe moves no proxy more than this beyond its safe distance [m]
     max_iterations: int  # conservative-advancement iterations per sweep
     voxel_size: float  # memory voxel edge [m]
     max_rotation: float  # orientation limit relative to the episode start [rad]
@@ -204,7 +203,9 @@ def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
 
 @wp.func
 def _finger_gap(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s: float, params: TouchParams):
-    """(min proxy distance to the surface [m], safe bend step [rad]) of finger f at bend s.
+    """(min proxy distance to the surface [m], safe bend step, bold bend step [rad]) of finger f
+    at bend s. In the safe step no proxy can reach ``contact_tol``; in the bold one no proxy
+    travels more than ``probe_travel`` beyond its own safe distance.
 
     A cluster whose sphere is more than ``cluster_refine`` clear of the contact band
     (``contact_tol + converge_tol``) contributes its sphere's lower bound and the step its sphere
@@ -213,7 +214,8 @@ def _finger_gap(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.tran
     exact_within = params.contact_tol + params.converge_tol
     near = exact_within + params.cluster_refine
     dmin = float(_BIG)
-    step = float(_BIG)
+    safe = float(_BIG)
+    bold = float(_BIG)
     for k in range(hand.finger_cluster_start[f], hand.finger_cluster_start[f + 1]):
         X = X1
         if hand.cluster_link[k] == 2:
@@ -221,13 +223,17 @@ def _finger_gap(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.tran
         gap = _lower_distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.cluster_center[k])) - hand.cluster_radius[k]
         if gap > near:
             dmin = wp.min(dmin, gap)
-            step = wp.min(step, (gap - params.contact_tol) / hand.cluster_reach[k])
+            step = (gap - params.contact_tol) / hand.cluster_reach[k]
+            safe = wp.min(safe, step)
+            bold = wp.min(bold, wp.max(step, params.probe_travel / hand.cluster_reach[k]))
         else:
             for i in range(hand.cluster_start[k], hand.cluster_start[k + 1]):
                 d = _proxy_distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_pos[i]), exact_within)
                 dmin = wp.min(dmin, d)
-                step = wp.min(step, (d - params.contact_tol) / hand.proxy_reach[i])
-    return dmin, step
+                step = (d - params.contact_tol) / hand.proxy_reach[i]
+                safe = wp.min(safe, step)
+                bold = wp.min(bold, wp.max(step, params.probe_travel / hand.proxy_reach[i]))
+    return dmin, safe, bold
 
 
 @wp.func
@@ -242,7 +248,7 @@ def _bracketed_contact(
     for _it in range(12):
         mid = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
         mid = wp.clamp(mid, lo + 0.01 * (hi - lo), hi - 0.01 * (hi - lo))
-        d, _unused = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, params)
+        d, _safe, _bold = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, params)
         g = d - params.contact_tol
         if g > 0.0:
             lo = mid
@@ -274,29 +280,28 @@ def _close_finger(
     """Bend finger f from open until it comes within ``contact_tol`` of the surface or reaches its
     threshold. Returns (bend s [rad], stop reason).
 
-    Conservative advancement (steps in which no proxy can cross ``contact_tol``); where those
-    steps are shorter than the probe (near contact or a grazing approach), the bend probes ahead
-    instead: a probe that finds contact brackets it for regula falsi, one that does not doubles
-    the next probe, from ``probe_step`` up to ``probe_max``."""
+    Conservative advancement (steps in which no proxy can cross ``contact_tol``); where the safe
+    step is shorter than the bold one (near contact, or a proxy sliding along the surface), the
+    bend probes the bold step ahead instead, and a probe that finds contact brackets it for
+    regula falsi. A surface thinner than ``probe_travel`` could be passed over."""
     s = hand.finger_s_open[f]
     s_max = hand.finger_s_threshold[f]
-    probe = params.probe_step
+    d, safe, bold = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params)
     for _it in range(params.max_iterations):
-        d, step = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params)
         if d <= params.contact_tol + params.converge_tol:
             return s, STOP_CONTACT
         if s >= s_max:
             return s_max, STOP_THRESHOLD
-        if step >= probe:
-            probe = params.probe_step
+        if safe >= bold:
+            s = wp.min(s + safe, s_max)
+            d, safe, bold = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params)
         else:
-            s_probe = wp.min(s + probe, s_max)
-            d_probe, _unused = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s_probe, params)
+            s_probe = wp.min(s + bold, s_max)
+            d_probe, safe, bold = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s_probe, params)
             if d_probe <= params.contact_tol:
                 return _bracketed_contact(hand, sdf, obj, X_obj_inv, X_wrist, f, s, d - params.contact_tol, s_probe, d_probe - params.contact_tol, params), STOP_CONTACT
-            step = s_probe - s
-            probe = wp.min(2.0 * probe, params.probe_max)
-        s = wp.min(s + step, s_max)
+            s = s_probe
+            d = d_probe
     return s, STOP_ITERATIONS
 
 

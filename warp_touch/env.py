@@ -74,12 +74,10 @@ class TouchConfig:
     """Proxy clusters whose bounding sphere comes within this of the contact band are resolved
     into their proxies in the bend search [m]: smaller is cheaper per iteration, larger takes
     longer safe steps (2 mm measured fastest here)."""
-    probe_step: float = 0.01
-    """Where the bend search's safe steps fall below the probe, it probes ahead, starting with
-    this [rad], and locates a bracketed contact by regula falsi."""
-    probe_max: float = 0.06
-    """Probes that find nothing double up to this [rad]; a surface thinner than a probe's travel
-    (up to about 8 mm at a fingertip) could be passed over."""
+    probe_travel: float = 0.006
+    """Where the bend search's safe steps are short, it probes ahead by a step in which no proxy
+    travels more than this beyond its own safe distance [m], and locates a contact the probe
+    finds by regula falsi; a surface thinner than this could be passed over."""
     max_iterations: int = 64
     """Conservative-advancement iterations per sweep (a finger still short of contact then
     stops with reason ``STOP_ITERATIONS``)."""
@@ -334,9 +332,8 @@ class TouchEnv:
         params.move_margin = cfg.move_margin
         params.sweep_resolution = cfg.sweep_resolution
         params.converge_tol = cfg.converge_tol
-        params.probe_step = cfg.probe_step
+        params.probe_travel = cfg.probe_travel
         params.cluster_refine = cfg.cluster_refine
-        params.probe_max = cfg.probe_max
         params.max_iterations = cfg.max_iterations
         params.voxel_size = cfg.voxel_size
         params.max_rotation = cfg.max_rotation
