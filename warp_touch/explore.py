@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,7 @@ def explore(
     if explorer == "policy":
         raise InputError("--explorer policy is not available yet: use grid or random")
     config = config or TouchConfig()
-    config.max_steps = max(config.max_steps, steps)
+    config = dataclasses.replace(config, max_steps=max(config.max_steps, steps))
     env = TouchEnv([obj], 1, config=config, seed=seed, device=device, hand=hand)
     try:
         if object_pose is not None:
@@ -61,7 +62,7 @@ def explore(
             "object": obj.name,
             "steps": len(wrists) - 1,
             "terminations": terminations,
-            "config": {k: v for k, v in vars(config).items()},
+            "config": dataclasses.asdict(config),
         }
         return RunData(
             points=contacts["points"],
