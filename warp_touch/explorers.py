@@ -4,8 +4,8 @@
 - :class:`GridExplorer`: the paper's grid-search baseline. Each world sweeps a two-dimensional
   grid in its wrist frame: up until the hand passes the top of the object (the touch is lost
   after an up move) or meets the workspace boundary, one step right, down to the bottom, one step
-  right, up again, ... (a row also ends when the hand rests on the object with no finger
-  touching, i.e. at an edge); with rule-based alignment to the surface: it turns about the up axis
+  right, up again, ... (when the hand rests on the object with no finger touching, its
+  fingers overhang an edge, and it sweeps on in the current direction); with rule-based alignment to the surface: it turns about the up axis
   when the fingers on one side must bend much further than those on the other (the surface is
   farther on that side), moves forward to regain contact when nothing touches, and, when the
   object blocks a sweep move (less than half of it executed), backs off one step and repeats
@@ -55,10 +55,10 @@ class GridExplorer:
         W = env.num_worlds
         self.vertical = np.full(W, UP)
         self.lateral = np.full(W, RIGHT)
-        self.lost = np.zeros(W, dtype=np.int64)
         self.last = np.full(W, FORWARD)
         self.retry = np.full(W, -1)  # the sweep move to repeat after backing off, -1 none
         self.retries = np.zeros(W, dtype=np.int64)
+        self.turned = np.zeros(W, dtype=bool)  # a row already ended since contact was lost
         # which of index..little lie on the +right side of the hand (wrist frame)
         hand = env.model.hand
         open_pos = hand.proxy_positions_open()
@@ -70,10 +70,10 @@ class GridExplorer:
     def reset(self, mask: np.ndarray) -> None:
         self.vertical[mask] = UP
         self.lateral[mask] = RIGHT
-        self.lost[mask] = 0
         self.last[mask] = FORWARD
         self.retry[mask] = -1
         self.retries[mask] = 0
+        self.turned[mask] = False
 
     def act(self) -> np.ndarray:
         s = self.env.state
@@ -90,25 +90,26 @@ class GridExplorer:
         action = np.full(W, FORWARD)
 
         touching = touch.any(axis=1)
-        self.lost = np.where(touching, 0, self.lost + 1)
         was_vertical = (self.last == UP) | (self.last == DOWN)
-        passed_edge = ~touching & (self.lost == 1) & was_vertical
+        # contact lost after a vertical move (first time since the last touch): past the end of the row
+        passed_edge = ~touching & was_vertical & ~self.turned
         # resting on the object with no finger touching: the hand is at an edge
         on_edge = ~touching & (self.last == FORWARD) & short
         at_boundary = touching & (boundary[rows, self.vertical] < step)
         stuck = blocked & (self.retries >= self.max_retries)
-        turn_row = passed_edge | on_edge | at_boundary | stuck
+        turn_row = passed_edge | at_boundary | stuck
         lateral_blocked = boundary[rows, self.lateral] < step
         self.lateral = np.where(turn_row & lateral_blocked, self.lateral ^ 1, self.lateral)
         action = np.where(turn_row, self.lateral, action)
         self.vertical = np.where(turn_row, self.vertical ^ 1, self.vertical)
         self.retries = np.where(stuck, 0, self.retries)
+        self.turned = np.where(touching, False, self.turned | passed_edge)
 
         imbalance = bend[:, self.right_fingers].mean(axis=1) - bend[:, self.left_fingers].mean(axis=1)
         align = touching & ~turn_row & (np.abs(imbalance) > self.align_threshold) & (self.last < 6)
         # the surface is farther on the side that bends more: turn that side forward
         action = np.where(align, np.where(imbalance > 0, ROT_UP_NEG, ROT_UP_POS), action)
-        sweep = touching & ~turn_row & ~align
+        sweep = (touching | on_edge) & ~turn_row & ~align
         action = np.where(sweep, self.vertical, action)
         # a sweep move the object blocked: back off one step, then repeat it
         back_off = blocked & ~stuck
