@@ -18,6 +18,21 @@ import warp as wp
 EMPTY_DEPTH = float("inf")
 
 
+@wp.func
+def _project(to_cam: wp.transform, point: wp.vec3, normal: wp.vec3, intrinsics: wp.vec4, height: int, width: int):
+    """(row, col, depth) of a sample seen by the camera: the paper's visibility test (p . n < 0
+    in the camera frame), in front of the camera, pinhole projection; row = -1 when not seen."""
+    p = wp.transform_point(to_cam, point)
+    n = wp.transform_vector(to_cam, normal)
+    if wp.dot(p, n) >= 0.0 or p[2] <= 0.0:
+        return -1, -1, 0.0
+    col = int(wp.floor(intrinsics[0] * p[0] / p[2] + intrinsics[2]))
+    row = int(wp.floor(intrinsics[1] * p[1] / p[2] + intrinsics[3]))
+    if row < 0 or row >= height or col < 0 or col >= width:
+        return -1, -1, 0.0
+    return row, col, p[2]
+
+
 @wp.kernel
 def _render_depth_kernel(
     # model
@@ -43,16 +58,9 @@ def _render_depth_kernel(
         depth_out: (B, V, H, W) float32 depth z along the optical axis, metres (atomic min).
     """
     b, v, i = wp.tid()
-    to_cam = wp.transform_multiply(views_in[v], poses_in[b])
-    p = wp.transform_point(to_cam, points_in[i])
-    n = wp.transform_vector(to_cam, normals_in[i])
-    if wp.dot(p, n) >= 0.0 or p[2] <= 0.0:
-        return
-    col = int(wp.floor(intrinsics[0] * p[0] / p[2] + intrinsics[2]))
-    row = int(wp.floor(intrinsics[1] * p[1] / p[2] + intrinsics[3]))
-    if row < 0 or row >= depth_out.shape[2] or col < 0 or col >= depth_out.shape[3]:
-        return
-    wp.atomic_min(depth_out, b, v, row, col, p[2])
+    row, col, z = _project(wp.transform_multiply(views_in[v], poses_in[b]), points_in[i], normals_in[i], intrinsics, depth_out.shape[2], depth_out.shape[3])
+    if row >= 0:
+        wp.atomic_min(depth_out, b, v, row, col, z)
 
 
 @wp.kernel
@@ -74,16 +82,8 @@ def _depth_owner_kernel(
     (B, V, H, W) int32 filled with -1 first. When several samples tie, the largest index wins.
     """
     b, v, i = wp.tid()
-    to_cam = wp.transform_multiply(views_in[v], poses_in[b])
-    p = wp.transform_point(to_cam, points_in[i])
-    n = wp.transform_vector(to_cam, normals_in[i])
-    if wp.dot(p, n) >= 0.0 or p[2] <= 0.0:
-        return
-    col = int(wp.floor(intrinsics[0] * p[0] / p[2] + intrinsics[2]))
-    row = int(wp.floor(intrinsics[1] * p[1] / p[2] + intrinsics[3]))
-    if row < 0 or row >= depth_in.shape[2] or col < 0 or col >= depth_in.shape[3]:
-        return
-    if p[2] == depth_in[b, v, row, col]:
+    row, col, z = _project(wp.transform_multiply(views_in[v], poses_in[b]), points_in[i], normals_in[i], intrinsics, depth_in.shape[2], depth_in.shape[3])
+    if row >= 0 and z == depth_in[b, v, row, col]:
         wp.atomic_max(owner_out, b, v, row, col, i)
 
 
