@@ -43,6 +43,24 @@ def finger_link_transforms(
 
 
 @wp.func
+def finger_bend_transforms(
+    X_wrist: wp.transform,
+    X_j1: wp.transform,
+    axis1: wp.vec3,
+    X_j2: wp.transform,
+    axis2: wp.vec3,
+    j1_offset: float,
+    j1_rate: float,
+    j2_offset: float,
+    j2_rate: float,
+    s: float,
+):
+    """World transforms (X_world_link1, X_world_link2) of a finger at bend ``s`` [rad], with
+    q_j1 = j1_offset + j1_rate * s and q_j2 = j2_offset + j2_rate * s."""
+    return finger_link_transforms(X_wrist, X_j1, axis1, X_j2, axis2, j1_offset + j1_rate * s, j2_offset + j2_rate * s)
+
+
+@wp.func
 def proxy_world(X_link: wp.transform, p: wp.vec3, n: wp.vec3):
     """Map a proxy point and its outward unit normal from its link frame to world.
 
@@ -71,10 +89,9 @@ def proxy_link_transform(
     link ``link`` (1 or 2) at bend ``s`` [rad]. The finger arrays have shape (5,)."""
     if link == 0:
         return X_wrist
-    q1 = finger_j1_offset[finger] + finger_j1_rate[finger] * s
-    q2 = finger_j2_offset[finger] + finger_j2_rate[finger] * s
-    X1, X2 = finger_link_transforms(
-        X_wrist, finger_X_j1[finger], finger_axis_j1[finger], finger_X_j2[finger], finger_axis_j2[finger], q1, q2
+    X1, X2 = finger_bend_transforms(
+        X_wrist, finger_X_j1[finger], finger_axis_j1[finger], finger_X_j2[finger], finger_axis_j2[finger],
+        finger_j1_offset[finger], finger_j1_rate[finger], finger_j2_offset[finger], finger_j2_rate[finger], s,
     )
     if link == 1:
         return X1

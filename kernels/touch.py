@@ -13,7 +13,7 @@ forward = palm normal; right-handed: right x up = forward) in the wrist frame. T
 
 import warp as wp
 
-from warp_touch.kernels.hand import finger_link_transforms
+from warp_touch.kernels.hand import finger_bend_transforms
 from warp_touch.kernels.memory import NUM_FINGERS, ContactBuffer, VoxelMemory, contact_append, contact_clear, voxel_clear, voxel_insert
 from warp_touch.kernels.observe import boundary_distance
 from warp_touch.kernels.sdf import ObjectSDFData, object_distance, object_distance_bounds
@@ -194,10 +194,9 @@ def _finger_proxy_distance(
 
 @wp.func
 def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
-    q1 = hand.finger_j1_offset[f] + hand.finger_j1_rate[f] * s
-    q2 = hand.finger_j2_offset[f] + hand.finger_j2_rate[f] * s
-    return finger_link_transforms(
-        X_wrist, hand.finger_X_j1[f], hand.finger_axis_j1[f], hand.finger_X_j2[f], hand.finger_axis_j2[f], q1, q2
+    return finger_bend_transforms(
+        X_wrist, hand.finger_X_j1[f], hand.finger_axis_j1[f], hand.finger_X_j2[f], hand.finger_axis_j2[f],
+        hand.finger_j1_offset[f], hand.finger_j1_rate[f], hand.finger_j2_offset[f], hand.finger_j2_rate[f], s,
     )
 
 
