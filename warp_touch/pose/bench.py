@@ -4,7 +4,10 @@ Objects: the YCB meshes of the folder named by ``WARP_TOUCH_YCB`` or, when that 
 ``../shared/assets/ycb_dev`` beside the checkout (skipped with a note when absent), and the
 built-in primitives (``warp_touch.objects.PRIMITIVES``). For every object, density ('sparse',
 'dense', 'local') and trial, one synthetic cloud (``warp_touch.pose.synthetic.make_cloud``, seed
-derived from ``--seed``, the object's name, the density and the trial) is given to every method:
+derived from ``--seed``, the object's name, the density and the trial) is given to every method,
+each called with a second seed of the same derivation (stream 1), so that no method's random
+draws repeat the generator's (a method seeded like the cloud would, for example, draw the true
+rotation as its first random rotation):
 
 - ``ours``: ``warp_touch.pose.estimate`` with the cloud's viewpoint origin and free space;
 - ``multistart_icp`` and ``fpfh_ransac_icp``: ``warp_touch.pose.baselines``.
@@ -100,8 +103,10 @@ def _methods(device) -> dict:
     return methods
 
 
-def _seed(seed: int, name: str, density: str, trial: int) -> int:
-    sequence = np.random.SeedSequence([seed, zlib.crc32(name.encode()), DENSITIES.index(density), trial])
+def _seed(seed: int, name: str, density: str, trial: int, stream: int = 0) -> int:
+    """Seed of the cloud (stream 0) or of the methods (stream 1) of one case."""
+    entropy = [seed, zlib.crc32(name.encode()), DENSITIES.index(density), trial] + ([stream] if stream else [])
+    sequence = np.random.SeedSequence(entropy)
     return int(sequence.generate_state(1)[0] & 0x7FFFFFFF)
 
 
@@ -170,8 +175,8 @@ def run(args) -> int:
             model_points = sample_model_points(obj.vertices, obj.faces)
             for density in DENSITIES:
                 for trial in range(args.trials):
-                    seed = _seed(args.seed, obj.name, density, trial)
-                    cloud = make_cloud(obj.vertices, obj.faces, density, seed=seed)
+                    cloud = make_cloud(obj.vertices, obj.faces, density, seed=_seed(args.seed, obj.name, density, trial))
+                    seed = _seed(args.seed, obj.name, density, trial, stream=1)
                     for method, fn in methods.items():
                         if method not in warmed:  # one untimed call: module loading and compilation
                             warmed.add(method)
