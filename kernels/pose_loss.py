@@ -16,7 +16,9 @@ Conventions shared by every array here:
 Terms (index into the ``(H, NUM_TERMS)`` outputs):
 
 - ``TERM_POINT``: signed distance of each contact point to the model surface.
-- ``TERM_NORMAL``: difference of the model's outward normal at the contact and the measured one.
+- ``TERM_NORMAL``: difference of the model's outward normal at the contact and the measured one;
+  the model's normal is the one, of the closest face's and those of the 8 grid nodes around the
+  contact, that best matches the measured normal (at an edge either face's normal is right).
 - ``TERM_FREE``: ``max(0, radius - signed distance)`` of free-space balls (space the hand swept
   through without touching), so model surface inside them is penalised.
 - ``TERM_DEPTH``: render and compare: along each observed depth ray (camera centre to an observed
@@ -144,6 +146,29 @@ def _grid_distance(sdf: wp.array3d(dtype=float), lower: wp.vec3, cell: float, x:
 
 
 @wp.func
+def _matching_normal(normal: wp.array3d(dtype=wp.vec3), lower: wp.vec3, cell: float, x: wp.vec3, m: wp.vec3, n: wp.vec3):
+    """The model normal at x that best matches the measured normal n (object frame): the candidate
+    m or the normal stored at one of the 8 grid nodes around x, whichever has the largest n . m.
+
+    At an edge or a crease the closest face of a noisy contact is either face; the measured normal
+    belongs to one of them, so the model is compared with the face that matches it."""
+    u = (x - lower) / cell
+    i0 = wp.clamp(int(wp.floor(u[0])), 0, normal.shape[0] - 2)
+    j0 = wp.clamp(int(wp.floor(u[1])), 0, normal.shape[1] - 2)
+    k0 = wp.clamp(int(wp.floor(u[2])), 0, normal.shape[2] - 2)
+    best = m
+    best_dot = wp.dot(m, n)
+    for a in range(2):
+        for b in range(2):
+            for c in range(2):
+                cand = normal[i0 + a, j0 + b, k0 + c]
+                if wp.dot(cand, n) > best_dot:
+                    best = cand
+                    best_dot = wp.dot(cand, n)
+    return best
+
+
+@wp.func
 def _grid_normal(normal: wp.array3d(dtype=wp.vec3), lower: wp.vec3, cell: float, x: wp.vec3):
     """Outward normal stored at the grid node nearest to x (object frame)."""
     u = (x - lower) / cell
@@ -233,6 +258,7 @@ def _pose_system_kernel(
                     g = diff * (q.sign / dist)
                 else:
                     g = m
+        m = _matching_normal(sdf_normal, grid_lower, grid_cell, x, m, wp.quat_rotate_inv(rot, normals_in[i]))
         gw = wp.quat_rotate(rot, g)
         jac = wp.spatial_vector(-gw, wp.cross(gw, p - pivot))
         r = d / sigma[0]
