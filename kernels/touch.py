@@ -22,6 +22,10 @@ NUM_REGIONS = wp.constant(4)
 NUM_ACTIONS = wp.constant(12)
 _BIG = wp.constant(1.0e6)
 
+MAX_FINGER_CLUSTERS = 64
+"""Most bend-proxy clusters one finger may have (``warp_touch.env`` sizes the clusters to fit)."""
+ClusterBounds = wp.types.vector(length=MAX_FINGER_CLUSTERS, dtype=float)
+
 # stop reasons of a finger (``finger_stop`` array)
 STOP_CONTACT = wp.constant(1)
 STOP_THRESHOLD = wp.constant(2)
@@ -49,7 +53,6 @@ class HandData:
     sweep_cluster_radius: wp.array(dtype=float)  # (Ks,) [m]
     proxy_pos: wp.array(dtype=wp.vec3)  # (P,) bend proxy in its link frame [m]
     proxy_normal: wp.array(dtype=wp.vec3)  # (P,) outward unit normal, link frame
-    proxy_link: wp.array(dtype=wp.int32)  # (P,) 1 finger link 1, 2 finger link 2
     proxy_region: wp.array(dtype=wp.int32)  # (P,) -1 no FSR, 0 tip, 1 bottom, 2 left, 3 right
     proxy_reach: wp.array(dtype=float)  # (P,) bound of |dp/ds| over the finger's range [m/rad]
     finger_start: wp.array(dtype=wp.int32)  # (6,) finger f's bend proxies in [finger_start[f], finger_start[f + 1])
@@ -87,6 +90,7 @@ class TouchParams:
     converge_tol: float  # bend search stops this close above contact_tol [m]
     cluster_refine: float  # bend clusters nearer than this to contact are resolved into their proxies [m]
     probe_travel: float  # a bend probe moves no proxy more than this beyond its safe distance [m]
+    refresh_margin: float  # bend clusters whose decayed bound is this far beyond cluster_refine are not re-evaluated [m]
     max_iterations: int  # conservative-advancement iterations per sweep
     voxel_size: float  # memory voxel edge [m]
     max_rotation: float  # orientation limit relative to the episode start [rad]
@@ -100,11 +104,6 @@ class TouchParams:
 
 
 @wp.func
-def _distance(sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, p_world: wp.vec3) -> float:
-    return object_distance(sdf, obj, wp.transform_point(X_obj_inv, p_world))
-
-
-@wp.func
 def _interp_pose(X: wp.transform, delta: wp.vec3, axis: wp.vec3, angle: float, pivot: wp.vec3, alpha: float) -> wp.transform:
     """Wrist pose after fraction ``alpha`` of a move: translate by alpha * delta and rotate by
     alpha * angle about the world ``axis`` through the world point ``pivot`` (both at X)."""
@@ -115,17 +114,10 @@ def _interp_pose(X: wp.transform, delta: wp.vec3, axis: wp.vec3, angle: float, p
 
 
 @wp.func
-def _lower_distance(sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, p_world: wp.vec3) -> float:
-    """A cheap lower bound of the signed distance (grid only, no mesh query) [m]."""
-    lower, upper = object_distance_bounds(sdf, obj, wp.transform_point(X_obj_inv, p_world))
-    return lower
-
-
-@wp.func
-def _proxy_distance(sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, p_world: wp.vec3, exact_within: float) -> float:
-    """The signed distance where its grid lower bound is within ``exact_within``, else that
-    lower bound [m]: exact near contact, cheap and conservative elsewhere."""
-    p = wp.transform_point(X_obj_inv, p_world)
+def _proxy_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3, exact_within: float) -> float:
+    """The signed distance of p (object frame) where its grid lower bound is within
+    ``exact_within``, else that lower bound [m]: exact near contact, cheap and conservative
+    elsewhere."""
     lower, upper = object_distance_bounds(sdf, obj, p)
     if lower > exact_within:
         return lower
@@ -133,16 +125,22 @@ def _proxy_distance(sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, p_wor
 
 
 @wp.func
-def _pose_clear(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X: wp.transform, margin: float) -> bool:
-    """True when every proxy of the open hand at wrist pose X is at least ``margin`` from the
-    surface (clusters whose bounding sphere clears the margin are skipped)."""
-    for k in range(hand.sweep_cluster_radius.shape[0]):
-        c = wp.transform_point(X, hand.sweep_cluster_center[k])
-        if _lower_distance(sdf, obj, X_obj_inv, c) - hand.sweep_cluster_radius[k] < margin:
-            for i in range(hand.sweep_cluster_start[k], hand.sweep_cluster_start[k + 1]):
-                if _proxy_distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.sweep_pos[i]), margin) < margin:
-                    return False
-    return True
+def _cluster_clearance(
+    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X: wp.transform, k: int, margin: float
+) -> float:
+    """A lower bound of (distance - ``margin``) over the sweep proxies of cluster k with the
+    open hand's wrist at X [m]: the sphere's grid bound while that clears the margin, else the
+    proxies' distances (exact within the margin), so a negative value means a proxy is closer
+    than ``margin``."""
+    T = X_obj_inv * X
+    gap, _upper = object_distance_bounds(sdf, obj, wp.transform_point(T, hand.sweep_cluster_center[k]))
+    gap = gap - hand.sweep_cluster_radius[k] - margin
+    if gap >= 0.0:
+        return gap
+    gap = float(_BIG)
+    for i in range(hand.sweep_cluster_start[k], hand.sweep_cluster_start[k + 1]):
+        gap = wp.min(gap, _proxy_distance(sdf, obj, wp.transform_point(T, hand.sweep_pos[i]), margin) - margin)
+    return gap
 
 
 @wp.func
@@ -159,37 +157,46 @@ def _sweep_wrist(
     params: TouchParams,
 ) -> float:
     """Largest fraction in [0, alpha_max] of the move after which the open hand is clear of the
-    surface by ``move_margin``: the move is checked at poses no more than ``sweep_resolution``
-    of proxy travel apart, and the first blocked one is bisected against the last clear one."""
+    surface by ``move_margin`` (the start pose is taken as clear).
+
+    Cluster by cluster: the cluster's proxies move at most ``rate`` per unit fraction (the
+    translation plus the rotation times their lever about the pivot). Where its clearance c is
+    positive the cluster cannot reach the margin within c / rate, so the check skips ahead by
+    max(c, ``sweep_resolution``) / rate; the first pose where it is closer than the margin is
+    bisected against the last clear one, and the move's fraction is the least over clusters."""
     pivot = wp.transform_point(X, hand.palm_center)
-    travel = alpha_max * (wp.length(delta) + wp.abs(angle) * hand.max_lever)
-    n = wp.max(int(wp.ceil(travel / params.sweep_resolution)), 1)
-    safe = float(0.0)
-    for k in range(1, n + 1):
-        alpha = alpha_max * float(k) / float(n)
-        if _pose_clear(hand, sdf, obj, X_obj_inv, _interp_pose(X, delta, axis, angle, pivot, alpha), params.move_margin):
-            safe = alpha
-        else:
-            blocked = alpha
-            for _it in range(8):
-                mid = 0.5 * (safe + blocked)
-                if _pose_clear(hand, sdf, obj, X_obj_inv, _interp_pose(X, delta, axis, angle, pivot, mid), params.move_margin):
-                    safe = mid
-                else:
-                    blocked = mid
-            return safe
-    return alpha_max
-
-
-@wp.func
-def _finger_proxy_distance(
-    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X1: wp.transform, X2: wp.transform, i: int
-) -> float:
-    """Exact signed distance of proxy i of a finger whose links are at X1, X2 [m]."""
-    X = X1
-    if hand.proxy_link[i] == 2:
-        X = X2
-    return _distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_pos[i]))
+    speed = wp.length(delta)
+    spin = wp.abs(angle)
+    best = alpha_max
+    for k in range(hand.sweep_cluster_radius.shape[0]):
+        if best <= 0.0:
+            return 0.0
+        lever = wp.length(wp.transform_point(X, hand.sweep_cluster_center[k]) - pivot) + hand.sweep_cluster_radius[k]
+        rate = speed + spin * lever
+        if rate <= 0.0:
+            continue
+        alpha = float(0.0)
+        clearance = _cluster_clearance(hand, sdf, obj, X_obj_inv, X, k, params.move_margin)
+        samples = int(wp.ceil(rate * best / params.sweep_resolution)) + 1
+        for _it in range(samples):
+            if alpha + clearance / rate >= best:
+                break
+            a = wp.min(alpha + wp.max(clearance, params.sweep_resolution) / rate, best)
+            clearance = _cluster_clearance(hand, sdf, obj, X_obj_inv, _interp_pose(X, delta, axis, angle, pivot, a), k, params.move_margin)
+            if clearance < 0.0:
+                blocked = a
+                for _bisect in range(8):
+                    mid = 0.5 * (alpha + blocked)
+                    if _cluster_clearance(hand, sdf, obj, X_obj_inv, _interp_pose(X, delta, axis, angle, pivot, mid), k, params.move_margin) >= 0.0:
+                        alpha = mid
+                    else:
+                        blocked = mid
+                best = alpha
+                break
+            alpha = a
+            if alpha >= best:
+                break
+    return best
 
 
 @wp.func
@@ -201,59 +208,89 @@ def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
 
 
 @wp.func
-def _finger_gap(hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s: float, params: TouchParams):
-    """(min proxy distance to the surface [m], safe bend step, bold bend step [rad]) of finger f
-    at bend s. In the safe step no proxy can reach ``contact_tol``; in the bold one no proxy
-    travels more than ``probe_travel`` beyond its own safe distance.
+def _finger_gap(
+    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s: float,
+    params: TouchParams, bound: ClusterBounds, bound_at: ClusterBounds,
+):
+    """(min proxy distance to the surface [m], safe bend step, bold bend step [rad], bound,
+    bound_at, firing) of finger f at bend s. In the safe step no proxy can reach ``contact_tol``;
+    in the bold one no proxy travels more than ``probe_travel`` beyond its own safe distance.
+    ``firing[r]`` is the FSR proxy of region r nearest to the surface within the contact band, or
+    -1.
 
-    A cluster whose sphere is more than ``cluster_refine`` clear of the contact band
-    (``contact_tol + converge_tol``) contributes its sphere's lower bound and the step its sphere
-    allows; a nearer one its proxies' distances and steps, so only proxies decide contact."""
+    ``bound[j]`` is a lower bound of the distance of the finger's cluster j, valid at bend
+    ``bound_at[j]``; it decays by the cluster's reach per radian of bend away from there. A
+    cluster whose decayed bound stays above the contact band (``contact_tol + converge_tol``) by
+    more than ``cluster_refine + refresh_margin`` is not looked at again; otherwise its sphere is
+    re-evaluated, and a sphere within ``cluster_refine`` of the band is resolved into its
+    proxies, so only proxies decide contact. Returns the refreshed bounds."""
     X1, X2 = _finger_links(hand, X_wrist, f, s)
+    T1 = X_obj_inv * X1
+    T2 = X_obj_inv * X2
     exact_within = params.contact_tol + params.converge_tol
     near = exact_within + params.cluster_refine
     dmin = float(_BIG)
     safe = float(_BIG)
     bold = float(_BIG)
-    for k in range(hand.finger_cluster_start[f], hand.finger_cluster_start[f + 1]):
-        X = X1
-        if hand.cluster_link[k] == 2:
-            X = X2
-        gap = _lower_distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.cluster_center[k])) - hand.cluster_radius[k]
-        if gap > near:
-            dmin = wp.min(dmin, gap)
-            step = (gap - params.contact_tol) / hand.cluster_reach[k]
+    firing = wp.vec4i(-1)
+    firing_d = wp.vec4(exact_within)
+    first = hand.finger_cluster_start[f]
+    for k in range(first, hand.finger_cluster_start[f + 1]):
+        j = k - first
+        reach = hand.cluster_reach[k]
+        gap = bound[j] - reach * wp.abs(s - bound_at[j])
+        resolved = bool(False)
+        if gap <= near + params.refresh_margin:
+            T = T1
+            if hand.cluster_link[k] == 2:
+                T = T2
+            gap, _upper = object_distance_bounds(sdf, obj, wp.transform_point(T, hand.cluster_center[k]))
+            gap = gap - hand.cluster_radius[k]
+            if gap <= near:
+                resolved = True
+                gap = float(_BIG)
+                for i in range(hand.cluster_start[k], hand.cluster_start[k + 1]):
+                    d = _proxy_distance(sdf, obj, wp.transform_point(T, hand.proxy_pos[i]), exact_within)
+                    gap = wp.min(gap, d)
+                    r = hand.proxy_region[i]
+                    if r >= 0 and d <= firing_d[r]:
+                        firing_d[r] = d
+                        firing[r] = i
+                    step = (d - params.contact_tol) / hand.proxy_reach[i]
+                    safe = wp.min(safe, step)
+                    bold = wp.min(bold, wp.max(step, params.probe_travel / hand.proxy_reach[i]))
+            bound[j] = gap
+            bound_at[j] = s
+        dmin = wp.min(dmin, gap)
+        if not resolved:
+            step = (gap - params.contact_tol) / reach
             safe = wp.min(safe, step)
-            bold = wp.min(bold, wp.max(step, params.probe_travel / hand.cluster_reach[k]))
-        else:
-            for i in range(hand.cluster_start[k], hand.cluster_start[k + 1]):
-                d = _proxy_distance(sdf, obj, X_obj_inv, wp.transform_point(X, hand.proxy_pos[i]), exact_within)
-                dmin = wp.min(dmin, d)
-                step = (d - params.contact_tol) / hand.proxy_reach[i]
-                safe = wp.min(safe, step)
-                bold = wp.min(bold, wp.max(step, params.probe_travel / hand.proxy_reach[i]))
-    return dmin, safe, bold
+            bold = wp.min(bold, wp.max(step, params.probe_travel / reach))
+    return dmin, safe, bold, bound, bound_at, firing
 
 
 @wp.func
 def _bracketed_contact(
     hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int,
-    lo: float, g_lo: float, hi: float, g_hi: float, params: TouchParams,
-) -> float:
+    lo: float, g_lo: float, firing_lo: wp.vec4i, hi: float, g_hi: float, params: TouchParams, bound: ClusterBounds,
+    bound_at: ClusterBounds,
+):
     """The bend in [lo, hi] where finger f's gap minus ``contact_tol`` crosses zero (g_lo > 0 >=
-    g_hi), by the Illinois variant of regula falsi; returns the last bend with a positive gap,
-    within ``converge_tol`` of contact or after 12 iterations."""
+    g_hi), by the Illinois variant of regula falsi. Returns the last bend with a positive gap,
+    within ``converge_tol`` of contact or after 12 iterations, and its firing proxies
+    (``firing_lo`` those of lo)."""
     side = int(0)
     for _it in range(12):
         mid = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
         mid = wp.clamp(mid, lo + 0.01 * (hi - lo), hi - 0.01 * (hi - lo))
-        d, _safe, _bold = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, params)
+        d, _safe, _bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, params, bound, bound_at)
         g = d - params.contact_tol
         if g > 0.0:
             lo = mid
             g_lo = g
+            firing_lo = firing
             if g <= params.converge_tol:
-                return lo
+                return lo, firing_lo
             if side == 1:
                 g_hi = 0.5 * g_hi
             side = 1
@@ -263,7 +300,7 @@ def _bracketed_contact(
             if side == -1:
                 g_lo = 0.5 * g_lo
             side = -1
-    return lo
+    return lo, firing_lo
 
 
 @wp.func
@@ -277,7 +314,7 @@ def _close_finger(
     params: TouchParams,
 ):
     """Bend finger f from open until it comes within ``contact_tol`` of the surface or reaches its
-    threshold. Returns (bend s [rad], stop reason).
+    threshold. Returns (bend s [rad], stop reason, firing proxies per region at s).
 
     Conservative advancement (steps in which no proxy can cross ``contact_tol``); where the safe
     step is shorter than the bold one (near contact, or a proxy sliding along the surface), the
@@ -285,23 +322,32 @@ def _close_finger(
     regula falsi. A surface thinner than ``probe_travel`` could be passed over."""
     s = hand.finger_s_open[f]
     s_max = hand.finger_s_threshold[f]
-    d, safe, bold = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params)
+    bound = ClusterBounds(-_BIG)
+    bound_at = ClusterBounds(0.0)
+    d, safe, bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params, bound, bound_at)
     for _it in range(params.max_iterations):
         if d <= params.contact_tol + params.converge_tol:
-            return s, STOP_CONTACT
+            return s, STOP_CONTACT, firing
         if s >= s_max:
-            return s_max, STOP_THRESHOLD
+            return s_max, STOP_THRESHOLD, firing
         if safe >= bold:
             s = wp.min(s + safe, s_max)
-            d, safe, bold = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params)
+            d, safe, bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params, bound, bound_at)
         else:
             s_probe = wp.min(s + bold, s_max)
-            d_probe, safe, bold = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s_probe, params)
+            d_probe, safe, bold, bound, bound_at, firing_probe = _finger_gap(
+                hand, sdf, obj, X_obj_inv, X_wrist, f, s_probe, params, bound, bound_at
+            )
             if d_probe <= params.contact_tol:
-                return _bracketed_contact(hand, sdf, obj, X_obj_inv, X_wrist, f, s, d - params.contact_tol, s_probe, d_probe - params.contact_tol, params), STOP_CONTACT
+                s_hit, firing_hit = _bracketed_contact(
+                    hand, sdf, obj, X_obj_inv, X_wrist, f, s, d - params.contact_tol, firing, s_probe, d_probe - params.contact_tol,
+                    params, bound, bound_at,
+                )
+                return s_hit, STOP_CONTACT, firing_hit
             s = s_probe
             d = d_probe
-    return s, STOP_ITERATIONS
+            firing = firing_probe
+    return s, STOP_ITERATIONS, firing
 
 
 @wp.func
@@ -325,32 +371,20 @@ def _touch_finger(
 ) -> int:
     """Close finger f, record its touch states and one contact per firing region, reopen.
     Returns 1 when a region fired."""
-    s, stop = _close_finger(hand, sdf, obj, X_obj_inv, X_wrist, f, params)
+    s, stop, firing = _close_finger(hand, sdf, obj, X_obj_inv, X_wrist, f, params)
     for r in range(NUM_REGIONS):
         touch_out[w, f * NUM_REGIONS + r] = 0.0
     visits_out[w, f] = 0
     finger_bend_out[w, f] = s
     fired = int(0)
     if stop == STOP_CONTACT:
-        X1, X2 = _finger_links(hand, X_wrist, f, s)
-        best_d = wp.vec4(_BIG)
-        best_i = wp.vec4i(-1)
-        for i in range(hand.finger_start[f], hand.finger_start[f + 1]):
-            r = hand.proxy_region[i]
-            if r >= 0:
-                d = _finger_proxy_distance(hand, sdf, obj, X_obj_inv, X1, X2, i)
-                if d <= params.contact_tol + params.converge_tol and d < best_d[r]:
-                    best_d[r] = d
-                    best_i[r] = i
+        _X1, X2 = _finger_links(hand, X_wrist, f, s)
         first_point = wp.vec3(0.0)
         for r in range(NUM_REGIONS):
-            i = best_i[r]
+            i = firing[r]
             if i >= 0:
-                X = X1
-                if hand.proxy_link[i] == 2:
-                    X = X2
-                p = wp.transform_point(X, hand.proxy_pos[i])
-                n = -wp.transform_vector(X, hand.proxy_normal[i])
+                p = wp.transform_point(X2, hand.proxy_pos[i])
+                n = -wp.transform_vector(X2, hand.proxy_normal[i])
                 touch_out[w, f * NUM_REGIONS + r] = 1.0
                 if fired == 0:
                     first_point = p

@@ -78,6 +78,11 @@ class TouchConfig:
     """Where the bend search's safe steps are short, it probes ahead by a step in which no proxy
     travels more than this beyond its own safe distance [m], and locates a contact the probe
     finds by regula falsi; a surface thinner than this could be passed over."""
+    refresh_margin: float = 0.005
+    """The bend search keeps a decaying lower bound of each proxy cluster's distance and
+    re-evaluates a cluster only once that bound comes within ``cluster_refine`` plus this
+    margin of the contact band [m]: smaller skips more evaluations, larger takes longer safe
+    steps."""
     max_iterations: int = 64
     """Conservative-advancement iterations per sweep (a finger still short of contact then
     stops with reason ``STOP_ITERATIONS``)."""
@@ -202,13 +207,21 @@ def _hand_data(hand: HandModel, device, cluster_size: int = 16) -> touch_kernels
     group_all = np.where(finger_all < 0, 0, 1 + 2 * finger_all + link_all - 1)
     if np.any(np.bincount(group_all, minlength=1 + 2 * NUM_FINGERS) == 0):
         raise InputError("hand description: the palm and every finger link need collision geometry")
+    if np.any((hand.proxy_region.numpy() >= 0) & (link_all != 2)):
+        raise InputError("hand description: FSR regions must lie on the fingers' second links")
 
     sweep_order, sweep_start = _clustered(open_all, group_all, cluster_size)
     sweep_pos = open_all[sweep_order]
     sweep_center, sweep_radius = _spheres(sweep_pos, sweep_start)
 
     bend = np.flatnonzero(finger_all >= 0)
-    local_order, start = _clustered(hand.proxy_pos.numpy()[bend], group_all[bend], cluster_size)
+    bend_size = cluster_size
+    while True:  # fit every finger's clusters into the bend search's fixed-size bounds
+        local_order, start = _clustered(hand.proxy_pos.numpy()[bend], group_all[bend], bend_size)
+        per_finger = np.bincount(finger_all[bend][local_order][start[:-1]], minlength=NUM_FINGERS)
+        if per_finger.max() <= touch_kernels.MAX_FINGER_CLUSTERS:
+            break
+        bend_size *= 2
     order = bend[local_order]
     pos, link, finger, reach = hand.proxy_pos.numpy()[order], link_all[order], finger_all[order], reach_all[order]
     center, radius = _spheres(pos, start)  # a rigid cluster's mean maps to its mean
@@ -225,7 +238,6 @@ def _hand_data(hand: HandModel, device, cluster_size: int = 16) -> touch_kernels
     d.sweep_cluster_radius = arr(sweep_radius, float)
     d.proxy_pos = arr(pos, wp.vec3)
     d.proxy_normal = arr(hand.proxy_normal.numpy()[order], wp.vec3)
-    d.proxy_link = arr(link, wp.int32)
     d.proxy_region = arr(hand.proxy_region.numpy()[order], wp.int32)
     d.proxy_reach = arr(reach, float)
     d.finger_start = arr(np.searchsorted(finger, np.arange(NUM_FINGERS + 1)), wp.int32)
@@ -334,6 +346,7 @@ class TouchEnv:
         params.converge_tol = cfg.converge_tol
         params.probe_travel = cfg.probe_travel
         params.cluster_refine = cfg.cluster_refine
+        params.refresh_margin = cfg.refresh_margin
         params.max_iterations = cfg.max_iterations
         params.voxel_size = cfg.voxel_size
         params.max_rotation = cfg.max_rotation
