@@ -1,4 +1,5 @@
 import json
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -13,7 +14,8 @@ from warp_touch.io import write_run
 from warp_touch.kernels import pose_loss
 from warp_touch.metrics import add_s, sample_model_points
 from warp_touch.pose import estimate
-from warp_touch.pose.estimator import apply_twist, prepare_model, to_transforms
+from warp_touch.pose.estimator import (PoseConfig, _Problem, apply_twist, distinct_best, distinct_placements,
+                                       prepare_model, to_transforms)
 from warp_touch.pose.reconstruct import reconstruct_surface
 from warp_touch.pose.synthetic import make_cloud
 
@@ -206,3 +208,30 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, case):
     assert captured.out == ""
     lines = captured.err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("warp-touch: error:")
+
+
+def test_symmetric_copies_are_one_placement(device):
+    model = prepare_model(CUBE.vertices, CUBE.faces, device=device)
+    base = Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix()
+    quarter = base @ Rotation.from_rotvec([0.0, 0.0, np.pi / 2]).as_matrix()
+    rot = np.stack([base, quarter, base, base])
+    trans = np.array([[0.0, 0.0, 0.15], [0.0, 0.0, 0.15], [0.02, 0.0, 0.15], [0.0, 0.0, 0.151]])
+    # a quarter turn of a cube and a 1 mm shift are the same placement; a 2 cm shift is not
+    picked = distinct_placements(rot, trans, np.array([0.1, 0.2, 0.3, 0.15]), 4, model, 0.005)
+    assert picked.tolist() == [0, 2]
+    assert distinct_best(rot, trans, np.array([0.1, 0.2, 0.3, 0.15]), 4, np.radians(8.0), 0.005).tolist() == [0, 1, 2]
+
+
+def test_uncovered_fraction_prefers_the_pose_the_contacts_cover(device):
+    """Contacts over the whole +x face of the cube: at the true pose no explorer-facing surface is
+    left untouched; shifted by 4 cm along y, part of the face near the cloud is."""
+    model = prepare_model(CUBE.vertices, CUBE.faces, device=device)
+    g = np.stack(np.meshgrid(np.linspace(-0.045, 0.045, 10), np.linspace(-0.045, 0.045, 10)), -1).reshape(-1, 2)
+    points = np.hstack([np.full((100, 1), 0.05), g]) + [0.0, 0.0, 0.15]
+    normals = np.tile([1.0, 0.0, 0.0], (100, 1))
+    empty = np.zeros((0, 3))
+    with ThreadPoolExecutor(1) as pool:
+        problem = _Problem(model, PoseConfig(), points, normals, np.zeros((0, 4)), (empty, empty),
+                           np.array([0.4, 0.0, 0.15]), wp.get_device(device), pool)
+        frac = problem.uncovered(np.stack([np.eye(3)] * 2), np.array([[0.0, 0.0, 0.15], [0.0, 0.04, 0.15]]))
+    assert frac[0] == 0.0 and frac[1] > 0.0

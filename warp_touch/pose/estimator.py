@@ -14,8 +14,11 @@ Pipeline (paper, Sec. Pose Estimation, with our own refinement in place of Found
    (``kernels/pose_loss.py``): coarse stages on a baked signed-distance grid, pruning to the best
    distinct hypotheses, then the full loss with exact mesh distances and the render-and-compare
    depth rays. On the CPU a large batch is split over ``cpu_threads`` threads (one Warp launch
-   runs on one thread); the split does not change any hypothesis's arithmetic.
-5. Select the lowest loss, refine it further, return it with a ranked list.
+   runs on one thread); the split does not change any hypothesis's arithmetic. The finalists are
+   distinct placements (``distinct_placements``: symmetric copies of one placement count once).
+5. Rank the finalists by the loss plus ``weight_coverage`` times the fraction of explorer-facing
+   model surface near the cloud that no contact touched (``_Problem.uncovered``), refine the best
+   further, return it with a ranked list.
 
 Poses are 4x4 object-to-world matrices (float64) at this interface; Warp transforms (quaternion
 xyzw) inside. ``free_space`` marks space the hand swept through without touching: an (M, 3)
@@ -32,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from warp_touch.errors import InputError
@@ -78,6 +82,10 @@ class PoseConfig:
     cpu_threads: int = 2
     coarse_points: int = 32
     model_samples: int = 256
+    coverage_samples: int = 1024
+    coverage_gap: float = 0.01
+    coverage_cos: float = 0.5
+    weight_coverage: float = 0.1
     sdf_nodes: int = 48
     sdf_margin: float = 0.03
     exact_max_dist: float = 0.05
@@ -105,10 +113,11 @@ class PoseConfig:
 class PoseEstimate:
     """Result of ``estimate``.
 
-    pose: (4, 4) float64 object-to-world; score: exp(-loss) of the final loss, in (0, 1], higher is
+    pose: (4, 4) float64 object-to-world; score: exp(-(final loss + weighted uncovered fraction)), in (0, 1], higher is
     better; ranked: [(pose (4, 4), score), ...] best first (the final stage's hypotheses, the best
     one refined further); time_s: wall time of the estimate, seconds; loss_terms: the best pose's
-    weighted loss per term {"point", "normal", "free", "depth"}; surface: reconstruction method.
+    weighted loss per term {"point", "normal", "free", "depth"} and its weighted uncovered
+    fraction "uncovered" (the score is exp(-sum of all five)); surface: reconstruction method.
     """
 
     pose: np.ndarray
@@ -130,6 +139,9 @@ class PoseModel:
     cell: float
     samples: np.ndarray
     sample_normals: np.ndarray
+    coverage_samples: np.ndarray
+    coverage_normals: np.ndarray
+    sdf_values: np.ndarray
 
 
 _MODEL_CACHE: dict = {}
@@ -183,7 +195,7 @@ def prepare_model(vertices: np.ndarray, faces: np.ndarray, config: PoseConfig | 
     config = config or PoseConfig()
     vertices, faces = validate_mesh(vertices, faces)
     device = wp.get_device(device)
-    key = (hashlib.sha1(vertices.tobytes() + faces.tobytes()).hexdigest(), str(device), config.sdf_nodes, config.sdf_margin, config.model_samples)
+    key = (hashlib.sha1(vertices.tobytes() + faces.tobytes()).hexdigest(), str(device), config.sdf_nodes, config.sdf_margin, config.model_samples, config.coverage_samples)
     if key in _MODEL_CACHE:
         return _MODEL_CACHE[key]
     mesh = wp.Mesh(
@@ -197,7 +209,8 @@ def prepare_model(vertices: np.ndarray, faces: np.ndarray, config: PoseConfig | 
     max_dist = float(np.linalg.norm(hi - lo))
     sdf, sdf_normal = pose_loss.bake_sdf(mesh, lo, cell, shape, max_dist, device=device)
     samples, sample_normals = _sample_mesh(vertices, faces, config.model_samples)
-    model = PoseModel(mesh, sdf, sdf_normal, lo, cell, samples, sample_normals)
+    coverage = _sample_mesh(vertices, faces, config.coverage_samples)
+    model = PoseModel(mesh, sdf, sdf_normal, lo, cell, samples, sample_normals, *coverage, sdf.numpy())
     if len(_MODEL_CACHE) >= _MODEL_CACHE_SIZE:
         _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
     _MODEL_CACHE[key] = model
@@ -295,11 +308,14 @@ def _farthest_points(points, k, rng):
 class _Problem:
     """The Warp arrays of one estimate and the batched Levenberg-Marquardt refinement."""
 
-    def __init__(self, model, config, points, normals, free, rays, device, pool):
+    def __init__(self, model, config, points, normals, free, rays, viewpoint_origin, device, pool):
         self.model, self.config, self.device = model, config, device
         self.pool = pool
         self.threads = config.cpu_threads if device.is_cpu else 1
         self.pivot = points.mean(axis=0)
+        self.tree = cKDTree(points)
+        self.radius = float(np.max(np.linalg.norm(points - self.pivot, axis=1)))
+        self.toward = (viewpoint_origin - self.pivot) / np.linalg.norm(viewpoint_origin - self.pivot)
         vec3 = lambda a: wp.array(np.asarray(a, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
         self.points_all, self.normals_all = vec3(points), vec3(normals)
         idx = _farthest_points(points, config.coarse_points, np.random.default_rng(0))
@@ -346,6 +362,18 @@ class _Problem:
         results = list(self.pool.map(launch, parts)) if shards > 1 else [launch(parts[0])]
         return tuple(np.concatenate([res[k] for res in results]).astype(np.float64) for k in range(3))
 
+    def uncovered(self, rot, trans):
+        """(H,) fraction of the model's coverage samples, at each pose, that face the explorer
+        (normal within acos(coverage_cos) of the direction to ``viewpoint_origin``), lie within the
+        cloud's radius of its centroid, and are farther than ``coverage_gap`` from every contact:
+        surface the explorer would have touched had the object been there."""
+        c, m = self.config, self.model
+        world = np.einsum("hij,sj->hsi", rot, m.coverage_samples) + trans[:, None, :]
+        facing = np.einsum("hij,sj->hsi", rot, m.coverage_normals) @ self.toward > c.coverage_cos
+        near = np.linalg.norm(world - self.pivot, axis=2) < self.radius
+        gap = self.tree.query(world.reshape(-1, 3), distance_upper_bound=c.coverage_gap)[0].reshape(near.shape)
+        return np.mean(facing & near & np.isinf(gap), axis=1)
+
     def refine(self, rot, trans, stage):
         """``stage.iterations`` damped Gauss-Newton steps on every hypothesis; returns rot, trans, loss (H, 4)."""
         loss, grad, jtj = self.evaluate(rot, trans, stage)
@@ -387,6 +415,42 @@ def distinct_best(rot, trans, loss, keep: int, min_angle: float, min_dist: float
         if count == keep:
             break
     return order[accepted[:count]]
+
+
+def _grid_distance(model, x):
+    """Trilinear signed distance (metres) of object-frame points x (..., 3) on the model's baked
+    grid, clamped to the grid box (NumPy twin of ``pose_loss._grid_distance`` inside the box)."""
+    grid = model.sdf_values
+    u = np.clip((x - model.lower) / model.cell, 0.0, np.array(grid.shape) - 1.0001)
+    i = np.floor(u).astype(np.int64)
+    f = u - i
+    d = 0.0
+    for corner in np.ndindex(2, 2, 2):
+        w = np.prod(np.where(np.array(corner, dtype=bool), f, 1.0 - f), axis=-1)
+        d = d + w * grid[i[..., 0] + corner[0], i[..., 1] + corner[1], i[..., 2] + corner[2]]
+    return d
+
+
+def distinct_placements(rot, trans, loss, keep: int, model, min_dist: float) -> np.ndarray:
+    """Indices of up to ``keep`` lowest-loss hypotheses that place the object differently.
+
+    Like ``distinct_best``, but a hypothesis is a duplicate of an accepted one when its model
+    surface samples lie within ``min_dist`` (mean |signed distance|, baked grid) of the accepted
+    pose's surface: poses that differ by a symmetry of the object count as one placement.
+    """
+    order = np.argsort(loss, kind="stable")
+    accepted = []
+    for i in order:
+        if accepted:
+            a = np.array(accepted)
+            world = model.samples @ rot[i].T + trans[i]
+            local = np.einsum("aji,asj->asi", rot[a], world[None] - trans[a][:, None, :])
+            if np.any(np.abs(_grid_distance(model, local)).mean(axis=1) < min_dist):
+                continue
+        accepted.append(i)
+        if len(accepted) == keep:
+            break
+    return np.array(accepted, dtype=np.int64)
 
 
 def _free_balls(free_space, radius) -> np.ndarray:
@@ -448,25 +512,32 @@ def _observed_rays(surface, viewpoint_origin, config, device):
 
 
 def _search(problem, model, config, points, normals, seed):
-    """Rotation-grid hypotheses refined stage by stage; returns ranked poses (K, 4, 4), scores (K,), best terms (4,)."""
+    """Rotation-grid hypotheses refined stage by stage; returns ranked poses (K, 4, 4), scores (K,),
+    the best one's terms (5,): the four loss terms and the weighted uncovered fraction."""
     rot = rotation_grid(config.grid_viewpoints, config.grid_inplane, seed)
     rot, trans = _hypotheses(rot, model, points, normals, config.anchors, np.random.default_rng(seed))
     *search, final = config.stages
     loss = None
     for stage in search:
         if loss is not None:
-            order = distinct_best(rot, trans, loss.sum(axis=1), stage.keep, np.radians(config.distinct_deg), config.distinct_m)
+            if stage.exact:  # few finalists: spend none on symmetric copies of one placement
+                order = distinct_placements(rot, trans, loss.sum(axis=1), stage.keep, model, config.distinct_m)
+            else:
+                order = distinct_best(rot, trans, loss.sum(axis=1), stage.keep, np.radians(config.distinct_deg), config.distinct_m)
             rot, trans = rot[order], trans[order]
         rot, trans, loss = problem.refine(rot, trans, stage)
 
-    # refine the best further; rank it among the other finalists under the final stage's loss
-    best = int(np.argmin(loss.sum(axis=1)))
+    # refine the best further; rank it among the other finalists under the final stage's loss plus
+    # the weighted uncovered fraction (which of the poses that fit the contacts equally well
+    # leaves the least explorer-facing surface untouched)
+    best = int(np.argmin(loss.sum(axis=1) + config.weight_coverage * problem.uncovered(rot, trans)))
     rot_best, trans_best, loss_best = problem.refine(rot[best : best + 1], trans[best : best + 1], final)
     others = np.delete(np.arange(len(rot)), best)
     loss_others = problem.evaluate(rot[others], trans[others], final)[0]
     rot_all = np.concatenate([rot_best, rot[others]])
     trans_all = np.concatenate([trans_best, trans[others]])
     terms = np.concatenate([loss_best, loss_others])
+    terms = np.concatenate([terms, config.weight_coverage * problem.uncovered(rot_all, trans_all)[:, None]], axis=1)
     total = terms.sum(axis=1)
     order = np.argsort(total, kind="stable")
     poses = np.tile(np.eye(4), (len(order), 1, 1))
@@ -533,7 +604,7 @@ def estimate(
     surface = reconstruct_surface(points, normals, config.n_surface_samples, seed)
     rays = _observed_rays(surface, viewpoint_origin, config, device)
     with ThreadPoolExecutor(max_workers=config.cpu_threads) as pool:
-        problem = _Problem(model, config, points, normals, free, rays, device, pool)
+        problem = _Problem(model, config, points, normals, free, rays, viewpoint_origin, device, pool)
         poses, scores, best_terms = _search(problem, model, config, points, normals, seed)
     return PoseEstimate(
         pose=poses[0],
@@ -545,6 +616,7 @@ def estimate(
             "normal": float(best_terms[pose_loss.TERM_NORMAL]),
             "free": float(best_terms[pose_loss.TERM_FREE]),
             "depth": float(best_terms[pose_loss.TERM_DEPTH]),
+            "uncovered": float(best_terms[pose_loss.NUM_TERMS]),
         },
         surface=surface.method,
     )
