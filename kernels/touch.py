@@ -90,7 +90,6 @@ class TouchParams:
     converge_tol: float  # bend search stops this close above contact_tol [m]
     cluster_refine: float  # bend clusters nearer than this to contact are resolved into their proxies [m]
     probe_travel: float  # a bend probe moves no proxy more than this beyond its safe distance [m]
-    refresh_margin: float  # bend clusters whose decayed bound is this far beyond cluster_refine are not re-evaluated [m]
     max_iterations: int  # conservative-advancement iterations per sweep
     voxel_size: float  # memory voxel edge [m]
     max_rotation: float  # orientation limit relative to the episode start [rad]
@@ -220,8 +219,8 @@ def _finger_gap(
 
     ``bound[j]`` is a lower bound of the distance of the finger's cluster j, valid at bend
     ``bound_at[j]``; it decays by the cluster's reach per radian of bend away from there. A
-    cluster whose decayed bound stays above the contact band (``contact_tol + converge_tol``) by
-    more than ``cluster_refine + refresh_margin`` is not looked at again; otherwise its sphere is
+    cluster whose decayed bound stays more than ``cluster_refine`` above the contact band
+    (``contact_tol + converge_tol``) is not looked at again; otherwise its sphere is
     re-evaluated, and a sphere within ``cluster_refine`` of the band is resolved into its
     proxies, so only proxies decide contact. Returns the refreshed bounds."""
     X1, X2 = _finger_links(hand, X_wrist, f, s)
@@ -240,7 +239,7 @@ def _finger_gap(
         reach = hand.cluster_reach[k]
         gap = bound[j] - reach * wp.abs(s - bound_at[j])
         resolved = bool(False)
-        if gap <= near + params.refresh_margin:
+        if gap <= near:
             T = T1
             if hand.cluster_link[k] == 2:
                 T = T2

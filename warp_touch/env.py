@@ -78,11 +78,6 @@ class TouchConfig:
     """Where the bend search's safe steps are short, it probes ahead by a step in which no proxy
     travels more than this beyond its own safe distance [m], and locates a contact the probe
     finds by regula falsi; a surface thinner than this could be passed over."""
-    refresh_margin: float = 0.005
-    """The bend search keeps a decaying lower bound of each proxy cluster's distance and
-    re-evaluates a cluster only once that bound comes within ``cluster_refine`` plus this
-    margin of the contact band [m]: smaller skips more evaluations, larger takes longer safe
-    steps."""
     max_iterations: int = 64
     """Conservative-advancement iterations per sweep (a finger still short of contact then
     stops with reason ``STOP_ITERATIONS``)."""
@@ -346,7 +341,6 @@ class TouchEnv:
         params.converge_tol = cfg.converge_tol
         params.probe_travel = cfg.probe_travel
         params.cluster_refine = cfg.cluster_refine
-        params.refresh_margin = cfg.refresh_margin
         params.max_iterations = cfg.max_iterations
         params.voxel_size = cfg.voxel_size
         params.max_rotation = cfg.max_rotation
