@@ -68,6 +68,52 @@ def test_finger_stops_where_numpy_bisection_predicts(device):
     assert checked >= 3
 
 
+@pytest.mark.parametrize("action", [4, 5, 6, 7])
+def test_move_is_clipped_where_numpy_predicts(device, action):
+    """The open hand 4 mm above a slab, palm down: +forward (down) and the two tilts about the
+    right axis are clipped where the lowest proxy meets move_margin (NumPy bisection on the
+    rigidly moved proxies), -forward (up) runs whole. The explorer's side is +z, so the
+    workspace (the wrist above the slab's mid-plane) does not clip these moves."""
+    slab = make_primitive("cuboid", (0.3, 0.3, 0.02))
+    cfg = TouchConfig(explorer_side=(0.0, 0.0, 1.0))
+    env = TouchEnv([slab], 1, config=cfg, device=device)
+    env.set_object_poses(np.eye(4)[None])
+    env.reset()
+    hand = env.model.hand
+    top = 0.01
+    local = hand.proxy_positions_open()  # (P, 3) wrist frame
+    pose = _palm_down_pose(hand, 0.0)
+    R = Rotation.from_quat(pose[3:]).as_matrix()
+    pose[2] = top + 0.004 - (local @ R.T)[:, 2].min()
+    env.touch_at(pose[None])
+    env.step(np.array([action]), auto_reset=False)
+    alpha = float(env.state.move_fraction.numpy()[0])
+
+    axes = R @ np.stack([hand.axis_right, hand.axis_up, hand.axis_forward], axis=1)
+    axis = axes[:, (action % 6) // 2] * (1.0 if action % 2 == 0 else -1.0)
+    pivot = R @ hand.palm_center + pose[:3]
+    points = local @ R.T + pose[:3]
+
+    def clearance(a):
+        if action < 6:
+            moved = points + a * cfg.step_translate * axis
+        else:
+            moved = pivot + (points - pivot) @ Rotation.from_rotvec(a * cfg.step_rotate * axis).as_matrix().T
+        return moved[:, 2].min() - top - cfg.move_margin
+
+    if clearance(1.0) >= 0:
+        assert alpha == pytest.approx(1.0, abs=1e-6)
+        return
+    assert clearance(0.0) > 0.002
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if clearance(mid) >= 0 else (lo, mid)
+    assert lo > 0.1
+    assert alpha <= lo + 1e-4
+    assert alpha == pytest.approx(lo, abs=0.01)
+
+
 def _signed_distance_scene(obj):
     """Open3D's ray-casting scene of the object: an exact signed distance independent of ours
     (its sign by a vote of 5 rays: a single axis-aligned ray can graze a box edge)."""
