@@ -72,7 +72,6 @@ class HandData:
     finger_j2_rate: wp.array(dtype=float)
     finger_s_open: wp.array(dtype=float)  # (5,) bend with the finger open [rad]
     finger_s_threshold: wp.array(dtype=float)  # (5,) bend threshold [rad]
-    max_lever: float  # largest distance of an open-hand proxy from the palm centre [m]
     front_extent: float  # farthest reach of the open hand in front of the palm centre (along forward) [m]
     axes: wp.array(dtype=wp.vec3)  # (3,) right, up, forward in the wrist frame
     palm_center: wp.vec3  # centre of rotation of the rotation actions, wrist frame [m]

@@ -252,7 +252,6 @@ def _hand_data(hand: HandModel, device, cluster_size: int = 16) -> touch_kernels
     d.finger_j2_rate = hand.finger_j2_rate
     d.finger_s_open = hand.finger_s_min
     d.finger_s_threshold = hand.finger_s_threshold
-    d.max_lever = float(np.linalg.norm(open_all - palm_center, axis=1).max())
     d.front_extent = float(max(((open_all - palm_center) @ hand.axis_forward).max(), 0.0))
     d.axes = arr(np.stack([hand.axis_right, hand.axis_up, hand.axis_forward]), wp.vec3)
     d.palm_center = wp.vec3(*palm_center)
