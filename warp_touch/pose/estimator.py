@@ -53,6 +53,8 @@ class Stage:
     """One refinement stage.
 
     keep: number of best distinct hypotheses entering the stage (ignored for the first stage);
+    coverage_keep: number of further distinct hypotheses entering it, best by the loss plus the
+    weighted uncovered fraction (``_Problem.uncovered``);
     iterations: Gauss-Newton steps; sigma_point: scale of the point residuals, metres;
     sigma_normal: scale of the normal residuals; exact: exact mesh distances and the depth rays
     (else the baked grid, no rays); all_points: every contact (else the farthest-point subset of
@@ -61,6 +63,7 @@ class Stage:
 
     keep: int
     iterations: int
+    coverage_keep: int
     sigma_point: float
     sigma_normal: float
     exact: bool
@@ -100,11 +103,11 @@ class PoseConfig:
     weight_depth: float = 0.1
     stages: tuple = field(
         default_factory=lambda: (
-            Stage(keep=0, iterations=3, sigma_point=0.010, sigma_normal=0.5, exact=False, all_points=False),
-            Stage(keep=192, iterations=5, sigma_point=0.006, sigma_normal=0.4, exact=False, all_points=False),
-            Stage(keep=32, iterations=5, sigma_point=0.004, sigma_normal=0.35, exact=False, all_points=True),
-            Stage(keep=6, iterations=6, sigma_point=0.002, sigma_normal=0.25, exact=True, all_points=True),
-            Stage(keep=1, iterations=8, sigma_point=0.0015, sigma_normal=0.25, exact=True, all_points=True),
+            Stage(keep=0, coverage_keep=0, iterations=3, sigma_point=0.010, sigma_normal=0.5, exact=False, all_points=False),
+            Stage(keep=192, coverage_keep=0, iterations=5, sigma_point=0.006, sigma_normal=0.4, exact=False, all_points=False),
+            Stage(keep=32, coverage_keep=8, iterations=5, sigma_point=0.004, sigma_normal=0.35, exact=False, all_points=True),
+            Stage(keep=6, coverage_keep=0, iterations=6, sigma_point=0.002, sigma_normal=0.25, exact=True, all_points=True),
+            Stage(keep=1, coverage_keep=0, iterations=8, sigma_point=0.0015, sigma_normal=0.25, exact=True, all_points=True),
         )
     )
 
@@ -362,17 +365,24 @@ class _Problem:
         results = list(self.pool.map(launch, parts)) if shards > 1 else [launch(parts[0])]
         return tuple(np.concatenate([res[k] for res in results]).astype(np.float64) for k in range(3))
 
-    def uncovered(self, rot, trans):
+    def uncovered(self, rot, trans, coarse=False):
         """(H,) fraction of the model's coverage samples, at each pose, that face the explorer
         (normal within acos(coverage_cos) of the direction to ``viewpoint_origin``), lie within the
         cloud's radius of its centroid, and are farther than ``coverage_gap`` from every contact:
-        surface the explorer would have touched had the object been there."""
+        surface the explorer would have touched had the object been there. ``coarse``: the
+        ``model_samples`` surface samples instead (4x fewer, for pruning large batches)."""
         c, m = self.config, self.model
-        world = np.einsum("hij,sj->hsi", rot, m.coverage_samples) + trans[:, None, :]
-        facing = np.einsum("hij,sj->hsi", rot, m.coverage_normals) @ self.toward > c.coverage_cos
-        near = np.linalg.norm(world - self.pivot, axis=2) < self.radius
-        gap = self.tree.query(world.reshape(-1, 3), distance_upper_bound=c.coverage_gap)[0].reshape(near.shape)
-        return np.mean(facing & near & np.isinf(gap), axis=1)
+        samples, normals = (m.samples, m.sample_normals) if coarse else (m.coverage_samples, m.coverage_normals)
+        # facing and nearness in the object frame: the explorer direction and the cloud centre mapped back
+        toward = np.einsum("hji,j->hi", rot, self.toward)
+        centre = np.einsum("hji,hj->hi", rot, self.pivot - trans)
+        near = ((samples[None] - centre[:, None]) ** 2).sum(axis=2) < self.radius**2
+        candidate = (toward @ normals.T > c.coverage_cos) & near
+        h, s = np.nonzero(candidate)
+        world = np.einsum("nij,nj->ni", rot[h], samples[s]) + trans[h]
+        uncovered = np.zeros_like(candidate)
+        uncovered[h, s] = np.isinf(self.tree.query(world, distance_upper_bound=c.coverage_gap)[0])
+        return uncovered.mean(axis=1)
 
     def refine(self, rot, trans, stage):
         """``stage.iterations`` damped Gauss-Newton steps on every hypothesis; returns rot, trans, loss (H, 4)."""
@@ -511,6 +521,24 @@ def _observed_rays(surface, viewpoint_origin, config, device):
     return origins, targets
 
 
+def _prune(problem, model, config, rot, trans, total, stage):
+    """Indices of the hypotheses entering ``stage``: its ``keep`` best distinct ones by loss, then
+    up to ``coverage_keep`` more by loss plus the weighted uncovered fraction. Entering an exact
+    stage, distinctness is by placement (symmetric copies count once)."""
+    def distinct(score, keep):
+        if stage.exact:  # few finalists: spend none on symmetric copies of one placement
+            return distinct_placements(rot, trans, score, keep, model, config.distinct_m)
+        return distinct_best(rot, trans, score, keep, np.radians(config.distinct_deg), config.distinct_m)
+
+    order = distinct(total, stage.keep)
+    if stage.coverage_keep:
+        # the ones already chosen first (in their order), then the rest by the covered score
+        score = total + config.weight_coverage * problem.uncovered(rot, trans, coarse=not stage.exact)
+        score[order] = score.min() - len(order) + np.arange(len(order))
+        order = distinct(score, len(order) + stage.coverage_keep)
+    return order
+
+
 def _search(problem, model, config, points, normals, seed):
     """Rotation-grid hypotheses refined stage by stage; returns ranked poses (K, 4, 4), scores (K,),
     the best one's terms (5,): the four loss terms and the weighted uncovered fraction."""
@@ -520,10 +548,7 @@ def _search(problem, model, config, points, normals, seed):
     loss = None
     for stage in search:
         if loss is not None:
-            if stage.exact:  # few finalists: spend none on symmetric copies of one placement
-                order = distinct_placements(rot, trans, loss.sum(axis=1), stage.keep, model, config.distinct_m)
-            else:
-                order = distinct_best(rot, trans, loss.sum(axis=1), stage.keep, np.radians(config.distinct_deg), config.distinct_m)
+            order = _prune(problem, model, config, rot, trans, loss.sum(axis=1), stage)
             rot, trans = rot[order], trans[order]
         rot, trans, loss = problem.refine(rot, trans, stage)
 
