@@ -8,6 +8,7 @@ import pytest
 import trimesh
 
 from warp_touch.cli import main
+from warp_touch.explore import FREE_SPACE_MAX, free_space_points
 from warp_touch.io import read_run
 from warp_touch.objects import load_object
 
@@ -33,6 +34,27 @@ def test_explore_writes_a_run_that_lies_on_the_object(tmp_path, capsys):
     dist = np.abs(trimesh.proximity.signed_distance(trimesh.Trimesh(obj.vertices, obj.faces), local))
     assert dist.max() < 0.002
     assert np.all((run.finger >= 0) & (run.finger < 5)) and np.all((run.region >= 0) & (run.region < 4))
+    # where the hand was is free space: outside the cylinder by the move margin (1 mm)
+    free = (run.free_space - run.object_pose[:3, 3]) @ run.object_pose[:3, :3]
+    assert 100 < len(free) <= FREE_SPACE_MAX
+    assert trimesh.proximity.signed_distance(trimesh.Trimesh(obj.vertices, obj.faces), free).max() < -0.0009
+
+
+def test_free_space_points_keep_one_per_voxel_nearest_the_contacts():
+    rng = np.random.default_rng(0)
+    steps = [rng.uniform(-0.1, 0.1, size=(300, 3)) for _ in range(4)]
+    contacts = rng.uniform(-0.02, 0.02, size=(10, 3))
+    voxel, limit = 0.01, 200
+    free = free_space_points(steps, contacts, voxel, limit)
+    everything = np.concatenate(steps)
+    keys = np.floor(everything / voxel).astype(int)
+    first = {}
+    for i, k in enumerate(map(tuple, keys)):
+        first.setdefault(k, i)
+    kept = np.array(sorted(first.values()))
+    nearest = np.linalg.norm(everything[kept][:, None] - contacts[None], axis=2).min(axis=1)
+    expected = everything[kept[np.sort(np.argsort(nearest, kind="stable")[:limit])]]
+    np.testing.assert_allclose(free, expected.astype(np.float32))
 
 
 @pytest.mark.parametrize(

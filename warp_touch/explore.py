@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from warp_touch import __version__
@@ -16,6 +17,37 @@ from warp_touch.hand import HandModel
 from warp_touch.io import RunData, write_ply, write_run
 from warp_touch.objects import ObjectMesh, objects_from_args
 from warp_touch.transforms import parse_pose
+
+FREE_SPACE_VOXEL = 0.005
+"""Free-space points are thinned to one per voxel of this edge [m]."""
+FREE_SPACE_MAX = 512
+"""At most this many free-space points are kept: those nearest to the contacts."""
+
+
+def _hand_points(env: TouchEnv, bends: np.ndarray) -> np.ndarray:
+    """(P, 3) world positions of the hand's proxies in world 0 at its current wrist pose."""
+    wrist = env.state.wrist.numpy()[:1]
+    points, _ = env.model.hand.proxy_points_world(wrist[:, :3], wrist[:, 3:], bends[None])
+    return points[0]
+
+
+def free_space_points(hand_points: list[np.ndarray], contacts: np.ndarray, voxel: float = FREE_SPACE_VOXEL,
+                      limit: int = FREE_SPACE_MAX) -> np.ndarray:
+    """(M, 3) float32 points the hand's surface occupied during a run, which therefore lie
+    outside the object (at least ``min(move_margin, contact_tol)`` from it): one per ``voxel``
+    cube (the first visited), at most ``limit`` of them, those nearest to the ``contacts``
+    (N, 3) first (with no contacts, in visiting order)."""
+    points = np.concatenate(hand_points).astype(np.float64)
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    points = points[np.sort(first)]
+    if len(points) > limit:
+        if len(contacts):
+            order = np.argsort(cKDTree(contacts).query(points)[0], kind="stable")
+            points = points[np.sort(order[:limit])]
+        else:
+            points = points[:limit]
+    return points.astype(np.float32)
 
 
 def explore(
@@ -34,7 +66,9 @@ def explore(
     ``object_pose``: (4, 4) object-to-world, or None for a random rotation about the workspace
     centre (seeded). The env's termination conditions (orientation limit, contact lost for more
     than ``no_contact_limit`` steps), which reset episodes in training, do not stop the run: the
-    steps at which they held are listed in ``meta["terminations"]``.
+    steps at which they held are listed in ``meta["terminations"]``. The run's ``free_space``
+    holds where the hand's surface was after each move, open and with the fingers stopped
+    (``free_space_points``): the hand's own kinematics, no knowledge of the object.
     """
     if steps < 1:
         raise InputError(f"--steps must be at least 1, got {steps}")
@@ -49,11 +83,14 @@ def explore(
         env.reset()
         agent = make_explorer(explorer, env, seed=seed)
         wrists = [env.state.wrist.numpy()[0].copy()]
+        s_open = env.model.hand.finger_s_min.numpy()
+        hand_points = [_hand_points(env, s_open), _hand_points(env, env.state.finger_bend.numpy()[0])]
         terminations = []
         for step in tqdm(range(1, steps + 1), desc=f"explore {obj.name}", unit="step", disable=not progress):
             if env.step(agent.act(), auto_reset=False).numpy()[0]:
                 terminations.append(step)
             wrists.append(env.state.wrist.numpy()[0].copy())
+            hand_points += [_hand_points(env, s_open), _hand_points(env, env.state.finger_bend.numpy()[0])]
         contacts = env.contacts(0)
         meta = {
             "version": __version__,
@@ -74,6 +111,7 @@ def explore(
             viewpoint_origin=env.state.wrist_start.numpy()[0][:3].astype(np.float32),
             object_pose=env.object_pose_matrix(0),
             mesh=obj.source,
+            free_space=free_space_points(hand_points, contacts["points"]),
             meta=meta,
         )
     finally:
