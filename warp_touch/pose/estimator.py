@@ -106,7 +106,7 @@ class PoseConfig:
             Stage(keep=0, coverage_keep=0, iterations=3, sigma_point=0.010, sigma_normal=0.5, exact=False, all_points=False),
             Stage(keep=192, coverage_keep=0, iterations=5, sigma_point=0.006, sigma_normal=0.4, exact=False, all_points=False),
             Stage(keep=32, coverage_keep=8, iterations=5, sigma_point=0.004, sigma_normal=0.35, exact=False, all_points=True),
-            Stage(keep=6, coverage_keep=0, iterations=6, sigma_point=0.002, sigma_normal=0.25, exact=True, all_points=True),
+            Stage(keep=5, coverage_keep=2, iterations=6, sigma_point=0.002, sigma_normal=0.25, exact=True, all_points=True),
             Stage(keep=1, coverage_keep=0, iterations=8, sigma_point=0.0015, sigma_normal=0.25, exact=True, all_points=True),
         )
     )
