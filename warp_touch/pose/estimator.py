@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
+from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -430,15 +431,8 @@ def distinct_best(rot, trans, loss, keep: int, min_angle: float, min_dist: float
 def _grid_distance(model, x):
     """Trilinear signed distance (metres) of object-frame points x (..., 3) on the model's baked
     grid, clamped to the grid box (NumPy twin of ``pose_loss._grid_distance`` inside the box)."""
-    grid = model.sdf_values
-    u = np.clip((x - model.lower) / model.cell, 0.0, np.array(grid.shape) - 1.0001)
-    i = np.floor(u).astype(np.int64)
-    f = u - i
-    d = 0.0
-    for corner in np.ndindex(2, 2, 2):
-        w = np.prod(np.where(np.array(corner, dtype=bool), f, 1.0 - f), axis=-1)
-        d = d + w * grid[i[..., 0] + corner[0], i[..., 1] + corner[1], i[..., 2] + corner[2]]
-    return d
+    u = (x.reshape(-1, 3) - model.lower) / model.cell
+    return map_coordinates(model.sdf_values, u.T, order=1, mode="nearest").reshape(x.shape[:-1])
 
 
 def distinct_placements(rot, trans, loss, keep: int, model, min_dist: float) -> np.ndarray:
@@ -446,13 +440,17 @@ def distinct_placements(rot, trans, loss, keep: int, model, min_dist: float) -> 
 
     Like ``distinct_best``, but a hypothesis is a duplicate of an accepted one when its model
     surface samples lie within ``min_dist`` (mean |signed distance|, baked grid) of the accepted
-    pose's surface: poses that differ by a symmetry of the object count as one placement.
+    pose's surface: poses that differ by a symmetry of the object count as one placement. Poses
+    whose surface-sample centroids are more than 4 ``min_dist`` apart are taken as distinct
+    without the test (a symmetry keeps the surface's centroid in place).
     """
     order = np.argsort(loss, kind="stable")
+    centroid = rot @ model.samples.mean(axis=0) + trans
     accepted = []
     for i in order:
-        if accepted:
-            a = np.array(accepted)
+        a = np.array(accepted, dtype=np.int64)
+        a = a[((centroid[a] - centroid[i]) ** 2).sum(axis=1) < (4.0 * min_dist) ** 2]
+        if len(a):
             world = model.samples @ rot[i].T + trans[i]
             local = np.einsum("aji,asj->asi", rot[a], world[None] - trans[a][:, None, :])
             if np.any(np.abs(_grid_distance(model, local)).mean(axis=1) < min_dist):
