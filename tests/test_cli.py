@@ -103,3 +103,28 @@ def test_demo_runs_on_embedded_defaults(tmp_path, capsys):
     assert result["contacts"] > 0 and 0.0 < result["iou"] <= 1.0
     assert result["auc_add_s"] is not None and 0.0 <= result["auc_add_s"] <= 1.0
     assert png.exists()
+
+
+def test_bad_input_in_a_fresh_process_prints_one_line(tmp_path):
+    """Through the installed console script, stderr holds our line only (Warp's native start-up
+    warning on machines without a CUDA driver is muted) and nothing is written."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    box = load_object("box")
+    mesh = tmp_path / "box.obj"
+    trimesh.Trimesh(box.vertices, box.faces).export(mesh)
+    points = np.random.default_rng(0).normal(size=(20, 3)).astype(np.float32)
+    points[4, 1] = np.nan
+    normals = np.tile(np.float32([0.0, 0.0, 1.0]), (20, 1))
+    run = tmp_path / "run.npz"
+    np.savez(run, points=points, normals=normals)
+    out = tmp_path / "pose.json"
+    script = Path(sys.executable).with_name("warp-touch")
+    proc = subprocess.run([str(script), "estimate-pose", str(run), "--mesh", str(mesh), "--out", str(out)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warp-touch: error:") and "NaN" in lines[0], proc.stderr
+    assert proc.stdout == "" and not out.exists()

@@ -94,11 +94,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _init_warp_quietly(wp) -> None:
+    """Initialise Warp with the process's stderr muted: on a machine without a CUDA driver its
+    native library writes a warning there, which would make a one-line error two lines. A
+    failing initialisation still raises (with Warp's message)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            wp.init()
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING  # stdout carries only results
+    _init_warp_quietly(wp)
     module_name, func_name = args.target.split(":")
     try:
         func = getattr(importlib.import_module(module_name), func_name)
