@@ -117,11 +117,11 @@ class PoseConfig:
 class PoseEstimate:
     """Result of ``estimate``.
 
-    pose: (4, 4) float64 object-to-world; score: exp(-(final loss + weighted uncovered fraction)), in (0, 1], higher is
-    better; ranked: [(pose (4, 4), score), ...] best first (the final stage's hypotheses, the best
-    one refined further); time_s: wall time of the estimate, seconds; loss_terms: the best pose's
-    weighted loss per term {"point", "normal", "free", "depth"} and its weighted uncovered
-    fraction "uncovered" (the score is exp(-sum of all five)); surface: reconstruction method.
+    pose: (4, 4) float64 object-to-world; score: exp(-(final loss + weighted uncovered
+    fraction)), in (0, 1], higher is better; ranked: [(pose (4, 4), score), ...] best first (the
+    final stage's hypotheses, the best one refined further); time_s: wall time of the estimate,
+    seconds; loss_terms: the best pose's weighted loss per term {"point", "normal", "free",
+    "depth"} and its weighted uncovered fraction "uncovered"; surface: reconstruction method.
     """
 
     pose: np.ndarray
@@ -199,7 +199,8 @@ def prepare_model(vertices: np.ndarray, faces: np.ndarray, config: PoseConfig | 
     config = config or PoseConfig()
     vertices, faces = validate_mesh(vertices, faces)
     device = wp.get_device(device)
-    key = (hashlib.sha1(vertices.tobytes() + faces.tobytes()).hexdigest(), str(device), config.sdf_nodes, config.sdf_margin, config.model_samples, config.coverage_samples)
+    key = (hashlib.sha1(vertices.tobytes() + faces.tobytes()).hexdigest(), str(device), config.sdf_nodes, config.sdf_margin,
+           config.model_samples, config.coverage_samples)
     if key in _MODEL_CACHE:
         return _MODEL_CACHE[key]
     mesh = wp.Mesh(
