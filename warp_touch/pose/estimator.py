@@ -16,9 +16,10 @@ Pipeline (paper, Sec. Pose Estimation, with our own refinement in place of Found
    depth rays. On the CPU a large batch is split over ``cpu_threads`` threads (one Warp launch
    runs on one thread); the split does not change any hypothesis's arithmetic. The finalists are
    distinct placements (``distinct_placements``: symmetric copies of one placement count once).
-5. Rank the finalists by the loss plus ``weight_coverage`` times the fraction of explorer-facing
-   model surface near the cloud that no contact touched (``_Problem.uncovered``), refine the best
-   further, return it with a ranked list.
+5. Rank the finalists by the loss (its free-space term counted ``free_rank_factor`` times) plus
+   ``weight_coverage`` times the fraction of explorer-facing model surface near the cloud that no
+   contact touched (``_Problem.uncovered``), refine the best further, return it with a ranked
+   list.
 
 Poses are 4x4 object-to-world matrices (float64) at this interface; Warp transforms (quaternion
 xyzw) inside. ``free_space`` marks space the hand swept through without touching: an (M, 3)
@@ -101,6 +102,7 @@ class PoseConfig:
     weight_point: float = 1.0
     weight_normal: float = 0.3
     weight_free: float = 1.0
+    free_rank_factor: float = 30.0
     weight_depth: float = 0.1
     stages: tuple = field(
         default_factory=lambda: (
@@ -117,8 +119,8 @@ class PoseConfig:
 class PoseEstimate:
     """Result of ``estimate``.
 
-    pose: (4, 4) float64 object-to-world; score: exp(-(final loss + weighted uncovered
-    fraction)), in (0, 1], higher is better; ranked: [(pose (4, 4), score), ...] best first (the
+    pose: (4, 4) float64 object-to-world; score: exp(-(final loss, its free-space term counted
+    ``free_rank_factor`` times, + weighted uncovered fraction)), in (0, 1], higher is better; ranked: [(pose (4, 4), score), ...] best first (the
     final stage's hypotheses, the best one refined further); time_s: wall time of the estimate,
     seconds; loss_terms: the best pose's weighted loss per term {"point", "normal", "free",
     "depth"} and its weighted uncovered fraction "uncovered"; surface: reconstruction method.
@@ -538,6 +540,14 @@ def _prune(problem, model, config, rot, trans, total, stage):
     return order
 
 
+def _ranking_loss(terms, config):
+    """(K,) sum of the weighted terms (K, >= 4) with the free-space term counted
+    ``free_rank_factor`` times: among finalists that fit the contacts about equally well, one
+    that puts model surface where the hand has been is ruled out, while the refinement keeps the
+    gentler weight (a strong free term there traps hypotheses on clouds with few free balls)."""
+    return terms.sum(axis=1) + (config.free_rank_factor - 1.0) * terms[:, pose_loss.TERM_FREE]
+
+
 def _search(problem, model, config, points, normals, seed):
     """Rotation-grid hypotheses refined stage by stage; returns ranked poses (K, 4, 4), scores (K,),
     the best one's terms (5,): the four loss terms and the weighted uncovered fraction."""
@@ -554,7 +564,7 @@ def _search(problem, model, config, points, normals, seed):
     # refine the best further; rank it among the other finalists under the final stage's loss plus
     # the weighted uncovered fraction (which of the poses that fit the contacts equally well
     # leaves the least explorer-facing surface untouched)
-    best = int(np.argmin(loss.sum(axis=1) + config.weight_coverage * problem.uncovered(rot, trans)))
+    best = int(np.argmin(_ranking_loss(loss, config) + config.weight_coverage * problem.uncovered(rot, trans)))
     rot_best, trans_best, loss_best = problem.refine(rot[best : best + 1], trans[best : best + 1], final)
     others = np.delete(np.arange(len(rot)), best)
     loss_others = problem.evaluate(rot[others], trans[others], final)[0]
@@ -562,7 +572,7 @@ def _search(problem, model, config, points, normals, seed):
     trans_all = np.concatenate([trans_best, trans[others]])
     terms = np.concatenate([loss_best, loss_others])
     terms = np.concatenate([terms, config.weight_coverage * problem.uncovered(rot_all, trans_all)[:, None]], axis=1)
-    total = terms.sum(axis=1)
+    total = _ranking_loss(terms, config)
     order = np.argsort(total, kind="stable")
     poses = np.tile(np.eye(4), (len(order), 1, 1))
     poses[:, :3, :3], poses[:, :3, 3] = rot_all[order], trans_all[order]
