@@ -16,8 +16,9 @@ from warp_touch.errors import InputError
 
 
 def _add_object_args(p: argparse.ArgumentParser, multiple: bool = False) -> None:
+    """One object (--object or --mesh), or with ``multiple`` any number of both, primitives first."""
     action = "append" if multiple else "store"
-    g = p.add_mutually_exclusive_group(required=True)
+    g = p if multiple else p.add_mutually_exclusive_group(required=True)
     g.add_argument("--object", action=action, metavar="NAME", help="a built-in primitive (see `warp-touch objects`)")
     g.add_argument("--mesh", action=action, metavar="PATH", help="a mesh file trimesh reads (OBJ, PLY, STL, GLB), metres")
     p.add_argument("--scale", type=float, default=1.0, help="multiply mesh coordinates by S (0.001 for millimetres)")

@@ -294,13 +294,18 @@ def load_object(name_or_path: str, scale: float = 1.0, ycb_root=None) -> ObjectM
 
 
 def objects_from_args(args) -> list[ObjectMesh]:
-    """The objects named on a command line: ``args.object`` or ``args.mesh`` (a string or a list
-    of them, as the CLI's ``--object`` / ``--mesh`` give) and ``args.scale``."""
-    names = args.object if args.object is not None else args.mesh
-    names = [names] if isinstance(names, str) else list(names)
-    if args.object is not None:
-        return [load_object(n, args.scale) for n in names]
-    return [load_mesh(n, args.scale) for n in names]
+    """The objects named on a command line: ``args.object`` and ``args.mesh`` (each None, a
+    string or a list of them, as the CLI's ``--object`` / ``--mesh`` give; primitives first) and
+    ``args.scale``."""
+
+    def listed(names):
+        return [] if names is None else [names] if isinstance(names, str) else list(names)
+
+    objects = [load_object(n, args.scale) for n in listed(args.object)]
+    objects += [load_mesh(n, args.scale) for n in listed(args.mesh)]
+    if not objects:
+        raise InputError("no object given: pass --object NAME or --mesh PATH")
+    return objects
 
 
 def run_list(args) -> int:
