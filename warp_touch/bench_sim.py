@@ -2,8 +2,8 @@
 
 Objects: the demo primitive, a 16k-triangle YCB mesh from ``../shared/assets/ycb_dev`` (when
 present beside the checkout or under ``$WARP_TOUCH_YCB_DEV``), and that mesh decimated to about
-1k triangles and subdivided to about 100k, to show how the cost per step depends on the
-triangle count. Each configuration runs random actions with auto-reset, after a warm-up step
+1k triangles, subdivided to 262k and that decimated to about 100k, to show how the cost per
+step depends on the triangle count. Each configuration runs random actions with auto-reset, after a warm-up step
 that compiles the kernels and bakes (or loads) the signed-distance grids.
 
 ``steps_per_s`` counts env steps (one touch step of one world each); ``peak_mem_mb`` is the
@@ -42,10 +42,10 @@ def _ycb_dev_dir() -> Path | None:
     return next((c for c in candidates if (c / YCB_MESH).exists()), None)
 
 
-def _decimated(mesh: ObjectMesh, triangles: int) -> ObjectMesh:
+def _decimated(mesh: ObjectMesh, triangles: int, name: str) -> ObjectMesh:
     o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
     o3 = o3.simplify_quadric_decimation(triangles)
-    return ObjectMesh(f"{mesh.name}_{len(o3.triangles)}", np.asarray(o3.vertices), np.asarray(o3.triangles), mesh.source, watertight=False)
+    return ObjectMesh(f"{name}_{len(o3.triangles)}", np.asarray(o3.vertices), np.asarray(o3.triangles), mesh.source, watertight=False)
 
 
 def _subdivided(mesh: ObjectMesh, triangles: int) -> ObjectMesh:
@@ -102,7 +102,8 @@ def run(args) -> int:
     else:
         mesh = load_mesh(ycb / YCB_MESH)
         objects.append(mesh)
-        extra = [_decimated(mesh, 1000), _subdivided(mesh, 100_000)]
+        fine = _subdivided(mesh, 100_000)
+        extra = [_decimated(mesh, 1000, mesh.name), _decimated(fine, 100_000, mesh.name), fine]
     configs = [(o, w) for o in objects for w in worlds] + [(o, 256) for o in extra]
     rows = []
     for obj, w in tqdm(configs, desc="bench sim", unit="config", file=sys.stderr):
