@@ -55,7 +55,6 @@ class HandData:
     proxy_normal: wp.array(dtype=wp.vec3)  # (P,) outward unit normal, link frame
     proxy_region: wp.array(dtype=wp.int32)  # (P,) -1 no FSR, 0 tip, 1 bottom, 2 left, 3 right
     proxy_reach: wp.array(dtype=float)  # (P,) bound of |dp/ds| over the finger's range [m/rad]
-    finger_start: wp.array(dtype=wp.int32)  # (6,) finger f's bend proxies in [finger_start[f], finger_start[f + 1])
     cluster_start: wp.array(dtype=wp.int32)  # (K + 1,) bend proxies of cluster k in [cluster_start[k], cluster_start[k + 1])
     cluster_link: wp.array(dtype=wp.int32)  # (K,) 1 or 2
     cluster_center: wp.array(dtype=wp.vec3)  # (K,) bounding-sphere centre, link frame [m]
@@ -123,14 +122,11 @@ def _proxy_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3, exact_within: floa
 
 
 @wp.func
-def _cluster_clearance(
-    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X: wp.transform, k: int, margin: float
-) -> float:
+def _cluster_clearance(hand: HandData, sdf: ObjectSDFData, obj: int, T: wp.transform, k: int, margin: float) -> float:
     """A lower bound of (distance - ``margin``) over the sweep proxies of cluster k with the
-    open hand's wrist at X [m]: the sphere's grid bound while that clears the margin, else the
-    proxies' distances (exact within the margin), so a negative value means a proxy is closer
-    than ``margin``."""
-    T = X_obj_inv * X
+    open hand's wrist at T in the object frame [m]: the sphere's grid bound while that clears
+    the margin, else the proxies' distances (exact within the margin), so a negative value means
+    a proxy is closer than ``margin``."""
     gap, _upper = object_distance_bounds(sdf, obj, wp.transform_point(T, hand.sweep_cluster_center[k]))
     gap = gap - hand.sweep_cluster_radius[k] - margin
     if gap >= 0.0:
@@ -166,6 +162,7 @@ def _sweep_wrist(
     speed = wp.length(delta)
     spin = wp.abs(angle)
     best = alpha_max
+    T_start = X_obj_inv * X
     for k in range(hand.sweep_cluster_radius.shape[0]):
         if best <= 0.0:
             return 0.0
@@ -174,18 +171,19 @@ def _sweep_wrist(
         if rate <= 0.0:
             continue
         alpha = float(0.0)
-        clearance = _cluster_clearance(hand, sdf, obj, X_obj_inv, X, k, params.move_margin)
+        clearance = _cluster_clearance(hand, sdf, obj, T_start, k, params.move_margin)
         samples = int(wp.ceil(rate * best / params.sweep_resolution)) + 1
         for _it in range(samples):
             if alpha + clearance / rate >= best:
                 break
             a = wp.min(alpha + wp.max(clearance, params.sweep_resolution) / rate, best)
-            clearance = _cluster_clearance(hand, sdf, obj, X_obj_inv, _interp_pose(X, delta, axis, angle, pivot, a), k, params.move_margin)
+            clearance = _cluster_clearance(hand, sdf, obj, X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, a), k, params.move_margin)
             if clearance < 0.0:
                 blocked = a
                 for _bisect in range(8):
                     mid = 0.5 * (alpha + blocked)
-                    if _cluster_clearance(hand, sdf, obj, X_obj_inv, _interp_pose(X, delta, axis, angle, pivot, mid), k, params.move_margin) >= 0.0:
+                    T_mid = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, mid)
+                    if _cluster_clearance(hand, sdf, obj, T_mid, k, params.move_margin) >= 0.0:
                         alpha = mid
                     else:
                         blocked = mid

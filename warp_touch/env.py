@@ -235,7 +235,6 @@ def _hand_data(hand: HandModel, device, cluster_size: int = 16) -> touch_kernels
     d.proxy_normal = arr(hand.proxy_normal.numpy()[order], wp.vec3)
     d.proxy_region = arr(hand.proxy_region.numpy()[order], wp.int32)
     d.proxy_reach = arr(reach, float)
-    d.finger_start = arr(np.searchsorted(finger, np.arange(NUM_FINGERS + 1)), wp.int32)
     d.cluster_start = arr(start, wp.int32)
     d.cluster_link = arr(link[start[:-1]], wp.int32)
     d.cluster_center = arr(center, wp.vec3)
