@@ -16,9 +16,9 @@ from warp_touch.objects import ObjectMesh, objects_from_args
 from warp_touch.pose import estimate
 
 
-def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None, use_free_space: bool = True) -> dict:
-    """Estimate the pose of ``obj`` from ``run`` (with the run's free space unless
-    ``use_free_space`` is False) and score it against the run's true pose.
+def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None) -> dict:
+    """Estimate the pose of ``obj`` from ``run`` (with the run's free space) and score it against
+    the run's true pose.
 
     Returns a row: object, contacts, steps, iou (coverage, DESIGN.md), voxel_iou, add_s_m,
     auc_add_s, add_m, pose_s (seconds of the estimate) and pose (4x4 list); the pose metrics are
@@ -32,10 +32,9 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None, use_
         "voxel_iou": metrics.voxel_iou(run.points, obj.vertices, obj.faces, run.object_pose),
         "add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None, "error": None,
     }
-    free_space = run.free_space if use_free_space else None
     try:
         est = estimate(run.points, run.normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
-                       free_space=free_space, seed=seed, device=device)
+                       free_space=run.free_space, seed=seed, device=device)
     except InputError as e:
         row["error"] = str(e)
         return row

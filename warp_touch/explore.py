@@ -24,11 +24,12 @@ FREE_SPACE_MAX = 512
 """At most this many free-space points are kept: those nearest to the contacts."""
 
 
-def _hand_points(env: TouchEnv, bends: np.ndarray) -> np.ndarray:
-    """(P, 3) world positions of the hand's proxies in world 0 at its current wrist pose."""
-    wrist = env.state.wrist.numpy()[:1]
-    points, _ = env.model.hand.proxy_points_world(wrist[:, :3], wrist[:, 3:], bends[None])
-    return points[0]
+def _hand_points(env: TouchEnv, wrist: np.ndarray) -> np.ndarray:
+    """(2P, 3) world positions of the hand's proxies in world 0 at wrist pose ``wrist`` (7,),
+    with the fingers open and at their stops of the last step."""
+    bends = np.stack([env.model.hand.finger_s_min.numpy(), env.state.finger_bend.numpy()[0]])
+    points, _ = env.model.hand.proxy_points_world(np.tile(wrist[:3], (2, 1)), np.tile(wrist[3:], (2, 1)), bends)
+    return points.reshape(-1, 3)
 
 
 def free_space_points(hand_points: list[np.ndarray], contacts: np.ndarray, voxel: float = FREE_SPACE_VOXEL,
@@ -83,14 +84,13 @@ def explore(
         env.reset()
         agent = make_explorer(explorer, env, seed=seed)
         wrists = [env.state.wrist.numpy()[0].copy()]
-        s_open = env.model.hand.finger_s_min.numpy()
-        hand_points = [_hand_points(env, s_open), _hand_points(env, env.state.finger_bend.numpy()[0])]
+        hand_points = [_hand_points(env, wrists[-1])]
         terminations = []
         for step in tqdm(range(1, steps + 1), desc=f"explore {obj.name}", unit="step", disable=not progress):
             if env.step(agent.act(), auto_reset=False).numpy()[0]:
                 terminations.append(step)
             wrists.append(env.state.wrist.numpy()[0].copy())
-            hand_points += [_hand_points(env, s_open), _hand_points(env, env.state.finger_bend.numpy()[0])]
+            hand_points.append(_hand_points(env, wrists[-1]))
         contacts = env.contacts(0)
         meta = {
             "version": __version__,
