@@ -32,6 +32,11 @@ STOP_THRESHOLD = wp.constant(2)
 STOP_BLOCKED = wp.constant(3)
 STOP_ITERATIONS = wp.constant(4)
 
+ACTION_TOUCH = wp.constant(-1)
+"""Action: touch in place (no move, the step count unchanged)."""
+ACTION_SKIP = wp.constant(-2)
+"""Action: leave the world as it is (no move, no touch, outputs unchanged)."""
+
 
 @wp.struct
 class HandData:
@@ -492,7 +497,8 @@ def touch_step_kernel(
     ``action_in[w]`` in [0, 12) moves the wrist: 0..5 translate by ``step_translate`` along
     +right, -right, +up, -up, +forward, -forward; 6..11 rotate by ``step_rotate`` about the same
     axes (through the palm centre), clipped to the largest safe fraction (object and workspace);
-    a negative action touches in place (no move, the step count unchanged).
+    ``ACTION_TOUCH`` (-1) touches in place (no move, the step count unchanged) and ``ACTION_SKIP``
+    (-2) leaves the world untouched (its outputs keep their values).
     Then every finger bends until an FSR region fires or it reaches its threshold, contacts are
     recorded, and the termination is evaluated into ``done_out`` (orientation limit, leaving the
     workspace, more than ``no_contact_limit`` steps without a touch, ``max_steps``).
@@ -503,6 +509,8 @@ def touch_step_kernel(
     ``warp_touch.kernels.memory``.
     """
     w = world_start + wp.tid()
+    if reset_in[w] == 0 and action_in[w] == ACTION_SKIP:
+        return
     obj = object_index[w]
     X_wrist = wrist_io[w]
     step_index = step_io[w]

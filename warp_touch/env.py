@@ -468,6 +468,19 @@ class TouchEnv:
         self._run(self._reset, actions)
         return self.state.done
 
+    def reset_worlds(self, mask) -> None:
+        """Start a new episode now in the worlds where the (W,) boolean ``mask`` holds (their
+        approach and first touch included); the other worlds are left exactly as they are."""
+        mask = np.asarray(mask.cpu() if hasattr(mask, "cpu") else mask).astype(bool)
+        if mask.shape != (self.num_worlds,):
+            raise InputError(f"the reset mask must hold {self.num_worlds} booleans, got shape {mask.shape}")
+        if not mask.any():
+            return
+        self._reset.assign(mask.astype(np.int32))
+        self._actions.fill_(touch_kernels.ACTION_SKIP)
+        self._run(self._reset, self._actions)
+        self._reset.zero_()
+
     def touch_at(self, wrist_poses) -> None:
         """Place every wrist at ``wrist_poses`` ((W, 7) x y z qx qy qz qw, xyzw, world) and touch
         there without moving: the fingers bend, contacts and observations update, the episode's
@@ -478,7 +491,7 @@ class TouchEnv:
         poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
         self.state.wrist.assign(poses)
         self._reset.zero_()
-        self._actions.fill_(-1)
+        self._actions.fill_(touch_kernels.ACTION_TOUCH)
         self._run(self._reset, self._actions)
 
     def _as_actions(self, actions) -> wp.array:

@@ -53,7 +53,7 @@ def run(args) -> int:
     for obj in objects:
         for trial in range(args.trials):
             seed = args.seed + trial
-            run_data = explore(obj, args.explorer, args.steps, seed, device=args.device, progress=False)
+            run_data = explore(obj, args.explorer, args.steps, seed, device=args.device, progress=False, policy=args.policy)
             row = evaluate_run(run_data, obj, seed=seed, device=args.device)
             row["trial"] = trial
             rows.append(row)

@@ -61,6 +61,7 @@ def explore(
     hand: HandModel | None = None,
     config: TouchConfig | None = None,
     progress: bool = True,
+    policy=None,
 ) -> RunData:
     """Run ``steps`` actions on ``obj`` in one world and return its contacts.
 
@@ -70,11 +71,10 @@ def explore(
     steps at which they held are listed in ``meta["terminations"]``. The run's ``free_space``
     holds where the hand's surface was after each move, open and with the fingers stopped
     (``free_space_points``): the hand's own kinematics, no knowledge of the object.
+    ``policy``: the checkpoint of ``explorer="policy"`` (``train/train_explorer.py``).
     """
     if steps < 1:
         raise InputError(f"--steps must be at least 1, got {steps}")
-    if explorer == "policy":
-        raise InputError("--explorer policy is not available yet: use grid or random")
     config = config or TouchConfig()
     config = dataclasses.replace(config, max_steps=max(config.max_steps, steps))
     env = TouchEnv([obj], 1, config=config, seed=seed, device=device, hand=hand)
@@ -82,7 +82,7 @@ def explore(
         if object_pose is not None:
             env.set_object_poses(object_pose[None])
         env.reset()
-        agent = make_explorer(explorer, env, seed=seed)
+        agent = make_explorer(explorer, env, seed=seed, policy=policy)
         wrists = [env.state.wrist.numpy()[0].copy()]
         hand_points = [_hand_points(env, wrists[-1])]
         terminations = []
@@ -96,6 +96,7 @@ def explore(
             "version": __version__,
             "seed": seed,
             "explorer": explorer,
+            "policy": None if policy is None else str(policy),
             "object": obj.name,
             "steps": len(wrists) - 1,
             "terminations": terminations,
@@ -132,7 +133,7 @@ def run(args) -> int:
     hand = None
     if args.hand_urdf:
         hand = HandModel.build("right", device=args.device, urdf_path=args.hand_urdf, thumb_rotator=TouchConfig.thumb_rotator)
-    run_data = explore(obj, args.explorer, args.steps, args.seed, pose, device=args.device, hand=hand)
+    run_data = explore(obj, args.explorer, args.steps, args.seed, pose, device=args.device, hand=hand, policy=args.policy)
     write_run(out, run_data)
     write_ply(out.with_suffix(".ply"), run_data.points, run_data.normals)
     print(f"explored {obj.name}: {run_data.meta['steps']} steps, {len(run_data.points)} contacts -> {out} and {out.with_suffix('.ply')}")

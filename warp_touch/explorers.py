@@ -11,6 +11,8 @@
   object blocks a sweep move (less than half of it executed), backs off one step and repeats
   the move, starting the next row after ``max_retries`` such tries.
 
+- ``warp_touch.rl.PolicyExplorer``: a PPO policy trained by ``train/train_explorer.py``.
+
 An explorer has ``reset(mask)`` (forget the worlds in the boolean (W,) mask; call it for the
 worlds that start a new episode) and ``act() -> (W,) int32`` actions.
 """
@@ -20,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from warp_touch.env import NUM_ACTIONS, NUM_FINGERS, NUM_REGIONS, TouchEnv
+from warp_touch.errors import InputError
 
 RIGHT, LEFT, UP, DOWN, FORWARD, BACK = 0, 1, 2, 3, 4, 5
 ROT_UP_POS, ROT_UP_NEG = 8, 9
@@ -125,6 +128,13 @@ class GridExplorer:
 EXPLORERS = {"grid": GridExplorer, "random": RandomExplorer}
 
 
-def make_explorer(name: str, env: TouchEnv, seed: int = 0):
-    """An explorer by name ("grid", "random")."""
+def make_explorer(name: str, env: TouchEnv, seed: int = 0, policy=None):
+    """An explorer by name: "grid", "random", or "policy" (a checkpoint ``policy`` of
+    ``train/train_explorer.py``, run by ``warp_touch.rl.PolicyExplorer``)."""
+    if name == "policy":
+        if policy is None:
+            raise InputError("--explorer policy needs --policy CKPT (a checkpoint of train/train_explorer.py)")
+        from warp_touch.rl import PolicyExplorer  # rsl-rl and torch models load only for a policy
+
+        return PolicyExplorer(env, policy, seed=seed)
     return EXPLORERS[name](env, seed=seed)

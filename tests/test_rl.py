@@ -1,0 +1,208 @@
+"""Reward terms against a NumPy reference of the paper's formulas, the categorical distribution
+against closed forms, the VecEnv's in-step resets, PPO training through rsl-rl's runner, and the
+trained policy as an explorer."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from warp_touch.cli import main
+from warp_touch.env import TouchConfig, TouchEnv
+from warp_touch.errors import InputError
+from warp_touch.explorers import RandomExplorer
+from warp_touch.io import read_run
+from warp_touch.metrics import sample_model_points
+from warp_touch.objects import load_object
+from warp_touch.observations import observe
+from warp_touch.rewards import RewardConfig, RewardManager, pose_feedback
+from warp_touch.rl import CategoricalDistribution, ExplorerVecEnv, PolicyExplorer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _train_module():
+    spec = importlib.util.spec_from_file_location("train_explorer", ROOT / "train" / "train_explorer.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _reference_rewards(touch, visits, wrists, actions, config: RewardConfig, step_translate, step_rotate):
+    """NumPy twin of the paper's per-finger reward: touch (S, W, 20), visits (S, W, 5), wrists
+    before each action (S, W, 7), actions (S, W). No episode ends in the window."""
+    steps, worlds = actions.shape
+    out = np.zeros((steps, worlds))
+    for w in range(worlds):
+        history = []
+        for t in range(steps):
+            pose, a = wrists[t, w], actions[t, w]
+            repeat = "M" in config.terms and any(
+                a == b and np.linalg.norm(pose[:3] - p[:3]) < 0.5 * step_translate
+                and abs(np.dot(pose[3:], p[3:])) > np.cos(0.25 * step_rotate)
+                for p, b in history[-config.history:]
+            )
+            history.append((pose, a))
+            total = 0.0
+            for f in range(5):
+                r_t = float(touch[t, w, 4 * f : 4 * f + 4].max() > 0)
+                if repeat:
+                    total += r_t * config.short_memory_penalty
+                else:
+                    bonus = 1.0 / visits[t, w, f] if ("B" in config.terms and visits[t, w, f] > 0) else 0.0
+                    total += r_t * (config.alpha + config.beta * bonus)
+            out[t, w] = total / 5.0
+    return out
+
+
+@pytest.mark.parametrize("terms", ["TMB", "TB", "TM"])
+def test_rewards_match_a_numpy_reference(device, terms):
+    config = RewardConfig(terms=terms, beta=0.5, short_memory_penalty=-0.7, history=6)
+    env = TouchEnv([load_object("box")], 6, seed=1, device=device, config=TouchConfig(no_contact_limit=1000))
+    manager = RewardManager(env, config)
+    agent = RandomExplorer(env, seed=2)
+    env.reset()
+    touch, visits, wrists, actions, rewards = [], [], [], [], []
+    rng = np.random.default_rng(0)
+    for t in range(40):
+        # repeat earlier actions often, so that the short memory has pairs to find
+        a = agent.act() if t < 3 or rng.random() < 0.5 else actions[-2].astype(np.int32)
+        wrist = wp.to_torch(env.state.wrist).clone()
+        env.step(a, auto_reset=False)
+        r, log = manager.compute(wrist, torch.as_tensor(a, dtype=torch.int64, device=wrist.device))
+        touch.append(env.state.touch.numpy().copy())  # numpy() of a CPU array is a view
+        visits.append(env.state.visits.numpy().copy())
+        wrists.append(wrist.cpu().numpy())
+        actions.append(np.asarray(a))
+        rewards.append(r.cpu().numpy())
+        assert abs(sum(v for k, v in log.items()) - float(r.mean())) < 1e-5
+    ref = _reference_rewards(np.array(touch), np.array(visits), np.array(wrists), np.array(actions), config,
+                             env.config.step_translate, env.config.step_rotate)
+    np.testing.assert_allclose(np.array(rewards), ref, atol=1e-6)
+    assert ("M" in terms) == (ref.min() < 0)  # the window holds repeats, penalised only with M
+    env.close()
+
+
+def test_reward_config_rejects_unknown_variants():
+    for bad in ["", "MB", "TX", "tmb"]:
+        with pytest.raises(ValueError):
+            RewardConfig(terms=bad)
+
+
+def test_categorical_distribution_matches_closed_forms():
+    dist = CategoricalDistribution(12)
+    logits = torch.randn(7, 12, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    dist.update(logits)
+    p = np.exp(logits.numpy()) / np.exp(logits.numpy()).sum(axis=1, keepdims=True)
+    actions = torch.nn.functional.one_hot(torch.arange(7) % 12, 12).double()
+    np.testing.assert_allclose(dist.log_prob(actions).numpy(), np.log(p[np.arange(7), np.arange(7) % 12]), rtol=1e-12)
+    np.testing.assert_allclose(dist.entropy.numpy(), -(p * np.log(p)).sum(axis=1), rtol=1e-12)
+    other = logits + torch.randn(7, 12, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    q = np.exp(other.numpy()) / np.exp(other.numpy()).sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(dist.kl_divergence((logits,), (other,)).numpy(), (p * np.log(p / q)).sum(axis=1), rtol=1e-10)
+    sample = dist.sample()
+    assert sample.shape == (7, 12) and torch.all(sample.sum(dim=1) == 1)
+    assert torch.equal(dist.deterministic_output(logits).argmax(dim=1), logits.argmax(dim=1))
+
+
+def test_vecenv_resets_done_worlds_within_the_step(device):
+    env = TouchEnv([load_object("cylinder")], 4, seed=0, device=device, config=TouchConfig(max_steps=3))
+    vec = ExplorerVecEnv(env, "BFTRM", RewardConfig(terms="TMB"))
+    episodes = env.state.episode.numpy().copy()
+    for t in range(3):
+        obs, reward, done, extras = vec.step(torch.full((4,), 4))  # forward, into the object
+    assert done.tolist() == [1, 1, 1, 1] and extras["time_outs"].all()
+    # the returned observation is the first of the next episode
+    assert env.state.step.numpy().tolist() == [0, 0, 0, 0]
+    assert (env.state.episode.numpy() == episodes + 1).all()
+    assert obs["policy"].shape == (4, 38) and torch.isfinite(obs["policy"]).all()
+    np.testing.assert_allclose(obs["policy"].cpu().numpy()[:, 6:11], env.state.finger_bend.numpy())
+    env.close()
+
+
+def test_reset_worlds_leaves_the_others_untouched(device):
+    env = TouchEnv([load_object("box")], 4, seed=0, device=device)
+    env.reset()
+    for a in ([4, 0, 2, 8], [1, 4, 3, 9]):
+        env.step(np.array(a))
+    before = {k: getattr(env.state, k).numpy().copy() for k in ("wrist", "touch", "finger_bend", "step", "episode")}
+    count = env.state.contacts.count.numpy().copy()
+    env.reset_worlds(np.array([False, True, False, False]))
+    after = {k: getattr(env.state, k).numpy() for k in before}
+    for k in before:
+        np.testing.assert_array_equal(np.delete(after[k], 1, axis=0), np.delete(before[k], 1, axis=0))
+    assert after["step"][1] == 0 and after["episode"][1] == before["episode"][1] + 1
+    np.testing.assert_array_equal(np.delete(env.state.contacts.count.numpy(), 1), np.delete(count, 1))
+    env.close()
+
+
+def test_pose_feedback_scores_listed_worlds_with_enough_contacts():
+    env = TouchEnv([load_object("box")], 2, seed=0)
+    env.reset()
+    agent = RandomExplorer(env, seed=0)
+    for _ in range(40):
+        env.step(agent.act(), auto_reset=False)
+    obj = env.model.objects[0]
+    points = [sample_model_points(obj.vertices, obj.faces)]
+    counts = env.state.contacts.count.numpy()
+    reward = pose_feedback(env, np.array([0]), points).numpy()
+    assert reward[1] == 0.0  # not listed
+    assert counts[0] >= 8 and 0.0 < reward[0] <= 1.0
+    env.state.contacts.count.assign(np.array([5, counts[1]], dtype=np.int32))  # too few contacts to estimate
+    assert pose_feedback(env, np.array([0, 1]), points).numpy()[0] == 0.0
+    env.close()
+
+
+def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
+    train = _train_module()
+    out = tmp_path / "run"
+    assert train.main(["--out", str(out), "--worlds", "8", "--iterations", "3", "--steps-per-env", "8",
+                       "--rewards", "TMB", "--objects", "box,cylinder"]) == 0
+    curve = json.loads((out / "curve.json").read_text())
+    assert len(curve["reward"]) == 3 and {"/reward/touch", "/reward/curiosity", "/reward/short_memory"} <= set(curve)
+    assert (out / "curve.png").stat().st_size > 0
+    ckpt = out / "explorer.pt"
+    # the policy explorer acts deterministically: two runs are identical
+    runs = []
+    for k in range(2):
+        run = tmp_path / f"policy{k}.npz"
+        assert main(["explore", "--object", "box", "--explorer", "policy", "--policy", str(ckpt), "--steps", "10",
+                     "--out", str(run)]) == 0
+        runs.append(read_run(run))
+    np.testing.assert_array_equal(runs[0].wrist_poses, runs[1].wrist_poses)
+    np.testing.assert_array_equal(runs[0].points, runs[1].points)
+    # its actions are the actor's argmax on the observations
+    env = TouchEnv([load_object("box")], 3, seed=0)
+    env.reset()
+    explorer = PolicyExplorer(env, ckpt)
+    logits = explorer.actor.mlp(explorer.actor.obs_normalizer(observe(env, "BFTRM")))
+    assert torch.equal(explorer.act().long(), logits.argmax(dim=1))
+    env.close()
+
+
+@pytest.mark.parametrize("policy, fragment", [(None, "needs --policy"), ("missing.pt", "does not exist"),
+                                              ("garbage.pt", "not a readable torch checkpoint"),
+                                              ("plain.pt", "not an explorer checkpoint")])
+def test_policy_explorer_bad_checkpoints_exit_2(tmp_path, capsys, policy, fragment):
+    (tmp_path / "garbage.pt").write_text("not a checkpoint")
+    torch.save({"actor_state_dict": {}}, tmp_path / "plain.pt")
+    out = tmp_path / "run.npz"
+    args = ["explore", "--object", "box", "--explorer", "policy", "--out", str(out)]
+    if policy:
+        args += ["--policy", str(tmp_path / policy)]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and fragment in err[0], err
+    assert not out.exists()
+
+
+def test_train_script_rejects_bad_variants(tmp_path):
+    train = _train_module()
+    with pytest.raises(InputError, match="reward terms"):
+        train.main(["--out", str(tmp_path / "x"), "--rewards", "TXB"])
+    with pytest.raises(InputError, match="--worlds"):
+        train.main(["--out", str(tmp_path / "x"), "--worlds", "0"])

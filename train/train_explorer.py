@@ -1,0 +1,107 @@
+"""Train the explorer policy with rsl-rl PPO on the touch env (paper, Sec. Explorer Policy).
+
+    python train/train_explorer.py --out runs/tmb --rewards TMB --iterations 200
+
+Worlds explore the training primitives (random poses, auto-reset); the state is ``--obs``
+(default BFTRM) and the reward variant ``--rewards`` (default TMBP; TMB, TB, TM are the paper's
+ablations). Writes ``OUT/explorer.pt`` (the checkpoint ``warp-touch explore --explorer policy
+--policy OUT/explorer.pt`` runs), rsl-rl's TensorBoard logs and checkpoints under ``OUT/``,
+``OUT/curve.json`` (mean reward and reward terms per iteration) and ``OUT/curve.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from warp_touch.errors import InputError
+from warp_touch.io import atomic_write
+
+DEFAULT_OBJECTS = "box,cube,flat_box,cylinder,disc,sphere"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, help="output folder (checkpoints, logs, curve)")
+    p.add_argument("--objects", default=DEFAULT_OBJECTS, help="comma-separated training objects (primitive names or mesh paths)")
+    p.add_argument("--worlds", type=int, default=64)
+    p.add_argument("--iterations", type=int, default=100)
+    p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per PPO iteration")
+    p.add_argument("--rewards", default="TMBP", help="reward variant: T plus any of M, B, P")
+    p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M")
+    p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback every C steps of an episode")
+    p.add_argument("--max-steps", type=int, default=400, help="episode horizon")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
+    return p.parse_args(argv)
+
+
+def _plot(curve: dict, path: Path) -> None:
+    from warp_touch.plotting import plt, save_figure
+
+    fig, ax = plt.subplots(figsize=(6.0, 3.6))
+    it = np.arange(len(curve["reward"]))
+    ax.plot(it, curve["reward"], color="k", lw=2.0, label="reward per step")
+    for key, values in curve.items():
+        if key.startswith("/reward/"):
+            ax.plot(it, values, lw=1.0, label=key.removeprefix("/reward/"))
+    ax.set_xlabel("PPO iteration")
+    ax.set_ylabel("mean per world and step")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import torch
+    import warp as wp
+    from rsl_rl.runners import OnPolicyRunner
+
+    from warp_touch.env import TouchConfig, TouchEnv
+    from warp_touch.objects import load_object
+    from warp_touch.rewards import RewardConfig
+    from warp_touch.rl import ExplorerVecEnv, train_config
+
+    if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2:
+        raise InputError("--worlds and --iterations must be at least 1, --steps-per-env at least 2")
+    try:
+        reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    objects = [load_object(name.strip()) for name in args.objects.split(",") if name.strip()]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed)
+    env = TouchEnv(objects, args.worlds, config=TouchConfig(max_steps=args.max_steps), seed=args.seed, device=args.device)
+    try:
+        vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed)
+        cfg = train_config(num_steps_per_env=args.steps_per_env)
+        device = str(wp.device_to_torch(env.device))
+        runner = OnPolicyRunner(vec, cfg, log_dir=str(out), device=device)
+        runner.learn(args.iterations)
+        info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
+                "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "seed": args.seed}
+        runner.save(str(out / "explorer.pt"), infos={"warp_touch": info})
+    finally:
+        env.close()
+    per_iter = [vec.step_log[i : i + args.steps_per_env] for i in range(0, len(vec.step_log), args.steps_per_env)]
+    keys = dict.fromkeys(k for it in per_iter for step in it for k in step)
+    curve = {k: [float(np.mean([s[k] for s in it if k in s])) for it in per_iter] for k in keys}
+    atomic_write(out / "curve.json", lambda tmp: Path(tmp).write_text(json.dumps(curve)))
+    _plot(curve, out / "curve.png")
+    print(f"trained {args.iterations} iterations on {len(objects)} objects x {args.worlds} worlds -> {out / 'explorer.pt'}, {out / 'curve.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except InputError as e:
+        print(f"train_explorer: error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,173 @@
+"""The explorer's reward (paper, Sec. Reward Design) as small named terms combined by a config.
+
+Per finger f, with R_T^f the finger's touch (any of its regions fired this step):
+
+    R_f = R_T^f * R_M                     if the step repeats a (pose, action) pair of the history
+    R_f = R_T^f * (alpha + beta * R_B^f)  otherwise
+
+and the step's reward is R_t = mean_f R_f + gamma * R_P. The terms:
+
+- T, :func:`touch` (W, 5) in {0, 1}: the finger touched.
+- B, :func:`curiosity` (W, 5): 1 / N(f, T_t), N the finger's visit count of the voxel it
+  touched (counted by the env's voxel memory, this visit included; 0 where it did not touch).
+- M, :func:`repeated` (W,) bool: the wrist pose before the action lies within half a step of a
+  pose of the last ``history`` steps at which the same action was taken (``ShortMemory``);
+  such a step earns ``short_memory_penalty`` per touching finger instead of the touch reward.
+- P, :func:`pose_feedback` (W,): AUC of ADD-S of ``warp_touch.pose.estimate`` on the
+  episode's contacts so far, against the simulator's object pose, every ``pose_every`` steps of
+  an episode (0 at the other steps).
+
+A reward variant is a string of the letters in use, as the paper names its ablations: "TMBP"
+(all), "TMB", "TB", "TM". Without B, beta counts 0; without M, no step is a repeat; without P,
+gamma counts 0. Each term's contribution is logged per step (``RewardManager.compute``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import warp as wp
+
+from warp_touch.env import NUM_FINGERS, NUM_REGIONS, TouchEnv
+from warp_touch.errors import InputError
+from warp_touch.metrics import add_s, auc_add_s, sample_model_points
+from warp_touch.pose import estimate
+
+TERMS = "TMBP"
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Weights and settings of the reward (units: metres, radians, steps)."""
+
+    terms: str = "TMBP"
+    """The reward variant: letters of T (touch), M (short memory), B (curiosity), P (pose)."""
+    alpha: float = 1.0
+    """Touch reward per touching finger."""
+    beta: float = 1.0
+    """Weight of the curiosity bonus 1 / N."""
+    short_memory_penalty: float = -1.0
+    """R_M: reward per touching finger on a step that repeats a (pose, action) pair."""
+    history: int = 10
+    """k: the (pose, action) pairs of this many last steps form the short memory."""
+    gamma: float = 1.0
+    """Weight of the pose feedback R_P."""
+    pose_every: int = 50
+    """C: the pose feedback is computed at every C-th step of an episode."""
+
+    def __post_init__(self):
+        if not self.terms or "T" not in self.terms or set(self.terms) - set(TERMS):
+            raise ValueError(f"reward terms {self.terms!r}: use T and any of M, B, P (e.g. TMBP, TMB, TB, TM)")
+        if self.history < 1 or self.pose_every < 1:
+            raise ValueError("history and pose_every must be at least 1")
+
+
+def touch(env: TouchEnv) -> torch.Tensor:
+    """R_T (W, 5) float32 in {0, 1}: finger f fired at least one of its regions this step."""
+    t = wp.to_torch(env.state.touch).view(env.num_worlds, NUM_FINGERS, NUM_REGIONS)
+    return (t.amax(dim=2) > 0).float()
+
+
+def curiosity(env: TouchEnv) -> torch.Tensor:
+    """R_B (W, 5) float32: 1 / N(f, T_t), the inverse visit count of the voxel finger f touched
+    (0 where it did not touch, or the voxel table was full)."""
+    n = wp.to_torch(env.state.visits).float()
+    return torch.where(n > 0, 1.0 / n.clamp(min=1.0), torch.zeros_like(n))
+
+
+class ShortMemory:
+    """The last ``k`` (wrist pose, action) pairs of every world, (W, k) ring buffers.
+
+    Two poses are the same when their positions differ by less than half ``step_translate`` and
+    their rotations by less than half ``step_rotate``: a move that was blocked, or undone by its
+    opposite, returns to the same pose.
+    """
+
+    def __init__(self, num_worlds: int, k: int, step_translate: float, step_rotate: float, device=None):
+        self.position = torch.zeros(num_worlds, k, 3, device=device)
+        self.rotation = torch.zeros(num_worlds, k, 4, device=device)
+        self.action = torch.full((num_worlds, k), -1, dtype=torch.int64, device=device)
+        self.slot = 0
+        self.pos_tol = 0.5 * step_translate
+        self.cos_half = float(np.cos(0.25 * step_rotate))
+
+    def push(self, wrist: torch.Tensor, action: torch.Tensor) -> None:
+        """Remember the pairs of this step (oldest dropped)."""
+        self.position[:, self.slot] = wrist[:, :3]
+        self.rotation[:, self.slot] = wrist[:, 3:]
+        self.action[:, self.slot] = action
+        self.slot = (self.slot + 1) % self.action.shape[1]
+
+    def forget(self, mask: torch.Tensor) -> None:
+        """Clear the worlds in the (W,) boolean mask (a new episode)."""
+        self.action[mask] = -1
+
+
+def repeated(memory: ShortMemory, wrist: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """R_M's condition (W,) bool: this step's pair (``wrist`` (W, 7) xyz + xyzw before the action,
+    ``action`` (W,)) was taken in the last k steps (``memory``)."""
+    near = (memory.position - wrist[:, None, :3]).norm(dim=2) < memory.pos_tol
+    aligned = (memory.rotation * wrist[:, None, 3:]).sum(dim=2).abs() > memory.cos_half
+    return (near & aligned & (memory.action == action[:, None])).any(dim=1)
+
+
+def pose_feedback(env: TouchEnv, worlds: np.ndarray, model_points: list[np.ndarray], seed: int = 0, pose_config=None) -> torch.Tensor:
+    """R_P (W,) float32: AUC of ADD-S of the pose estimated from each listed world's contacts
+    (``worlds``, indices), against the world's true object pose; 0 for the other worlds and for
+    worlds with too few contacts to estimate. ``model_points[o]``: ADD-S sample points of object o."""
+    reward = torch.zeros(env.num_worlds)
+    object_index = env.model.object_index.numpy()
+    start = env.state.wrist_start.numpy()
+    for w in worlds:
+        contacts = env.contacts(int(w))
+        obj = env.model.objects[object_index[w]]
+        try:
+            est = estimate(contacts["points"], contacts["normals"], obj.vertices, obj.faces,
+                           viewpoint_origin=start[w, :3], seed=seed, device=env.device, config=pose_config)
+        except InputError:
+            continue
+        reward[w] = auc_add_s([add_s(est.pose, env.object_pose_matrix(int(w)), model_points[object_index[w]])])
+    return reward
+
+
+class RewardManager:
+    """Computes the configured reward of every world after each step and logs its terms.
+
+    Call :meth:`compute` after ``env.step`` (before the done worlds are reset) with the wrist
+    poses before the step and the actions, then :meth:`forget` for the worlds that start anew.
+    """
+
+    def __init__(self, env: TouchEnv, config: RewardConfig | None = None, seed: int = 0, pose_config=None):
+        self.env = env
+        self.config = config or RewardConfig()
+        self.seed = seed
+        self.pose_config = pose_config
+        tc = env.config
+        self.memory = ShortMemory(env.num_worlds, self.config.history, tc.step_translate, tc.step_rotate, wp.device_to_torch(env.device))
+        self.model_points = [sample_model_points(o.vertices, o.faces) for o in env.model.objects] if "P" in self.config.terms else []
+
+    def compute(self, wrist_before: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """(rewards (W,) float32, log {"/reward/<term>": mean contribution per world}) of this step."""
+        c, env = self.config, self.env
+        r_t = touch(env)
+        fingers = {"touch": c.alpha * r_t}
+        if "B" in c.terms:
+            fingers["curiosity"] = c.beta * r_t * curiosity(env)
+        if "M" in c.terms:
+            rep = repeated(self.memory, wrist_before, action)
+            self.memory.push(wrist_before, action)
+            fingers = {k: torch.where(rep[:, None], torch.zeros_like(v), v) for k, v in fingers.items()}
+            fingers["short_memory"] = torch.where(rep[:, None], c.short_memory_penalty * r_t, torch.zeros_like(r_t))
+        terms = {k: v.mean(dim=1) for k, v in fingers.items()}
+        reward = sum(terms.values())
+        if "P" in c.terms:
+            step = wp.to_torch(env.state.step)
+            due = np.flatnonzero(((step > 0) & (step % c.pose_every == 0)).cpu().numpy())
+            terms["pose"] = c.gamma * pose_feedback(env, due, self.model_points, self.seed, self.pose_config).to(reward.device)
+            reward = reward + terms["pose"]
+        return reward, {f"/reward/{k}": float(v.mean()) for k, v in terms.items()}
+
+    def forget(self, mask: torch.Tensor) -> None:
+        self.memory.forget(mask)

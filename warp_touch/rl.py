@@ -1,0 +1,200 @@
+"""PPO for the explorer with rsl-rl: the VecEnv over :class:`~warp_touch.env.TouchEnv`, a
+categorical action distribution for the 12 discrete actions, the training config and the
+policy loader.
+
+- :class:`ExplorerVecEnv`: rsl-rl's ``VecEnv`` contract. Observations are one group,
+  ``"policy"``, the concatenated state terms (``warp_touch.observations``, e.g. "BFTRM"); the
+  reward is ``warp_touch.rewards.RewardManager``'s, its terms logged under ``/reward/``.
+  Worlds that end an episode are reset within the same step, so the returned observation of a
+  done world is the first of its next episode (rsl-rl's convention); ``time_outs`` marks the
+  episodes that ended at the horizon.
+- :class:`CategoricalDistribution`: rsl-rl ``Distribution`` over ``num_actions`` classes; a
+  sample is a one-hot (W, 12) float tensor, so rsl-rl's storage keeps its usual (W, num_actions)
+  action layout; the env takes the argmax.
+- :func:`train_config`: the plain dict ``rsl_rl.runners.OnPolicyRunner`` takes.
+- :func:`load_policy`: rebuilds the actor of a checkpoint written by ``train/train_explorer.py``
+  (it stores its settings under ``infos["warp_touch"]``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+import warp as wp
+from rsl_rl.env import VecEnv
+from rsl_rl.models import MLPModel
+from rsl_rl.modules.distribution import Distribution
+from tensordict import TensorDict
+from torch.distributions import Categorical
+
+from warp_touch.env import NUM_ACTIONS, TouchEnv
+from warp_touch.errors import InputError
+from warp_touch.observations import DIMS, observe
+from warp_touch.rewards import RewardConfig, RewardManager
+
+OBS_GROUP = "policy"
+
+
+class CategoricalDistribution(Distribution):
+    """Categorical distribution over ``output_dim`` actions from the MLP's logits; samples,
+    means and log-probabilities use one-hot (..., output_dim) action vectors."""
+
+    def __init__(self, output_dim: int) -> None:
+        super().__init__(output_dim)
+        self._distribution: Categorical | None = None
+
+    def update(self, mlp_output: torch.Tensor) -> None:
+        self._distribution = Categorical(logits=mlp_output, validate_args=False)
+
+    def sample(self) -> torch.Tensor:
+        return torch.nn.functional.one_hot(self._distribution.sample(), self.output_dim).float()
+
+    def deterministic_output(self, mlp_output: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.one_hot(mlp_output.argmax(dim=-1), self.output_dim).float()
+
+    def as_deterministic_output_module(self) -> torch.nn.Module:
+        return _ArgmaxOneHot(self.output_dim)
+
+    @property
+    def input_dim(self) -> int:
+        return self.output_dim
+
+    @property
+    def mean(self) -> torch.Tensor:
+        return self._distribution.probs
+
+    @property
+    def std(self) -> torch.Tensor:
+        p = self._distribution.probs
+        return (p * (1.0 - p)).sqrt()
+
+    @property
+    def entropy(self) -> torch.Tensor:
+        return self._distribution.entropy()
+
+    @property
+    def params(self) -> tuple[torch.Tensor, ...]:
+        return (self._distribution.logits,)
+
+    def log_prob(self, outputs: torch.Tensor) -> torch.Tensor:
+        return self._distribution.log_prob(outputs.argmax(dim=-1))
+
+    def kl_divergence(self, old_params: tuple[torch.Tensor, ...], new_params: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        return torch.distributions.kl_divergence(Categorical(logits=old_params[0]), Categorical(logits=new_params[0]))
+
+
+class _ArgmaxOneHot(torch.nn.Module):
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n = n
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.one_hot(x.argmax(dim=-1), self.n).float()
+
+
+class ExplorerVecEnv(VecEnv):
+    """rsl-rl VecEnv of the explorer (see the module docstring).
+
+    Args:
+        env: the touch env (its worlds are the VecEnv's envs).
+        obs_terms: the state representation, letters of B, F, T, R, M ("BFTRM", "FTRM", "BFTR").
+        reward: :class:`~warp_touch.rewards.RewardConfig` (variant "TMBP", "TMB", "TB", "TM", ...).
+        seed: seeds the pose-feedback estimates.
+        pose_config: ``warp_touch.pose.PoseConfig`` of the pose feedback (None: defaults).
+    """
+
+    def __init__(self, env: TouchEnv, obs_terms: str = "BFTRM", reward: RewardConfig | None = None, seed: int = 0,
+                 pose_config=None):
+        self.env = env
+        self.obs_terms = obs_terms
+        observe(env, obs_terms)  # validates the letters
+        self.rewards = RewardManager(env, reward, seed=seed, pose_config=pose_config)
+        self.num_envs = env.num_worlds
+        self.num_actions = NUM_ACTIONS
+        self.max_episode_length = env.config.max_steps
+        self.device = wp.device_to_torch(env.device)
+        self.cfg = {"touch": dataclasses.asdict(env.config), "reward": dataclasses.asdict(self.rewards.config),
+                    "obs_terms": obs_terms}
+        self.step_log: list[dict[str, float]] = []
+        """Per step: the mean reward ("reward") and the mean of each reward term ("/reward/<term>")."""
+        env.reset()
+        self.episode_length_buf = wp.to_torch(env.state.step)
+
+    def get_observations(self) -> TensorDict:
+        return TensorDict({OBS_GROUP: observe(self.env, self.obs_terms).clone()}, batch_size=[self.num_envs])
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        """``actions``: (W, 12) one-hot (or scores: the argmax is taken) or (W,) action indices."""
+        index = actions.argmax(dim=-1) if actions.dim() == 2 else actions.long()
+        wrist_before = wp.to_torch(self.env.state.wrist).clone()
+        done = wp.to_torch(self.env.step(index.to(torch.int32), auto_reset=False)).clone().bool()
+        reward, log = self.rewards.compute(wrist_before, index)
+        time_outs = done & (wp.to_torch(self.env.state.step) >= self.max_episode_length)
+        self.env.reset_worlds(done)
+        self.rewards.forget(done)
+        self.step_log.append({"reward": float(reward.mean()), **log})
+        return self.get_observations(), reward, done.long(), {"time_outs": time_outs, "log": log}
+
+
+def train_config(hidden_dims=(128, 128), num_steps_per_env: int = 32, learning_rate: float = 3e-4,
+                 entropy_coef: float = 0.01, save_interval: int = 50) -> dict:
+    """The ``OnPolicyRunner`` config: an MLP actor with :class:`CategoricalDistribution` and an
+    MLP critic on the "policy" observations, PPO with an adaptive learning rate."""
+    mlp = {"hidden_dims": list(hidden_dims), "activation": "elu", "obs_normalization": True}
+    return {
+        "num_steps_per_env": num_steps_per_env,
+        "save_interval": save_interval,
+        "obs_groups": {"actor": [OBS_GROUP], "critic": [OBS_GROUP]},
+        "actor": {"class_name": "rsl_rl.models.MLPModel", **mlp,
+                  "distribution_cfg": {"class_name": "warp_touch.rl:CategoricalDistribution"}},
+        "critic": {"class_name": "rsl_rl.models.MLPModel", **mlp},
+        "algorithm": {"class_name": "rsl_rl.algorithms.PPO", "num_learning_epochs": 4, "num_mini_batches": 4,
+                      "clip_param": 0.2, "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0,
+                      "entropy_coef": entropy_coef, "learning_rate": learning_rate, "max_grad_norm": 1.0,
+                      "schedule": "adaptive", "desired_kl": 0.01},
+        "logger": "tensorboard",
+        "check_for_nan": True,
+    }
+
+
+def load_policy(path, device=None):
+    """(actor MLPModel in eval mode, obs_terms) from a checkpoint of ``train/train_explorer.py``;
+    InputError when the file is missing or not such a checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"policy checkpoint {path} does not exist: train one with train/train_explorer.py")
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # any unreadable file: torch raises pickle, zip and runtime errors alike
+        raise InputError(f"{path} is not a readable torch checkpoint ({type(e).__name__}): pass a checkpoint of train/train_explorer.py") from None
+    info = saved.get("infos", {}).get("warp_touch") if isinstance(saved, dict) and isinstance(saved.get("infos"), dict) else None
+    if info is None or "actor_state_dict" not in saved:
+        raise InputError(f"{path} is not an explorer checkpoint of train/train_explorer.py (no warp_touch settings or actor)")
+    state = saved["actor_state_dict"]
+    obs_terms, actor_cfg = info["obs_terms"], dict(info["actor"])
+    actor_cfg.pop("class_name")
+    dim = sum(DIMS[t] for t in obs_terms)
+    obs = TensorDict({OBS_GROUP: torch.zeros(1, dim)}, batch_size=[1])
+    actor = MLPModel(obs, {"actor": [OBS_GROUP]}, "actor", NUM_ACTIONS, **actor_cfg)
+    actor.load_state_dict(state)
+    actor.eval()
+    return actor.to(wp.device_to_torch(wp.get_device(device))), obs_terms
+
+
+class PolicyExplorer:
+    """A trained explorer: each world takes its actor's most likely action (the paper's
+    a_t = argmax_a pi(a | s_t)) for the state terms the policy was trained on."""
+
+    def __init__(self, env: TouchEnv, checkpoint, seed: int = 0):
+        self.env = env
+        self.actor, self.obs_terms = load_policy(checkpoint, env.device)
+
+    def reset(self, mask) -> None:
+        pass
+
+    def act(self) -> torch.Tensor:
+        with torch.inference_mode():
+            obs = TensorDict({OBS_GROUP: observe(self.env, self.obs_terms)}, batch_size=[self.env.num_worlds])
+            return self.actor(obs).argmax(dim=-1).to(torch.int32)
