@@ -10,17 +10,20 @@ import numpy as np
 import pytest
 import torch
 import warp as wp
+from rsl_rl.models import MLPModel
+from tensordict import TensorDict
 
 from warp_touch.cli import main
 from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
-from warp_touch.explorers import RandomExplorer
+from warp_touch.explorers import GridExplorer, RandomExplorer
 from warp_touch.io import read_run
 from warp_touch.metrics import sample_model_points
 from warp_touch.objects import load_object
 from warp_touch.observations import observe
 from warp_touch.rewards import RewardConfig, RewardManager, pose_feedback
-from warp_touch.rl import CategoricalDistribution, ExplorerVecEnv, PolicyExplorer
+from warp_touch.rl import (CategoricalDistribution, ExplorerVecEnv, PolicyExplorer, behaviour_clone,
+                           collect_demonstrations, train_config)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -157,11 +160,24 @@ def test_pose_feedback_scores_listed_worlds_with_enough_contacts():
     env.close()
 
 
+def test_behaviour_cloning_reproduces_the_grid_search():
+    env = TouchEnv([load_object("box"), load_object("cylinder")], 16, seed=0)
+    vec = ExplorerVecEnv(env, "BFTRM", RewardConfig(terms="TB"))
+    obs, actions = collect_demonstrations(vec, GridExplorer(env), 24)
+    assert obs.shape == (16 * 24, 38) and actions.shape == (16 * 24,)
+    cfg = {k: v for k, v in train_config()["actor"].items() if k != "class_name"}
+    actor = MLPModel(TensorDict({"policy": obs[:1]}, batch_size=[1]), {"actor": ["policy"]}, "actor", 12, **cfg)
+    majority = torch.bincount(actions, minlength=12).max().item() / len(actions)
+    accuracy = behaviour_clone(actor, obs, actions, epochs=60)
+    assert accuracy > majority + 0.15, (accuracy, majority)
+    env.close()
+
+
 def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
     train = _train_module()
     out = tmp_path / "run"
     assert train.main(["--out", str(out), "--worlds", "8", "--iterations", "3", "--steps-per-env", "8",
-                       "--rewards", "TMB", "--objects", "box,cylinder"]) == 0
+                       "--rewards", "TMB", "--objects", "box,cylinder", "--demo-steps", "8"]) == 0
     curve = json.loads((out / "curve.json").read_text())
     assert len(curve["reward"]) == 3 and {"/reward/touch", "/reward/curiosity", "/reward/short_memory"} <= set(curve)
     assert (out / "curve.png").stat().st_size > 0

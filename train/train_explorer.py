@@ -21,6 +21,7 @@ import numpy as np
 
 from warp_touch.errors import InputError
 from warp_touch.io import atomic_write
+from warp_touch.rewards import RewardConfig
 
 DEFAULT_OBJECTS = "box,cube,flat_box,cylinder,disc,sphere"
 
@@ -36,6 +37,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M")
     p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback every C steps of an episode")
     p.add_argument("--max-steps", type=int, default=400, help="episode horizon")
+    p.add_argument("--demo-steps", type=int, default=64,
+                   help="warm start: steps of grid-search demonstrations per world to clone before PPO (0: none)")
+    p.add_argument("--alpha", type=float, default=RewardConfig.alpha, help="touch reward per touching finger")
+    p.add_argument("--beta", type=float, default=RewardConfig.beta, help="weight of the curiosity bonus")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
     return p.parse_args(argv)
@@ -64,14 +69,14 @@ def main(argv=None) -> int:
     from rsl_rl.runners import OnPolicyRunner
 
     from warp_touch.env import TouchConfig, TouchEnv
+    from warp_touch.explorers import GridExplorer
     from warp_touch.objects import load_object
-    from warp_touch.rewards import RewardConfig
-    from warp_touch.rl import ExplorerVecEnv, train_config
+    from warp_touch.rl import ExplorerVecEnv, behaviour_clone, collect_demonstrations, train_config
 
-    if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2:
-        raise InputError("--worlds and --iterations must be at least 1, --steps-per-env at least 2")
+    if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2 or args.demo_steps < 0:
+        raise InputError("--worlds and --iterations must be at least 1, --steps-per-env at least 2, --demo-steps at least 0")
     try:
-        reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every)
+        reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta)
     except ValueError as e:
         raise InputError(str(e)) from None
     objects = [load_object(name.strip()) for name in args.objects.split(",") if name.strip()]
@@ -84,9 +89,16 @@ def main(argv=None) -> int:
         cfg = train_config(num_steps_per_env=args.steps_per_env)
         device = str(wp.device_to_torch(env.device))
         runner = OnPolicyRunner(vec, cfg, log_dir=str(out), device=device)
+        clone_accuracy = None
+        if args.demo_steps:
+            obs, actions = collect_demonstrations(vec, GridExplorer(env), args.demo_steps)
+            clone_accuracy = behaviour_clone(runner.alg.actor, obs, actions, seed=args.seed)
+            print(f"warm start: cloned {len(actions)} grid-search actions, {100 * clone_accuracy:.0f} % reproduced")
+            vec.step_log.clear()
         runner.learn(args.iterations)
         info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
-                "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "seed": args.seed}
+                "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "seed": args.seed, "demo_steps": args.demo_steps,
+                "clone_accuracy": clone_accuracy}
         runner.save(str(out / "explorer.pt"), infos={"warp_touch": info})
     finally:
         env.close()

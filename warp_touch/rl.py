@@ -11,6 +11,8 @@ policy loader.
 - :class:`CategoricalDistribution`: rsl-rl ``Distribution`` over ``num_actions`` classes; a
   sample is a one-hot (W, 12) float tensor, so rsl-rl's storage keeps its usual (W, num_actions)
   action layout; the env takes the argmax.
+- :func:`collect_demonstrations` and :func:`behaviour_clone`: the paper's warm start, the
+  actor fitted by cross-entropy to a scripted explorer's actions (the grid search) before PPO.
 - :func:`train_config`: the plain dict ``rsl_rl.runners.OnPolicyRunner`` takes.
 - :func:`load_policy`: rebuilds the actor of a checkpoint written by ``train/train_explorer.py``
   (it stores its settings under ``infos["warp_touch"]``).
@@ -136,6 +138,43 @@ class ExplorerVecEnv(VecEnv):
         self.rewards.forget(done)
         self.step_log.append({"reward": float(reward.mean()), **log})
         return self.get_observations(), reward, done.long(), {"time_outs": time_outs, "log": log}
+
+
+def collect_demonstrations(vec: ExplorerVecEnv, explorer, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drive the VecEnv's worlds with a scripted ``explorer`` (e.g. ``GridExplorer`` on
+    ``vec.env``) for ``steps`` steps, episodes resetting as in training. Returns the observations
+    (steps * W, D) and the explorer's actions (steps * W,) int64 taken on them."""
+    observations, actions = [], []
+    obs = vec.get_observations()[OBS_GROUP]
+    for _ in range(steps):
+        action = torch.as_tensor(explorer.act(), dtype=torch.int64, device=vec.device)
+        observations.append(obs)
+        actions.append(action)
+        obs_next, _reward, done, _extras = vec.step(action)
+        explorer.reset(done.bool().cpu().numpy())
+        obs = obs_next[OBS_GROUP]
+    return torch.cat(observations), torch.cat(actions)
+
+
+def behaviour_clone(actor: MLPModel, observations: torch.Tensor, actions: torch.Tensor, epochs: int = 30,
+                    batch_size: int = 512, learning_rate: float = 1e-3, seed: int = 0) -> float:
+    """Fit the actor's logits to demonstrated ``actions`` (N,) on ``observations`` (N, D) by
+    cross-entropy with Adam, after updating its observation normaliser with the
+    demonstrations. Returns the fraction of demonstrations whose action is the actor's argmax."""
+    actor.train()
+    if actor.obs_normalization:
+        actor.obs_normalizer.update(observations)
+    optimizer = torch.optim.Adam(actor.mlp.parameters(), lr=learning_rate)
+    generator = torch.Generator(device=observations.device).manual_seed(seed)
+    for _ in range(epochs):
+        for idx in torch.randperm(len(actions), generator=generator, device=observations.device).split(batch_size):
+            logits = actor.mlp(actor.obs_normalizer(observations[idx]))
+            loss = torch.nn.functional.cross_entropy(logits, actions[idx])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+    with torch.no_grad():
+        return float((actor.mlp(actor.obs_normalizer(observations)).argmax(dim=1) == actions).float().mean())
 
 
 def train_config(hidden_dims=(128, 128), num_steps_per_env: int = 32, learning_rate: float = 3e-4,
