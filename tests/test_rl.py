@@ -96,6 +96,26 @@ def test_reward_config_rejects_unknown_variants():
             RewardConfig(terms=bad)
 
 
+def test_pose_feedback_is_paid_every_c_steps():
+    env = TouchEnv([load_object("cylinder")], 2, seed=0, config=TouchConfig(no_contact_limit=1000))
+    manager = RewardManager(env, RewardConfig(terms="TP", pose_every=4, gamma=3.0))
+    env.reset()
+    agent = GridExplorer(env)
+    pose_logs = []
+    for t in range(1, 9):
+        wrist = wp.to_torch(env.state.wrist).clone()
+        action = agent.act()
+        env.step(action, auto_reset=False)
+        reward, log = manager.compute(wrist, torch.as_tensor(action, dtype=torch.int64))
+        pose_logs.append(log["/reward/pose"])
+        touch_only = log["/reward/touch"]
+        if t % 4:
+            assert log["/reward/pose"] == 0.0 and abs(float(reward.mean()) - touch_only) < 1e-6
+    # at steps 4 and 8 every world has enough contacts: 3 x an AUC of ADD-S in (0, 1]
+    assert 0.0 < pose_logs[3] <= 3.0 and 0.0 < pose_logs[7] <= 3.0
+    env.close()
+
+
 def test_categorical_distribution_matches_closed_forms():
     dist = CategoricalDistribution(12)
     logits = torch.randn(7, 12, generator=torch.Generator().manual_seed(0), dtype=torch.float64)

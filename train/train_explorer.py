@@ -41,6 +41,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="warm start: steps of grid-search demonstrations per world to clone before PPO (0: none)")
     p.add_argument("--alpha", type=float, default=RewardConfig.alpha, help="touch reward per touching finger")
     p.add_argument("--beta", type=float, default=RewardConfig.beta, help="weight of the curiosity bonus")
+    p.add_argument("--gamma", type=float, default=RewardConfig.gamma, help="weight of the pose feedback")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
     return p.parse_args(argv)
@@ -76,7 +77,8 @@ def main(argv=None) -> int:
     if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2 or args.demo_steps < 0:
         raise InputError("--worlds and --iterations must be at least 1, --steps-per-env at least 2, --demo-steps at least 0")
     try:
-        reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta)
+        reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta,
+                              gamma=args.gamma)
     except ValueError as e:
         raise InputError(str(e)) from None
     objects = [load_object(name.strip()) for name in args.objects.split(",") if name.strip()]
