@@ -99,15 +99,17 @@ def _visible_cloud(vertices, faces, pose, n, rng):
     return world[pick], normals[pick]
 
 
-@pytest.mark.parametrize("name", ["035_power_drill", "011_banana"])
-def test_noise_free_cloud_is_recovered_below_1mm(device, name):
+@pytest.mark.parametrize("name, weight_depth", [("035_power_drill", 0.0), ("011_banana", 0.0), ("035_power_drill", 0.1)])
+def test_noise_free_cloud_is_recovered_below_1mm(device, name, weight_depth):
     mesh = trimesh.load(require_shared(YCB_DEV / f"{name}.obj"), force="mesh")
     rng = np.random.default_rng(7)
     pose = np.eye(4)
     pose[:3, :3] = Rotation.random(random_state=rng).as_matrix()
     pose[:3, 3] = [0.02, -0.01, 0.15]
     points, normals = _visible_cloud(mesh.vertices, mesh.faces, pose, 150, rng)
-    result = estimate(points, normals, mesh.vertices, mesh.faces, viewpoint_origin=[0.4, 0.0, 0.15], seed=1, device=device)
+    result = estimate(points, normals, mesh.vertices, mesh.faces, viewpoint_origin=[0.4, 0.0, 0.15], seed=1, device=device,
+                      config=PoseConfig(weight_depth=weight_depth))
+    assert (result.surface == "none") == (weight_depth == 0.0)  # the render-and-compare term runs only when weighted
     error = add_s(result.pose, pose, sample_model_points(mesh.vertices, mesh.faces))
     assert error < 1e-3, f"ADD-S {error * 1000:.2f} mm"
     assert result.pose.shape == (4, 4) and np.allclose(result.pose[:3, :3] @ result.pose[:3, :3].T, np.eye(3), atol=1e-9)

@@ -2,8 +2,9 @@
 
 Pipeline (paper, Sec. Pose Estimation, with our own refinement in place of FoundationPose):
 
-1. Reconstruct: ball-pivoting surface through the contacts, resampled densely (``reconstruct``).
-2. Render: depth images of that surface from ``n_views`` pinhole viewpoints around the explorer's
+1. Reconstruct (when ``weight_depth`` > 0, off by default): ball-pivoting surface through the
+   contacts, resampled densely (``reconstruct``).
+2. Render (likewise): depth images of that surface from ``n_views`` pinhole viewpoints around the explorer's
    start position (``viewpoint_origin``), facing the cloud centre (``kernels/render.py``). Each
    front-most pixel becomes an observed depth ray.
 3. Hypotheses: a rotation grid (``grid_viewpoints`` directions on a Fibonacci sphere x
@@ -103,7 +104,11 @@ class PoseConfig:
     weight_normal: float = 0.3
     weight_free: float = 1.0
     free_rank_factor: float = 30.0
-    weight_depth: float = 0.1
+    weight_depth: float = 0.0
+    """Weight of the render-and-compare depth term (steps 1 and 2 run only when it is positive).
+    Off by default: measured on the synthetic bench (10 trials, seeds 0 and 1) weight 0.1 gave
+    local clouds an AUC of ADD-S of 0.949 and 0.949 against 0.958 and 0.953 without it, sparse
+    and dense clouds and simulator runs the same to 0.001 (``docs/pose.md``)."""
     stages: tuple = field(
         default_factory=lambda: (
             Stage(keep=0, coverage_keep=0, iterations=3, sigma_point=0.010, sigma_normal=0.5, exact=False, all_points=False),
@@ -123,7 +128,8 @@ class PoseEstimate:
     ``free_rank_factor`` times, + weighted uncovered fraction)), in (0, 1], higher is better; ranked: [(pose (4, 4), score), ...] best first (the
     final stage's hypotheses, the best one refined further); time_s: wall time of the estimate,
     seconds; loss_terms: the best pose's weighted loss per term {"point", "normal", "free",
-    "depth"} and its weighted uncovered fraction "uncovered"; surface: reconstruction method.
+    "depth"} and its weighted uncovered fraction "uncovered"; surface: reconstruction method
+    ("none" when the depth term is off).
     """
 
     pose: np.ndarray
@@ -635,8 +641,10 @@ def estimate(
     if np.linalg.norm(viewpoint_origin - points.mean(axis=0)) < 1e-3:
         raise InputError("viewpoint_origin coincides with the cloud centre: pass the explorer's start position")
 
-    surface = reconstruct_surface(points, normals, config.n_surface_samples, seed)
-    rays = _observed_rays(surface, viewpoint_origin, config, device)
+    surface_method, rays = "none", (np.zeros((0, 3)), np.zeros((0, 3)))
+    if config.weight_depth > 0.0:  # the render-and-compare term: reconstruct and render the cloud
+        surface = reconstruct_surface(points, normals, config.n_surface_samples, seed)
+        surface_method, rays = surface.method, _observed_rays(surface, viewpoint_origin, config, device)
     with ThreadPoolExecutor(max_workers=config.cpu_threads) as pool:
         problem = _Problem(model, config, points, normals, free, rays, viewpoint_origin, device, pool)
         poses, scores, best_terms = _search(problem, model, config, points, normals, seed)
@@ -652,5 +660,5 @@ def estimate(
             "depth": float(best_terms[pose_loss.TERM_DEPTH]),
             "uncovered": float(best_terms[pose_loss.NUM_TERMS]),
         },
-        surface=surface.method,
+        surface=surface_method,
     )
