@@ -211,12 +211,18 @@ def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
         runs.append(read_run(run))
     np.testing.assert_array_equal(runs[0].wrist_poses, runs[1].wrist_poses)
     np.testing.assert_array_equal(runs[0].points, runs[1].points)
-    # its actions are the actor's argmax on the observations
+    # its actions: the actor's argmax (greedy) or seeded samples of its distribution
     env = TouchEnv([load_object("box")], 3, seed=0)
     env.reset()
-    explorer = PolicyExplorer(env, ckpt)
-    logits = explorer.actor.mlp(explorer.actor.obs_normalizer(observe(env, "BFTRM")))
-    assert torch.equal(explorer.act().long(), logits.argmax(dim=1))
+    greedy = PolicyExplorer(env, ckpt, greedy=True)
+    obs = TensorDict({"policy": observe(env, "BFTRM")}, batch_size=[3])
+    with torch.inference_mode():
+        probs = torch.softmax(greedy.actor.mlp(greedy.actor.obs_normalizer(obs["policy"])), dim=1)
+    assert torch.equal(greedy.act().long(), probs.argmax(dim=1))
+    assert torch.equal(greedy.actor(obs).argmax(dim=1), probs.argmax(dim=1))  # rsl-rl's own deterministic output
+    sampled = PolicyExplorer(env, ckpt, seed=5)
+    expected = torch.multinomial(probs, 1, generator=torch.Generator().manual_seed(5))[:, 0]
+    assert torch.equal(sampled.act().long(), expected)
     env.close()
 
 

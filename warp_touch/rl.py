@@ -223,17 +223,34 @@ def load_policy(path, device=None):
 
 
 class PolicyExplorer:
-    """A trained explorer: each world takes its actor's most likely action (the paper's
-    a_t = argmax_a pi(a | s_t)) for the state terms the policy was trained on."""
+    """A trained explorer: each world samples its action from the actor's categorical
+    distribution on the state terms the policy was trained on (seeded: the same seed, the same
+    actions), or with ``greedy`` takes the most likely action (the paper's
+    a_t = argmax_a pi(a | s_t)).
 
-    def __init__(self, env: TouchEnv, checkpoint, seed: int = 0):
+    Sampling is the default because the policy has no memory: where its most likely move is
+    blocked by the object, the state does not change and the greedy policy repeats the move
+    for the rest of the episode (measured on the primitives, 64 worlds, 200 steps: the greedy
+    policies of ``docs/train.md`` earned -0.8 per step of short-memory penalty, the sampled
+    ones explore)."""
+
+    def __init__(self, env: TouchEnv, checkpoint, seed: int = 0, greedy: bool = False):
         self.env = env
+        self.greedy = greedy
         self.actor, self.obs_terms = load_policy(checkpoint, env.device)
+        self.generator = torch.Generator(device=wp.device_to_torch(env.device)).manual_seed(seed)
 
     def reset(self, mask) -> None:
         pass
 
-    def act(self) -> torch.Tensor:
+    def logits(self) -> torch.Tensor:
+        """(W, 12) action logits of the current observations."""
         with torch.inference_mode():
-            obs = TensorDict({OBS_GROUP: observe(self.env, self.obs_terms)}, batch_size=[self.env.num_worlds])
-            return self.actor(obs).argmax(dim=-1).to(torch.int32)
+            obs = observe(self.env, self.obs_terms)
+            return self.actor.mlp(self.actor.obs_normalizer(obs))
+
+    def act(self) -> torch.Tensor:
+        logits = self.logits()
+        if self.greedy:
+            return logits.argmax(dim=-1).to(torch.int32)
+        return torch.multinomial(torch.softmax(logits, dim=-1), 1, generator=self.generator)[:, 0].to(torch.int32)
