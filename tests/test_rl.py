@@ -248,3 +248,7 @@ def test_train_script_rejects_bad_variants(tmp_path):
         train.main(["--out", str(tmp_path / "x"), "--rewards", "TXB"])
     with pytest.raises(InputError, match="--worlds"):
         train.main(["--out", str(tmp_path / "x"), "--worlds", "0"])
+    (tmp_path / "file").write_text("")
+    with pytest.raises(InputError, match="is a file"):
+        train.main(["--out", str(tmp_path / "file"), "--iterations", "1"])
+    assert not (tmp_path / "x").exists()

@@ -83,6 +83,8 @@ def main(argv=None) -> int:
         raise InputError(str(e)) from None
     objects = [load_object(name.strip()) for name in args.objects.split(",") if name.strip()]
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} is a file: pass a folder for the checkpoints, logs and curve")
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
     env = TouchEnv(objects, args.worlds, config=TouchConfig(max_steps=args.max_steps), seed=args.seed, device=args.device)
