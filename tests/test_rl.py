@@ -228,7 +228,7 @@ def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
 
 @pytest.mark.parametrize("policy, fragment", [(None, "needs --policy"), ("missing.pt", "does not exist"),
                                               ("garbage.pt", "not a readable torch checkpoint"),
-                                              ("plain.pt", "not an explorer checkpoint")])
+                                              ("plain.pt", "not an explorer checkpoint"), (".", "is a folder")])
 def test_policy_explorer_bad_checkpoints_exit_2(tmp_path, capsys, policy, fragment):
     (tmp_path / "garbage.pt").write_text("not a checkpoint")
     torch.save({"actor_state_dict": {}}, tmp_path / "plain.pt")

@@ -202,8 +202,10 @@ def load_policy(path, device=None):
     """(actor MLPModel in eval mode, obs_terms) from a checkpoint of ``train/train_explorer.py``;
     InputError when the file is missing or not such a checkpoint."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise InputError(f"policy checkpoint {path} does not exist: train one with train/train_explorer.py")
+    if not path.is_file():
+        raise InputError(f"policy checkpoint {path} is a folder: pass its explorer.pt")
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # any unreadable file: torch raises pickle, zip and runtime errors alike
