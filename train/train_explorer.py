@@ -101,8 +101,8 @@ def main(argv=None) -> int:
             vec.step_log.clear()
         runner.learn(args.iterations)
         info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
-                "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "seed": args.seed, "demo_steps": args.demo_steps,
-                "clone_accuracy": clone_accuracy}
+                "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "seed": args.seed,
+                "demo_steps": args.demo_steps, "clone_accuracy": clone_accuracy}
         runner.save(str(out / "explorer.pt"), infos={"warp_touch": info})
     finally:
         env.close()

@@ -54,7 +54,7 @@ class CategoricalDistribution(Distribution):
         return torch.nn.functional.one_hot(self._distribution.sample(), self.output_dim).float()
 
     def deterministic_output(self, mlp_output: torch.Tensor) -> torch.Tensor:
-        return torch.nn.functional.one_hot(mlp_output.argmax(dim=-1), self.output_dim).float()
+        return _one_hot_argmax(mlp_output, self.output_dim)
 
     def as_deterministic_output_module(self) -> torch.nn.Module:
         return _ArgmaxOneHot(self.output_dim)
@@ -87,13 +87,22 @@ class CategoricalDistribution(Distribution):
         return torch.distributions.kl_divergence(Categorical(logits=old_params[0]), Categorical(logits=new_params[0]))
 
 
+def _one_hot_argmax(x: torch.Tensor, n: int) -> torch.Tensor:
+    return torch.nn.functional.one_hot(x.argmax(dim=-1), n).float()
+
+
 class _ArgmaxOneHot(torch.nn.Module):
     def __init__(self, n: int) -> None:
         super().__init__()
         self.n = n
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.nn.functional.one_hot(x.argmax(dim=-1), self.n).float()
+        return _one_hot_argmax(x, self.n)
+
+
+def actor_logits(actor: MLPModel, observations: torch.Tensor) -> torch.Tensor:
+    """(N, 12) action logits of an rsl-rl actor on (N, D) observations, normalised as it does."""
+    return actor.mlp(actor.obs_normalizer(observations))
 
 
 class ExplorerVecEnv(VecEnv):
@@ -168,13 +177,13 @@ def behaviour_clone(actor: MLPModel, observations: torch.Tensor, actions: torch.
     generator = torch.Generator(device=observations.device).manual_seed(seed)
     for _ in range(epochs):
         for idx in torch.randperm(len(actions), generator=generator, device=observations.device).split(batch_size):
-            logits = actor.mlp(actor.obs_normalizer(observations[idx]))
+            logits = actor_logits(actor, observations[idx])
             loss = torch.nn.functional.cross_entropy(logits, actions[idx])
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
     with torch.no_grad():
-        return float((actor.mlp(actor.obs_normalizer(observations)).argmax(dim=1) == actions).float().mean())
+        return float((actor_logits(actor, observations).argmax(dim=1) == actions).float().mean())
 
 
 def train_config(hidden_dims=(128, 128), num_steps_per_env: int = 32, learning_rate: float = 3e-4,
@@ -248,8 +257,7 @@ class PolicyExplorer:
     def logits(self) -> torch.Tensor:
         """(W, 12) action logits of the current observations."""
         with torch.inference_mode():
-            obs = observe(self.env, self.obs_terms)
-            return self.actor.mlp(self.actor.obs_normalizer(obs))
+            return actor_logits(self.actor, observe(self.env, self.obs_terms))
 
     def act(self) -> torch.Tensor:
         logits = self.logits()
