@@ -88,6 +88,38 @@ def test_explore_out_must_be_npz(tmp_path, capsys):
     assert ".npz" in _one_line_error(capsys)
 
 
+def test_explore_never_overwrites_its_mesh_and_checks_outputs_first(tmp_path, capsys):
+    """The contact cloud goes beside the run as RUN.ply: a mesh of that name is refused, not
+    overwritten; a --plot into a missing folder is refused before the run is written."""
+    mesh = tmp_path / "run.ply"
+    trimesh.creation.box((0.06, 0.05, 0.04)).export(mesh)
+    before = mesh.read_bytes()
+    assert main(["explore", "--mesh", str(mesh), "--steps", "2", "--out", str(tmp_path / "run.npz")]) == 2
+    assert "would overwrite the input" in _one_line_error(capsys)
+    assert mesh.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["run.ply"]
+    assert main(["explore", "--mesh", str(mesh), "--steps", "2", "--out", str(tmp_path / "a.npz"),
+                 "--plot", str(tmp_path / "missing" / "a.png")]) == 2
+    assert "does not exist" in _one_line_error(capsys)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.ply"]
+
+
+def test_warnings_are_one_line_in_a_fresh_process(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    mesh = tmp_path / "open.obj"
+    cylinder = trimesh.creation.cylinder(0.04, 0.1)
+    trimesh.Trimesh(cylinder.vertices, cylinder.faces[:-10], process=False).export(mesh)  # an open cap
+    script = Path(sys.executable).with_name("warp-touch")
+    proc = subprocess.run([str(script), "explore", "--mesh", str(mesh), "--steps", "1", "--out", str(tmp_path / "run.npz")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    warned = [line for line in proc.stderr.splitlines() if "warning" in line.lower()]
+    assert len(warned) == 1 and warned[0].startswith("warp-touch: warning: mesh") and "watertight" in warned[0], proc.stderr
+    assert "load_mesh(" not in proc.stderr
+
+
 def test_bench_sim_bad_worlds(capsys):
     assert main(["bench", "sim", "--worlds", "0"]) == 2
     assert "--worlds" in _one_line_error(capsys)

@@ -191,6 +191,21 @@ def test_cli_prints_one_json_object_and_writes_pose(tmp_path, capsys):
     assert plot.stat().st_size > 0
 
 
+@pytest.mark.parametrize("target", ["run", "mesh"])
+def test_cli_refuses_to_overwrite_its_inputs(tmp_path, capsys, target):
+    mesh_path = tmp_path / "cube.obj"
+    CUBE.export(mesh_path)
+    run = tmp_path / "run.npz"
+    points, normals = _cloud()
+    np.savez(run, points=points.astype(np.float32), normals=normals.astype(np.float32))
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    victim = run if target == "run" else mesh_path
+    assert main(["estimate-pose", str(run), "--mesh", str(mesh_path), "--plot", str(victim)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "would overwrite the input" in lines[0]
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
 @pytest.mark.parametrize("case", ["no_keys", "too_few", "mm_mesh", "no_mesh", "bad_device"])
 def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, case):
     mesh_path = tmp_path / "cube.obj"

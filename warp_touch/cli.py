@@ -11,6 +11,7 @@ import argparse
 import importlib
 import os
 import sys
+import warnings
 
 from warp_touch.errors import InputError
 
@@ -110,8 +111,14 @@ def _init_warp_quietly(wp) -> None:
         os.close(saved)
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """Warnings as ``warp-touch: warning: ...`` on one line, without the source line."""
+    return f"warp-touch: warning: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    warnings.formatwarning = _one_line_warning
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING  # stdout carries only results

@@ -10,12 +10,14 @@ import json
 
 from warp_touch.evaluate import evaluate_run
 from warp_touch.explore import explore, plot_run
+from warp_touch.io import check_outputs
 from warp_touch.objects import DEMO_OBJECT, load_object
 
 DEMO_STEPS = 100
 
 
 def run(args) -> int:
+    check_outputs({"--out": args.out})
     obj = load_object(DEMO_OBJECT)
     run_data = explore(obj, "grid", DEMO_STEPS, args.seed, device=args.device)
     row = evaluate_run(run_data, obj, seed=args.seed, device=args.device)

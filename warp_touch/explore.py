@@ -14,7 +14,7 @@ from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.explorers import make_explorer
 from warp_touch.hand import HandModel
-from warp_touch.io import RunData, write_ply, write_run
+from warp_touch.io import RunData, check_outputs, write_ply, write_run
 from warp_touch.objects import ObjectMesh, objects_from_args
 from warp_touch.transforms import parse_pose
 
@@ -123,6 +123,8 @@ def run(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise InputError(f"--out {out} must end in .npz")
+    check_outputs({"--out": out, "--out (its .ply cloud)": out.with_suffix(".ply"), "--plot": args.plot},
+                  inputs=[args.mesh, args.policy, args.hand_urdf])
     obj = objects_from_args(args)[0]
     pose = None
     if args.object_pose != "random":

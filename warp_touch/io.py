@@ -80,6 +80,29 @@ class Cloud:
     meta: dict = field(default_factory=dict)
 
 
+def check_outputs(outputs: dict, inputs=()) -> None:
+    """Before any work, refuse output paths that cannot be written or would destroy something:
+    ``outputs`` maps an option name (as the user typed it, e.g. ``"--plot"``) to a path or None;
+    InputError when an output's folder does not exist, when it names an existing folder, when
+    two outputs are the same file, or when an output is one of the ``inputs`` paths."""
+    seen = {}
+    read = {Path(p).resolve(): str(p) for p in inputs if p is not None}
+    for name, path in outputs.items():
+        if path is None:
+            continue
+        path = Path(path)
+        if not path.parent.is_dir():
+            raise InputError(f"{name} {path}: folder {path.parent} does not exist; create it or choose another output path")
+        if path.is_dir():
+            raise InputError(f"{name} {path} is a folder; pass a file path")
+        resolved = path.resolve()
+        if resolved in read:
+            raise InputError(f"{name} {path} would overwrite the input {read[resolved]}; choose another output path")
+        if resolved in seen:
+            raise InputError(f"{name} {path} is also the path of {seen[resolved]}; choose different output paths")
+        seen[resolved] = name
+
+
 def atomic_write(path, writer_fn: Callable[[Path], None]) -> Path:
     """Write ``path`` atomically: ``writer_fn(tmp_path)`` writes a temporary file in the same
     folder (same suffix as ``path``), which then replaces ``path`` with ``os.replace``.

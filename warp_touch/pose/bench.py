@@ -38,6 +38,7 @@ import open3d as o3d
 from tqdm import tqdm
 
 from warp_touch.errors import InputError
+from warp_touch.io import check_outputs
 from warp_touch.metrics import add, add_s, auc_add_s, sample_model_points, summary_table, transform_points
 from warp_touch.objects import PRIMITIVES, YCB_ENV, load_mesh, load_object, load_ycb_folder
 from warp_touch.pose import baselines
@@ -163,6 +164,7 @@ def _plot(path, case: _Case, vertices, faces) -> None:
 def run(args) -> int:
     if args.trials < 1:
         raise InputError(f"--trials {args.trials}: pass at least 1")
+    check_outputs({"--plot": args.plot})
     o3d.utility.set_max_threads(1)
     objects = _objects(args.objects)
     methods = _methods(args.device)

@@ -16,7 +16,7 @@ import numpy as np
 import warp as wp
 
 from warp_touch.errors import InputError
-from warp_touch.io import atomic_write_text, read_cloud
+from warp_touch.io import atomic_write_text, check_outputs, read_cloud
 from warp_touch.metrics import add, add_s, auc_add_s, sample_model_points, transform_points
 from warp_touch.objects import load_mesh
 from warp_touch.pose.estimator import estimate
@@ -51,6 +51,7 @@ def run_estimate_pose(args) -> int:
         device = wp.get_device(args.device)
     except ValueError as e:
         raise InputError(f"--device {args.device}: {e}; pass cpu or an available cuda:N") from None
+    check_outputs({"--out": args.out, "--plot": args.plot}, inputs=[args.run, args.mesh])
     cloud = read_cloud(args.run)
     mesh = load_mesh(args.mesh, args.scale)
     result = estimate(
