@@ -94,6 +94,8 @@ def test_load_mesh_scale_and_frame(tmp_path):
     np.testing.assert_allclose(mesh.bounds, tm.bounds * 0.001, atol=1e-9)
     with pytest.raises(InputError, match=r"millimetres: pass --scale 0\.001"):
         objects.load_mesh(path)
+    with pytest.raises(InputError, match=r"0\.0001 m across \(scaled by 1e-06\).*check --scale"):
+        objects.load_mesh(path, scale=1e-6)
 
 
 def test_load_mesh_concatenates_scenes(tmp_path):

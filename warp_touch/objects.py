@@ -34,7 +34,9 @@ PRIMITIVE_EXTENT_RANGE = (0.04, 0.20)
 """Range of every extent (box side, cylinder diameter and height, sphere diameter), metres."""
 
 MAX_EXTENT = 2.0
-"""A mesh larger than this (metres) is taken to be in millimetres and refused."""
+MIN_EXTENT = 0.01
+"""Meshes are refused when their largest extent (after ``scale``) exceeds MAX_EXTENT (a file
+in millimetres) or falls below MIN_EXTENT (smaller than a fingertip pad, or scaled twice) [m]."""
 
 CYLINDER_SECTIONS = 64
 SPHERE_SUBDIVISIONS = 3
@@ -208,7 +210,7 @@ def load_mesh(path, scale: float = 1.0, name: str | None = None) -> ObjectMesh:
 
     The file's frame is kept; coordinates are multiplied by ``scale``. Raises ``InputError`` for a
     missing or unreadable file, an empty mesh, NaN/inf coordinates, an extent over 2 m (a
-    millimetre file), or zero volume. A mesh still open after repair loads with a warning (see
+    millimetre file) or under 1 cm (scaled twice), or zero volume. A mesh still open after repair loads with a warning (see
     the module docstring).
     """
     path = Path(path).expanduser()
@@ -223,6 +225,11 @@ def load_mesh(path, scale: float = 1.0, name: str | None = None) -> ObjectMesh:
     if extent.max() > MAX_EXTENT:
         raise InputError(
             f"mesh {path} is {extent.max():.1f} m across (scaled), which looks like millimetres: pass --scale 0.001"
+        )
+    if extent.max() < MIN_EXTENT:
+        raise InputError(
+            f"mesh {path} is {extent.max():.2g} m across (scaled by {scale:g}), smaller than the {MIN_EXTENT} m the hand "
+            "can touch: check --scale (the mesh must be in metres after scaling)"
         )
     tm = _repair(trimesh.Trimesh(vertices, tm.faces, process=False))
     obj = ObjectMesh(name or path.stem, tm.vertices, tm.faces, str(path), watertight=bool(tm.is_watertight))
