@@ -11,6 +11,8 @@ Model (``ObjectSDFData``, one struct argument; O objects, each world picks one b
     grid_dims     (O,) vec3i       node counts (nx, ny, nz), each >= 2
     grid_origin   (O,) vec3        position of node (0, 0, 0), metres
     grid_spacing  (O,) float32     node spacing h, metres
+    grid_upper    (O,) vec3        position of the last node, grid_origin + h * (dims - 1), metres
+    grid_inv_spacing (O,) float32  1 / h, per metre
     band          float32          distances are exact (mesh query) within ``band`` of the surface, metres
 
 Grid layout: node (i, j, k) of object o sits at ``grid_origin[o] + h * (i, j, k)`` and its value at
@@ -26,7 +28,9 @@ Query (``object_distance``):
   d(c) - |p - c| <= d(p) <= d(c) + |p - c|. Where that interval comes within ``band`` of zero,
   the result is an exact ``wp.mesh_query_point_sign_normal`` query searched up to the interval's
   largest magnitude. The value jumps by at most the grid error where that switch happens.
-- ``object_distance_bounds`` returns the interval itself (grid only, never the mesh).
+- ``object_distance_bounds`` returns the interval itself (grid only, never the mesh);
+  ``object_distance_near`` returns its lower end unless that is within a given distance of the
+  surface, and ``object_distance`` otherwise, from one cell lookup.
 
 Signs: the grid's are robust (see ``warp_touch.sdf.bake_grid``: normal test, winding number where
 a node breaks the Lipschitz property, winding number throughout for open meshes); the exact
@@ -49,6 +53,8 @@ class ObjectSDFData:
     grid_dims: wp.array(dtype=wp.vec3i)
     grid_origin: wp.array(dtype=wp.vec3)
     grid_spacing: wp.array(dtype=wp.float32)
+    grid_upper: wp.array(dtype=wp.vec3)
+    grid_inv_spacing: wp.array(dtype=wp.float32)
     band: wp.float32
 
 
@@ -90,9 +96,9 @@ def _grid_cell(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     dims = sdf.grid_dims[obj]
     h = sdf.grid_spacing[obj]
     lo = sdf.grid_origin[obj]
-    hi = lo + h * wp.vec3(float(dims[0] - 1), float(dims[1] - 1), float(dims[2] - 1))
+    hi = sdf.grid_upper[obj]
     q = wp.vec3(wp.clamp(p[0], lo[0], hi[0]), wp.clamp(p[1], lo[1], hi[1]), wp.clamp(p[2], lo[2], hi[2]))
-    u = (q - lo) / h
+    u = (q - lo) * sdf.grid_inv_spacing[obj]
     i = wp.clamp(int(u[0]), 0, dims[0] - 2)
     j = wp.clamp(int(u[1]), 0, dims[1] - 2)
     k = wp.clamp(int(u[2]), 0, dims[2] - 2)
@@ -201,6 +207,32 @@ def object_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3):
         if found != 0:
             dm, n = _grid_consistent(dm, n, a, b, f, h)
             return dm
+    return d
+
+
+@wp.func
+def object_distance_near(sdf: ObjectSDFData, obj: int, p: wp.vec3, exact_within: float):
+    """``object_distance`` of p where the grid's lower bound is within ``exact_within`` of the
+    surface, else that lower bound [m]; the cell is looked up once."""
+    base, si, sj, f, h, e = _grid_cell(sdf, obj, p)
+    a, b = _cell_corners(sdf.grid, base, si, sj)
+    lower, upper = _corner_bounds(a, b, f, h)
+    de = wp.length(e)
+    if de != 0.0:
+        lower = wp.max(lower - de, de)
+        if lower > exact_within:
+            return lower
+        return _trilinear(a, b, f) + de
+    if lower > exact_within:
+        return lower
+    d = _trilinear(a, b, f)
+    if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band or lower >= sdf.band or upper <= -sdf.band:
+        return d
+    found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], p, wp.max(wp.abs(lower), wp.abs(upper)) + 1.0e-5)
+    if found != 0:
+        if (lower > 0.0 and dm < 0.0) or (upper < 0.0 and dm > 0.0):
+            return -dm
+        return dm
     return d
 
 

@@ -16,7 +16,7 @@ import warp as wp
 from warp_touch.kernels.hand import finger_bend_transforms
 from warp_touch.kernels.memory import NUM_FINGERS, ContactBuffer, VoxelMemory, contact_append, contact_clear, voxel_clear, voxel_insert
 from warp_touch.kernels.observe import boundary_distance
-from warp_touch.kernels.sdf import ObjectSDFData, object_distance, object_distance_bounds
+from warp_touch.kernels.sdf import ObjectSDFData, object_distance_bounds, object_distance_near
 
 NUM_REGIONS = wp.constant(4)
 NUM_ACTIONS = wp.constant(12)
@@ -116,17 +116,6 @@ def _interp_pose(X: wp.transform, delta: wp.vec3, axis: wp.vec3, angle: float, p
 
 
 @wp.func
-def _proxy_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3, exact_within: float) -> float:
-    """The signed distance of p (object frame) where its grid lower bound is within
-    ``exact_within``, else that lower bound [m]: exact near contact, cheap and conservative
-    elsewhere."""
-    lower, upper = object_distance_bounds(sdf, obj, p)
-    if lower > exact_within:
-        return lower
-    return object_distance(sdf, obj, p)
-
-
-@wp.func
 def _cluster_clearance(hand: HandData, sdf: ObjectSDFData, obj: int, T: wp.transform, k: int, margin: float) -> float:
     """A lower bound of (distance - ``margin``) over the sweep proxies of cluster k with the
     open hand's wrist at T in the object frame [m]: the sphere's grid bound while that clears
@@ -138,7 +127,7 @@ def _cluster_clearance(hand: HandData, sdf: ObjectSDFData, obj: int, T: wp.trans
         return gap
     gap = float(_BIG)
     for i in range(hand.sweep_cluster_start[k], hand.sweep_cluster_start[k + 1]):
-        gap = wp.min(gap, _proxy_distance(sdf, obj, wp.transform_point(T, hand.sweep_pos[i]), margin) - margin)
+        gap = wp.min(gap, object_distance_near(sdf, obj, wp.transform_point(T, hand.sweep_pos[i]), margin) - margin)
     return gap
 
 
@@ -251,7 +240,7 @@ def _finger_gap(
                 resolved = True
                 gap = float(_BIG)
                 for i in range(hand.cluster_start[k], hand.cluster_start[k + 1]):
-                    d = _proxy_distance(sdf, obj, wp.transform_point(T, hand.proxy_pos[i]), exact_within)
+                    d = object_distance_near(sdf, obj, wp.transform_point(T, hand.proxy_pos[i]), exact_within)
                     gap = wp.min(gap, d)
                     r = hand.proxy_region[i]
                     if r >= 0 and d <= firing_d[r]:

@@ -69,6 +69,35 @@ def test_box_matches_analytic_distance(device):
     assert name == "far" and np.all(outside_grid > 0)
 
 
+@wp.kernel
+def _distance_near_kernel(sdf_data: sdf_kernels.ObjectSDFData, points: wp.array(dtype=wp.vec3), within: float,
+                          out: wp.array(dtype=wp.float32)):
+    n = wp.tid()
+    out[n] = sdf_kernels.object_distance_near(sdf_data, 0, points[n], within)
+
+
+def test_distance_near_is_the_distance_near_the_surface_and_the_lower_bound_elsewhere(device):
+    """``object_distance_near`` against the box's analytic distance and the two queries it fuses."""
+    size = np.array([0.09, 0.06, 0.12])
+    model = sdf.ObjectSDF.build([objects.make_primitive("cuboid", size)], spacing=SPACING, device=device)
+    points = np.concatenate(list(_sample_categories(np.random.default_rng(2), size / 2, sdf.DEFAULT_PADDING).values()))
+    within = 0.004
+    index, wp_points = _wp_inputs(points, device)
+    out = wp.empty(len(points), dtype=wp.float32, device=device)
+    wp.launch(_distance_near_kernel, dim=len(points), inputs=[model.data, wp_points, within, out], device=device)
+    near = out.numpy()
+    lower = sdf_kernels.query_distance_bounds(model.data, index, wp_points)[0].numpy()
+    exact = model.query_distance(0, points)
+    close = lower <= within
+    assert 1000 < close.sum() < len(points) - 1000
+    np.testing.assert_array_equal(near[close], exact[close])
+    np.testing.assert_array_equal(near[~close], lower[~close])
+    ref = _box_sdf(points, size / 2)
+    assert np.all(near[~close] <= ref[~close] + 1e-6)
+    band = np.abs(ref) < model.band
+    np.testing.assert_allclose(near[band], ref[band], atol=2e-6)
+
+
 def test_sphere_matches_analytic_distance_and_normal(device):
     radius = 0.045
     tm = trimesh.creation.icosphere(subdivisions=5, radius=radius)

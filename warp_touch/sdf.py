@@ -180,7 +180,8 @@ class ObjectSDF:
 
     Attributes (Warp arrays on ``device``, fields of ``data``): ``mesh_id`` (O,) uint64,
     ``grid`` (G,) float32, ``grid_start`` (O,) int32, ``grid_dims`` (O,)
-    vec3i, ``grid_origin`` (O,) vec3, ``grid_spacing`` (O,) float32, ``band`` (metres).
+    vec3i, ``grid_origin`` (O,) vec3, ``grid_spacing`` (O,) float32, ``grid_upper`` (O,) vec3,
+    ``grid_inv_spacing`` (O,) float32, ``band`` (metres).
     ``meshes`` (the ``ObjectMesh`` list), ``wp_meshes`` (kept alive here: ``mesh_id`` refers to
     them) and ``grids`` (the ``SDFGrid`` list) are kept too.
     """
@@ -202,6 +203,9 @@ class ObjectSDF:
         self.grid_dims = wp.array(np.array([g.values.shape for g in grids]), dtype=wp.vec3i, device=d)
         self.grid_origin = wp.array(np.array([g.origin for g in grids]), dtype=wp.vec3, device=d)
         self.grid_spacing = wp.array([g.spacing for g in grids], dtype=wp.float32, device=d)
+        upper = [g.origin + g.spacing * (np.array(g.values.shape) - 1) for g in grids]
+        self.grid_upper = wp.array(np.array(upper), dtype=wp.vec3, device=d)
+        self.grid_inv_spacing = wp.array([1.0 / g.spacing for g in grids], dtype=wp.float32, device=d)
         data = sdf_kernels.ObjectSDFData()
         data.mesh_id = self.mesh_id
         data.grid = self.grid
@@ -209,6 +213,8 @@ class ObjectSDF:
         data.grid_dims = self.grid_dims
         data.grid_origin = self.grid_origin
         data.grid_spacing = self.grid_spacing
+        data.grid_upper = self.grid_upper
+        data.grid_inv_spacing = self.grid_inv_spacing
         data.band = self.band
         self.data = data
 
