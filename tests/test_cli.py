@@ -100,6 +100,9 @@ def test_explore_never_overwrites_its_mesh_and_checks_outputs_first(tmp_path, ca
     assert main(["explore", "--mesh", str(mesh), "--steps", "2", "--out", str(tmp_path / "a.npz"),
                  "--plot", str(tmp_path / "missing" / "a.png")]) == 2
     assert "does not exist" in _one_line_error(capsys)
+    assert main(["explore", "--mesh", str(mesh), "--steps", "2", "--out", str(tmp_path / "a.npz"),
+                 "--plot", str(tmp_path / "a.xyz")]) == 2
+    assert "not a picture format" in _one_line_error(capsys)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.ply"]
 
 

@@ -17,7 +17,7 @@ DEMO_STEPS = 100
 
 
 def run(args) -> int:
-    check_outputs({"--out": args.out})
+    check_outputs({"--out": args.out}, pictures=["--out"])
     obj = load_object(DEMO_OBJECT)
     run_data = explore(obj, "grid", DEMO_STEPS, args.seed, device=args.device)
     row = evaluate_run(run_data, obj, seed=args.seed, device=args.device)

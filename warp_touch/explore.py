@@ -124,7 +124,7 @@ def run(args) -> int:
     if out.suffix != ".npz":
         raise InputError(f"--out {out} must end in .npz")
     check_outputs({"--out": out, "--out (its .ply cloud)": out.with_suffix(".ply"), "--plot": args.plot},
-                  inputs=[args.mesh, args.policy, args.hand_urdf])
+                  inputs=[args.mesh, args.policy, args.hand_urdf], pictures=["--plot"])
     obj = objects_from_args(args)[0]
     pose = None
     if args.object_pose != "random":

@@ -80,11 +80,18 @@ class Cloud:
     meta: dict = field(default_factory=dict)
 
 
-def check_outputs(outputs: dict, inputs=()) -> None:
+def check_outputs(outputs: dict, inputs=(), pictures=()) -> None:
     """Before any work, refuse output paths that cannot be written or would destroy something:
     ``outputs`` maps an option name (as the user typed it, e.g. ``"--plot"``) to a path or None;
     InputError when an output's folder does not exist, when it names an existing folder, when
-    two outputs are the same file, or when an output is one of the ``inputs`` paths."""
+    two outputs are the same file, when an output is one of the ``inputs`` paths, or when an
+    output named in ``pictures`` has a suffix that is no picture format."""
+    if any(outputs.get(name) is not None for name in pictures):
+        from warp_touch.plotting import picture_format
+
+        for name in pictures:
+            if outputs.get(name) is not None:
+                picture_format(outputs[name], name)
     seen = {}
     read = {Path(p).resolve(): str(p) for p in inputs if p is not None}
     for name, path in outputs.items():

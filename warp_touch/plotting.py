@@ -9,7 +9,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 import numpy as np  # noqa: E402
+from matplotlib.backend_bases import FigureCanvasBase  # noqa: E402
 
+from warp_touch.errors import InputError  # noqa: E402
 from warp_touch.io import atomic_write  # noqa: E402
 
 VIEWS = ((20.0, -60.0), (20.0, 30.0), (80.0, -90.0))
@@ -49,10 +51,21 @@ def set_equal_3d(ax, points, view: tuple[float, float] | None = None) -> None:
         ax.view_init(elev=view[0], azim=view[1])
 
 
+def picture_format(path, option: str = "the picture") -> str:
+    """The image format that ``path``'s suffix names (PNG without a suffix); InputError, naming
+    ``option``, for a format matplotlib cannot write. Call it before the work a picture shows."""
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    supported = FigureCanvasBase.get_supported_filetypes()
+    if fmt not in supported:
+        raise InputError(f"{option} {path}: '.{fmt}' is not a picture format; use one of {', '.join(sorted(supported))}")
+    return fmt
+
+
 def save_figure(fig, path, dpi: int = 110) -> Path:
-    """Save ``fig`` to ``path`` atomically (format from the suffix) and close it."""
+    """Save ``fig`` to ``path`` atomically (format from the suffix, see ``picture_format``) and close it."""
     path = Path(path)
     try:
-        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png"))
+        fmt = picture_format(path)
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
     finally:
         plt.close(fig)

@@ -164,7 +164,7 @@ def _plot(path, case: _Case, vertices, faces) -> None:
 def run(args) -> int:
     if args.trials < 1:
         raise InputError(f"--trials {args.trials}: pass at least 1")
-    check_outputs({"--plot": args.plot})
+    check_outputs({"--plot": args.plot}, pictures=["--plot"])
     o3d.utility.set_max_threads(1)
     objects = _objects(args.objects)
     methods = _methods(args.device)

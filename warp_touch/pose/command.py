@@ -51,7 +51,7 @@ def run_estimate_pose(args) -> int:
         device = wp.get_device(args.device)
     except ValueError as e:
         raise InputError(f"--device {args.device}: {e}; pass cpu or an available cuda:N") from None
-    check_outputs({"--out": args.out, "--plot": args.plot}, inputs=[args.run, args.mesh])
+    check_outputs({"--out": args.out, "--plot": args.plot}, inputs=[args.run, args.mesh], pictures=["--plot"])
     cloud = read_cloud(args.run)
     mesh = load_mesh(args.mesh, args.scale)
     result = estimate(
