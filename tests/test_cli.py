@@ -123,6 +123,21 @@ def test_warnings_are_one_line_in_a_fresh_process(tmp_path):
     assert "load_mesh(" not in proc.stderr
 
 
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["evaluate", "--object", "box", "--trials", "0"], "--trials: 0 is less than 1"),
+        (["estimate-pose", "run.npz", "--mesh", "m.obj", "--seed", "-3"], "--seed: -3 is less than 0"),
+        (["explore", "--object", "box", "--steps", "abc", "--out", "r.npz"], "invalid int value"),
+        (["explore", "--object", "box", "--nonsense", "--out", "r.npz"], "unrecognized arguments"),
+        (["no-such-command"], "invalid choice"),
+    ],
+)
+def test_usage_errors_are_one_line(capsys, argv, fragment):
+    assert main(argv) == 2
+    assert fragment in _one_line_error(capsys)
+
+
 def test_bench_sim_bad_worlds(capsys):
     assert main(["bench", "sim", "--worlds", "0"]) == 2
     assert "--worlds" in _one_line_error(capsys)

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from warp_touch.cli import OneLineParser, int_at_least
 from warp_touch.errors import InputError
 from warp_touch.io import atomic_write
 from warp_touch.rewards import RewardConfig
@@ -27,7 +28,7 @@ DEFAULT_OBJECTS = "box,cube,flat_box,cylinder,disc,sphere"
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="output folder (checkpoints, logs, curve)")
     p.add_argument("--objects", default=DEFAULT_OBJECTS, help="comma-separated training objects (primitive names or mesh paths)")
     p.add_argument("--worlds", type=int, default=64)
@@ -42,7 +43,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--alpha", type=float, default=RewardConfig.alpha, help="touch reward per touching finger")
     p.add_argument("--beta", type=float, default=RewardConfig.beta, help="weight of the curiosity bonus")
     p.add_argument("--gamma", type=float, default=RewardConfig.gamma, help="weight of the pose feedback")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
     return p.parse_args(argv)
 

@@ -16,6 +16,29 @@ import warnings
 from warp_touch.errors import InputError
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with its usage errors on one line (``warp-touch: error: ...``), exit code 2."""
+
+    def error(self, message):
+        self.exit(2, f"warp-touch: error: {message} (see {self.prog} --help)\n")
+
+
+def int_at_least(minimum: int):
+    """argparse type: an integer of at least ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{value} is less than {minimum}")
+        return value
+
+    return parse
+
+
+
 def _add_object_args(p: argparse.ArgumentParser, multiple: bool = False) -> None:
     """One object (--object or --mesh), or with ``multiple`` any number of both, primitives first."""
     action = "append" if multiple else "store"
@@ -30,12 +53,12 @@ def _add_device_arg(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="warp-touch", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="warp-touch", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("demo", help="explore a built-in object, estimate its pose, print metrics, write a picture")
     p.add_argument("--out", default="warp_touch_demo.png", help="picture to write (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     _add_device_arg(p)
     p.set_defaults(target="warp_touch.demo:run")
 
@@ -48,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--explorer", choices=["grid", "random", "policy"], default="grid")
     p.add_argument("--policy", metavar="CKPT", help="policy checkpoint for --explorer policy")
     p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--hand-urdf", metavar="PATH", help="load an Ability Hand URDF instead of the built-in description")
     p.add_argument("--out", required=True, metavar="RUN.npz")
     p.add_argument("--plot", metavar="RUN.png")
@@ -59,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", metavar="RUN", help="run file (.npz) or point cloud with normals (.ply)")
     p.add_argument("--mesh", required=True, metavar="PATH", help="the object's model mesh, metres")
     p.add_argument("--scale", type=float, default=1.0, help="multiply mesh coordinates by S")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", metavar="POSE.json")
     p.add_argument("--plot", metavar="PNG")
@@ -70,9 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_object_args(p, multiple=True)
     p.add_argument("--explorer", choices=["grid", "random", "policy"], default="grid")
     p.add_argument("--policy", metavar="CKPT")
-    p.add_argument("--trials", type=int, default=4)
+    p.add_argument("--trials", type=int_at_least(1), default=4)
     p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--json", action="store_true")
     _add_device_arg(p)
     p.set_defaults(target="warp_touch.evaluate:run")
@@ -86,11 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_device_arg(b)
     b.set_defaults(target="warp_touch.bench_sim:run")
     b = bsub.add_parser("pose", help="pose accuracy and time against Open3D registration baselines")
-    b.add_argument("--trials", type=int, default=3)
+    b.add_argument("--trials", type=int_at_least(1), default=3)
     b.add_argument("--objects", default=None, help="comma-separated subset of objects")
     b.add_argument("--json", action="store_true")
     b.add_argument("--plot", metavar="PNG")
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--seed", type=int_at_least(0), default=0)
     _add_device_arg(b)
     b.set_defaults(target="warp_touch.pose.bench:run")
     return parser
@@ -117,7 +140,10 @@ def _one_line_warning(message, category, filename, lineno, line=None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2, its one line already printed)
+        return int(e.code or 0)
     warnings.formatwarning = _one_line_warning
     import warp as wp
 
