@@ -466,6 +466,7 @@ def touch_step_kernel(
     voxels_io: VoxelMemory,
     # data out
     move_fraction_out: wp.array(dtype=float),
+    last_action_out: wp.array(dtype=wp.int32),
     finger_bend_out: wp.array2d(dtype=float),
     finger_stop_out: wp.array2d(dtype=wp.int32),
     touch_out: wp.array2d(dtype=float),
@@ -487,7 +488,8 @@ def touch_step_kernel(
     +right, -right, +up, -up, +forward, -forward; 6..11 rotate by ``step_rotate`` about the same
     axes (through the palm centre), clipped to the largest safe fraction (object and workspace);
     ``ACTION_TOUCH`` (-1) touches in place (no move, the step count unchanged) and ``ACTION_SKIP``
-    (-2) leaves the world untouched (its outputs keep their values).
+    (-2) leaves the world untouched (its outputs keep their values). ``last_action_out`` (W,)
+    holds the last action in [0, 12) carried out, -1 after a reset (a touch in place keeps it).
     Then every finger bends until an FSR region fires or it reaches its threshold, contacts are
     recorded, and the termination is evaluated into ``done_out`` (orientation limit, leaving the
     workspace, more than ``no_contact_limit`` steps without a touch, ``max_steps``).
@@ -525,6 +527,7 @@ def touch_step_kernel(
         step_index = 0
         no_contact_io[w] = 0
         move_fraction_out[w] = alpha
+        last_action_out[w] = -1
     elif action_in[w] >= 0:
         a = action_in[w]
         axis = wp.transform_vector(X_wrist, hand.axes[(a % 6) // 2])
@@ -544,6 +547,7 @@ def touch_step_kernel(
         X_wrist = _interp_pose(X_wrist, delta, axis, angle, wp.transform_point(X_wrist, hand.palm_center), alpha)
         step_index = step_index + 1
         move_fraction_out[w] = alpha
+        last_action_out[w] = a
     else:
         move_fraction_out[w] = 0.0
     wrist_io[w] = X_wrist

@@ -163,6 +163,23 @@ def test_reset_worlds_leaves_the_others_untouched(device):
     env.close()
 
 
+def test_last_action_term_is_the_one_hot_of_the_last_move(device):
+    """A: the last action carried out, zeros after a reset; a touch in place keeps it."""
+    env = TouchEnv([load_object("box")], 4, seed=0, device=device)
+    env.reset()
+    assert not observe(env, "A").any()
+    env.step(np.array([4, 0, 7, 11]))
+    env.reset_worlds(np.array([False, True, False, False]))
+    env.touch_at(env.state.wrist.numpy())
+    expected = np.zeros((4, 12), dtype=np.float32)
+    expected[[0, 2, 3], [4, 7, 11]] = 1.0
+    np.testing.assert_array_equal(observe(env, "A").cpu().numpy(), expected)
+    full = observe(env, "BFTRMA")
+    assert full.shape == (4, 50)
+    np.testing.assert_array_equal(full[:, 38:].cpu().numpy(), expected)
+    env.close()
+
+
 def test_pose_feedback_scores_listed_worlds_with_enough_contacts():
     env = TouchEnv([load_object("box")], 2, seed=0)
     env.reset()

@@ -35,7 +35,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per PPO iteration")
     p.add_argument("--rewards", default="TMBP", help="reward variant: T plus any of M, B, P")
-    p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M")
+    p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M (and A, the last action, beyond the paper)")
     p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback every C steps of an episode")
     p.add_argument("--max-steps", type=int, default=400, help="episode horizon")
     p.add_argument("--demo-steps", type=int, default=64,

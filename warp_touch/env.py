@@ -145,6 +145,7 @@ class TouchState:
     contacts: memory_kernels.ContactBuffer  # (W, C) contacts of the episode (kernels/memory.py)
     voxels: memory_kernels.VoxelMemory  # (W, H) voxel table: M and the visit counts
     move_fraction: wp.array  # (W,) float32, executed fraction of the last move
+    last_action: wp.array  # (W,) int32, the last action carried out, -1 after a reset
     finger_bend: wp.array  # (W, 5) float32, F [rad]
     finger_stop: wp.array  # (W, 5) int32, touch_kernels.STOP_*
     touch: wp.array  # (W, 20) float32, T in {0, 1}
@@ -400,7 +401,7 @@ class TouchEnv:
             wrist=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
             wrist_start=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
             contacts=contacts, voxels=voxels,
-            move_fraction=z(W, float), finger_bend=z((W, NUM_FINGERS), float),
+            move_fraction=z(W, float), last_action=z(W, wp.int32), finger_bend=z((W, NUM_FINGERS), float),
             finger_stop=z((W, NUM_FINGERS), wp.int32), touch=z((W, NUM_FINGERS * NUM_REGIONS), float),
             visits=z((W, NUM_FINGERS), wp.int32), rotation=z((W, 3), float), boundary=z((W, 6), float),
             memory=z((W, 4), float), done=z(W, wp.int32),
@@ -423,7 +424,7 @@ class TouchEnv:
                 s.episode, s.step, s.no_contact, s.object_pose, s.wrist, s.wrist_start,
                 s.contacts, s.voxels,
             ],
-            outputs=[s.move_fraction, s.finger_bend, s.finger_stop, s.touch, s.visits, s.done],
+            outputs=[s.move_fraction, s.last_action, s.finger_bend, s.finger_stop, s.touch, s.visits, s.done],
             device=self.device,
         )
         wp.launch(

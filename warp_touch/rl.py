@@ -110,7 +110,7 @@ class ExplorerVecEnv(VecEnv):
 
     Args:
         env: the touch env (its worlds are the VecEnv's envs).
-        obs_terms: the state representation, letters of B, F, T, R, M ("BFTRM", "FTRM", "BFTR").
+        obs_terms: the state representation, letters of B, F, T, R, M, A ("BFTRM", "FTRM", "BFTR", "BFTRMA").
         reward: :class:`~warp_touch.rewards.RewardConfig` (variant "TMBP", "TMB", "TB", "TM", ...).
         seed: seeds the pose-feedback estimates.
         pose_config: ``warp_touch.pose.PoseConfig`` of the pose feedback (None: defaults).
