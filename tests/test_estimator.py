@@ -200,7 +200,7 @@ def test_cli_refuses_to_overwrite_its_inputs(tmp_path, capsys, target):
     np.savez(run, points=points.astype(np.float32), normals=normals.astype(np.float32))
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     victim = run if target == "run" else mesh_path
-    assert main(["estimate-pose", str(run), "--mesh", str(mesh_path), "--plot", str(victim)]) == 2
+    assert main(["estimate-pose", str(run), "--mesh", str(mesh_path), "--out", str(victim)]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "would overwrite the input" in lines[0]
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
