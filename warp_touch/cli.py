@@ -38,7 +38,6 @@ def int_at_least(minimum: int):
     return parse
 
 
-
 def _add_object_args(p: argparse.ArgumentParser, multiple: bool = False) -> None:
     """One object (--object or --mesh), or with ``multiple`` any number of both, primitives first."""
     action = "append" if multiple else "store"
