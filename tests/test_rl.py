@@ -19,7 +19,7 @@ from warp_touch.errors import InputError
 from warp_touch.explorers import GridExplorer, RandomExplorer
 from warp_touch.io import read_run
 from warp_touch.metrics import sample_model_points
-from warp_touch.objects import load_object
+from warp_touch.objects import PRIMITIVE_EXTENT_RANGE, load_object
 from warp_touch.observations import observe
 from warp_touch.rewards import RewardConfig, RewardManager, pose_feedback
 from warp_touch.rl import (CategoricalDistribution, ExplorerVecEnv, PolicyExplorer, behaviour_clone,
@@ -257,6 +257,20 @@ def test_policy_explorer_bad_checkpoints_exit_2(tmp_path, capsys, policy, fragme
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and fragment in err[0], err
     assert not out.exists()
+
+
+def test_training_objects_add_seeded_random_primitives():
+    train = _train_module()
+    a = train.training_objects("box,cylinder", 3, seed=4)
+    b = train.training_objects("", 3, seed=4)
+    assert [o.name for o in a[:2]] == ["box", "cylinder"] and len(a) == 5
+    assert [o.name for o in a[2:]] == [o.name for o in b]  # the same seed, the same primitives
+    assert [o.name for o in train.training_objects("", 3, seed=5)] != [o.name for o in b]
+    lo, hi = PRIMITIVE_EXTENT_RANGE
+    for o in b:
+        assert lo - 1e-6 <= o.extent.min() and o.extent.max() <= hi + 1e-6
+    with pytest.raises(InputError, match="no training objects"):
+        train.training_objects("", 0, seed=0)
 
 
 def test_train_script_rejects_bad_variants(tmp_path):

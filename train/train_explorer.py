@@ -31,6 +31,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="output folder (checkpoints, logs, curve)")
     p.add_argument("--objects", default=DEFAULT_OBJECTS, help="comma-separated training objects (primitive names or mesh paths)")
+    p.add_argument("--random-primitives", type=int_at_least(0), default=0, metavar="N",
+                   help="add N random primitives (cuboids, cylinders, spheres, seeded by --seed) to the objects")
     p.add_argument("--worlds", type=int, default=64)
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per PPO iteration")
@@ -64,6 +66,19 @@ def _plot(curve: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
+def training_objects(names: str, random_primitives: int, seed: int) -> list:
+    """The objects named in the comma-separated ``names`` (primitive names, mesh paths or YCB ids,
+    see ``load_object``), then ``random_primitives`` random primitives drawn with ``seed``."""
+    from warp_touch.objects import load_object, random_primitive
+
+    objects = [load_object(name.strip()) for name in names.split(",") if name.strip()]
+    rng = np.random.default_rng(seed)
+    objects += [random_primitive(rng) for _ in range(random_primitives)]
+    if not objects:
+        raise InputError("no training objects: pass --objects or --random-primitives N")
+    return objects
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     import torch
@@ -72,7 +87,6 @@ def main(argv=None) -> int:
 
     from warp_touch.env import TouchConfig, TouchEnv
     from warp_touch.explorers import GridExplorer
-    from warp_touch.objects import load_object
     from warp_touch.rl import ExplorerVecEnv, behaviour_clone, collect_demonstrations, train_config
 
     if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2 or args.demo_steps < 0:
@@ -82,7 +96,7 @@ def main(argv=None) -> int:
                               gamma=args.gamma)
     except ValueError as e:
         raise InputError(str(e)) from None
-    objects = [load_object(name.strip()) for name in args.objects.split(",") if name.strip()]
+    objects = training_objects(args.objects, args.random_primitives, args.seed)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} is a file: pass a folder for the checkpoints, logs and curve")
