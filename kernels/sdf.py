@@ -160,14 +160,20 @@ def _corner_bounds(a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
 
 
 @wp.func
-def _needs_exact(sdf: ObjectSDFData, d: float, a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
-    """(1, search radius) where the point may lie within ``sdf.band`` of the surface, else (0, 0)."""
-    if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:
-        return 0, 0.0
-    lower, upper = _corner_bounds(a, b, f, h)
+def _exact_near_surface(sdf: ObjectSDFData, obj: int, p: wp.vec3, d: float, n: wp.vec3, lower: float, upper: float):
+    """(d, n), the grid's distance and direction at p, or where the corner interval [lower, upper]
+    comes within ``sdf.band`` of the surface the exact query's, searched up to the interval's
+    largest magnitude. The exact sign is overruled where the interval is one-signed: the
+    angle-weighted normal test can flip it near sharp concave features, while the baked grid's
+    signs are checked with the winding number."""
     if lower >= sdf.band or upper <= -sdf.band:
-        return 0, 0.0
-    return 1, wp.max(wp.abs(lower), wp.abs(upper)) + 1.0e-5
+        return d, n
+    found, dm, nm = mesh_signed_distance(sdf.mesh_id[obj], p, wp.max(wp.abs(lower), wp.abs(upper)) + 1.0e-5)
+    if found == 0:
+        return d, n
+    if (lower > 0.0 and dm < 0.0) or (upper < 0.0 and dm > 0.0):
+        return -dm, -nm
+    return dm, nm
 
 
 @wp.func
@@ -201,13 +207,11 @@ def object_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     de = wp.length(e)
     if de != 0.0:  # outside the grid box (or a NaN point, which then gives NaN)
         return d + de
-    exact, radius = _needs_exact(sdf, d, a, b, f, h)
-    if exact != 0:
-        found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], p, radius)
-        if found != 0:
-            dm, n = _grid_consistent(dm, n, a, b, f, h)
-            return dm
-    return d
+    if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:  # far from the surface: no corner bounds needed
+        return d
+    lower, upper = _corner_bounds(a, b, f, h)
+    dist, _n = _exact_near_surface(sdf, obj, p, d, wp.vec3(0.0), lower, upper)
+    return dist
 
 
 @wp.func
@@ -226,25 +230,10 @@ def object_distance_near(sdf: ObjectSDFData, obj: int, p: wp.vec3, exact_within:
     if lower > exact_within:
         return lower
     d = _trilinear(a, b, f)
-    if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band or lower >= sdf.band or upper <= -sdf.band:
+    if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:
         return d
-    found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], p, wp.max(wp.abs(lower), wp.abs(upper)) + 1.0e-5)
-    if found != 0:
-        if (lower > 0.0 and dm < 0.0) or (upper < 0.0 and dm > 0.0):
-            return -dm
-        return dm
-    return d
-
-
-@wp.func
-def _grid_consistent(dm: float, n: wp.vec3, a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
-    """The exact query's (distance, direction), its sign overruled where the grid's bounds are
-    one-signed: the angle-weighted normal test can flip the sign near sharp concave features,
-    while the baked grid's signs are checked with the winding number."""
-    lower, upper = _corner_bounds(a, b, f, h)
-    if (lower > 0.0 and dm < 0.0) or (upper < 0.0 and dm > 0.0):
-        return -dm, -n
-    return dm, n
+    dist, _n = _exact_near_surface(sdf, obj, p, d, wp.vec3(0.0), lower, upper)
+    return dist
 
 
 @wp.func
@@ -262,12 +251,10 @@ def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     if de != 0.0:  # outside the grid box (or a NaN point, which then gives NaN)
         inside = wp.vec3(wp.where(e[0] == 0.0, 1.0, 0.0), wp.where(e[1] == 0.0, 1.0, 0.0), wp.where(e[2] == 0.0, 1.0, 0.0))
         return d + de, wp.normalize(wp.cw_mul(g, inside) + e / de)
-    exact, radius = _needs_exact(sdf, d, a, b, f, h)
-    if exact != 0:
-        found, dm, n = mesh_signed_distance(sdf.mesh_id[obj], p, radius)
-        if found != 0:
-            return _grid_consistent(dm, n, a, b, f, h)
-    return d, wp.normalize(g)
+    if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:
+        return d, wp.normalize(g)
+    lower, upper = _corner_bounds(a, b, f, h)
+    return _exact_near_surface(sdf, obj, p, d, wp.normalize(g), lower, upper)
 
 
 @wp.kernel
