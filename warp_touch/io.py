@@ -86,12 +86,11 @@ def check_outputs(outputs: dict, inputs=(), pictures=()) -> None:
     InputError when an output's folder does not exist, when it names an existing folder, when
     two outputs are the same file, when an output is one of the ``inputs`` paths, or when an
     output named in ``pictures`` has a suffix that is no picture format."""
-    if any(outputs.get(name) is not None for name in pictures):
-        from warp_touch.plotting import picture_format
+    for name in pictures:
+        if outputs.get(name) is not None:
+            from warp_touch.plotting import picture_format  # matplotlib only where a picture is asked for
 
-        for name in pictures:
-            if outputs.get(name) is not None:
-                picture_format(outputs[name], name)
+            picture_format(outputs[name], name)
     seen = {}
     read = {Path(p).resolve(): str(p) for p in inputs if p is not None}
     for name, path in outputs.items():
