@@ -12,6 +12,8 @@ is at ``X_wrist * X_j1 * rot(axis_j1, q_j1)``, link 2 at ``X_link1 * X_j2 * rot(
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def finger_link_transforms(

@@ -9,6 +9,8 @@ import warp as wp
 
 from warp_touch.kernels.memory import VoxelMemory, local_contact_memory
 
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def boundary_distance(wrist_pos: wp.vec3, direction: wp.vec3, w: int, planes: wp.array2d(dtype=wp.vec4), far: float) -> float:

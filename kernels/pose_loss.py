@@ -34,6 +34,8 @@ The grid's values are defined at the nodes
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 TERM_POINT = 0
 TERM_NORMAL = 1
 TERM_FREE = 2

@@ -15,6 +15,8 @@ model's surface samples at a batch of hypothesised object poses.
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 EMPTY_DEPTH = float("inf")
 
 

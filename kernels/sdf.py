@@ -41,6 +41,8 @@ kept out of ``object_distance``: its inlined code made the grid-only path 2.5x s
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 GRID_ERROR_FACTOR = wp.constant(1.7320508)
 """Trilinear interpolation of exact node values is within this many node spacings of the truth."""
 

@@ -18,6 +18,8 @@ from warp_touch.kernels.memory import NUM_FINGERS, ContactBuffer, VoxelMemory, c
 from warp_touch.kernels.observe import boundary_distance
 from warp_touch.kernels.sdf import ObjectSDFData, object_distance_bounds, object_distance_near
 
+wp.set_module_options({"enable_backward": False, "max_unroll": 4})
+
 NUM_REGIONS = wp.constant(4)
 NUM_ACTIONS = wp.constant(12)
 _BIG = wp.constant(1.0e6)
