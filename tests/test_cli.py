@@ -8,6 +8,7 @@ import pytest
 import trimesh
 
 from warp_touch.cli import main
+from warp_touch.env import TouchConfig
 from warp_touch.explore import FREE_SPACE_MAX, free_space_points
 from warp_touch.io import read_run
 from warp_touch.objects import load_object
@@ -33,6 +34,9 @@ def test_explore_writes_a_run_that_lies_on_the_object(tmp_path, capsys):
     local = (run.points - run.object_pose[:3, 3]) @ run.object_pose[:3, :3]
     dist = np.abs(trimesh.proximity.signed_distance(trimesh.Trimesh(obj.vertices, obj.faces), local))
     assert dist.max() < 0.002
+    # the FSRs fire contact_tol in front of the surface: the run says how far, for the estimator
+    assert run.contact_offset == pytest.approx(TouchConfig().contact_offset, abs=1e-9)
+    assert abs(np.median(dist) - run.contact_offset) < 1e-4
     assert np.all((run.finger >= 0) & (run.finger < 5)) and np.all((run.region >= 0) & (run.region < 4))
     # where the hand was is free space: outside the cylinder by the move margin (1 mm)
     free = (run.free_space - run.object_pose[:3, 3]) @ run.object_pose[:3, :3]

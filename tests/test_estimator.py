@@ -117,6 +117,27 @@ def test_noise_free_cloud_is_recovered_below_1mm(device, name, weight_depth):
     assert result.ranked[0][1] == result.score and all(a[1] >= b[1] for a, b in zip(result.ranked, result.ranked[1:]))
 
 
+def test_contact_offset_is_taken_off_the_contacts(device):
+    # contacts sensed 2 mm in front of the surface, as a sensor under a skin reports them
+    mesh = trimesh.load(require_shared(YCB_DEV / "035_power_drill.obj"), force="mesh")
+    rng = np.random.default_rng(3)
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    pose[:3, 3] = [0.0, 0.01, 0.15]
+    points, normals = _visible_cloud(mesh.vertices, mesh.faces, pose, 150, rng)
+    points = points + 0.002 * normals
+    model_points = sample_model_points(mesh.vertices, mesh.faces)
+    errors = [
+        add_s(estimate(points, normals, mesh.vertices, mesh.faces, viewpoint_origin=[0.4, 0.0, 0.15], seed=1, device=device,
+                       contact_offset=offset).pose, pose, model_points)
+        for offset in (0.002, 0.0)
+    ]
+    assert errors[0] < 1e-3 < errors[1], f"ADD-S {errors[0] * 1000:.2f} mm with the offset, {errors[1] * 1000:.2f} mm without"
+    for bad in (-0.001, float("nan"), 0.05):
+        with pytest.raises(InputError, match="contact_offset"):
+            estimate(points, normals, mesh.vertices, mesh.faces, contact_offset=bad, device=device)
+
+
 def test_same_seed_gives_the_same_pose(device):
     cloud = make_cloud(CUBE.vertices, CUBE.faces, "sparse", seed=4)
     runs = [
@@ -206,7 +227,7 @@ def test_cli_refuses_to_overwrite_its_inputs(tmp_path, capsys, target):
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
 
 
-@pytest.mark.parametrize("case", ["no_keys", "too_few", "mm_mesh", "no_mesh", "bad_device"])
+@pytest.mark.parametrize("case", ["no_keys", "too_few", "mm_mesh", "no_mesh", "bad_device", "bad_offset"])
 def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, case):
     mesh_path = tmp_path / "cube.obj"
     (CUBE if case != "mm_mesh" else CUBE.copy().apply_scale(1000.0)).export(mesh_path)
@@ -219,7 +240,8 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, capsys, case):
     else:
         np.savez(run, points=points.astype(np.float32), normals=normals.astype(np.float32))
     argv = ["estimate-pose", str(run), "--mesh", str(tmp_path / "absent.obj") if case == "no_mesh" else str(mesh_path), "--json"]
-    rc = main(argv + (["--device", "nodevice:7"] if case == "bad_device" else []))
+    extra = {"bad_device": ["--device", "nodevice:7"], "bad_offset": ["--contact-offset", "-0.002"]}.get(case, [])
+    rc = main(argv + extra)
     captured = capsys.readouterr()
     assert rc == 2
     assert captured.out == ""

@@ -29,6 +29,7 @@ def _run(n=25, s=7, seed=0) -> io.RunData:
         object_pose=pose,
         mesh="/some/mesh.obj",
         free_space=rng.normal(size=(9, 3)),
+        contact_offset=0.00155,
         meta={"version": "0.1.0", "seed": seed, "explorer": "grid"},
     )
 
@@ -38,10 +39,11 @@ def test_run_round_trip_exact_dtypes_and_keys(tmp_path):
     path = io.write_run(tmp_path / "run.npz", run)
     with np.load(path, allow_pickle=False) as z:
         assert set(z.files) == {"points", "normals", "step", "finger", "region", "wrist_poses", "viewpoint_origin",
-                                "object_pose", "mesh", "free_space", "meta"}
+                                "object_pose", "mesh", "free_space", "contact_offset", "meta"}
         expected = {"points": (np.float32, (25, 3)), "normals": (np.float32, (25, 3)), "step": (np.int32, (25,)),
                     "finger": (np.int8, (25,)), "region": (np.int8, (25,)), "wrist_poses": (np.float32, (7, 7)),
-                    "viewpoint_origin": (np.float32, (3,)), "object_pose": (np.float64, (4, 4))}
+                    "viewpoint_origin": (np.float32, (3,)), "object_pose": (np.float64, (4, 4)),
+                    "contact_offset": (np.float32, ())}
         for key, (dtype, shape) in expected.items():
             assert z[key].dtype == dtype and z[key].shape == shape, key
         assert json.loads(str(z["meta"])) == run.meta and str(z["mesh"]) == run.mesh
@@ -55,6 +57,8 @@ def test_run_round_trip_exact_dtypes_and_keys(tmp_path):
     np.testing.assert_array_equal(back.object_pose, run.object_pose)
     np.testing.assert_array_equal(back.free_space, run.free_space.astype(np.float32))
     assert back.mesh == run.mesh and back.meta == run.meta
+    assert back.contact_offset == float(np.float32(run.contact_offset))
+    assert io.read_cloud(path).contact_offset == back.contact_offset
     assert not list(tmp_path.glob(".*"))  # no temporary files left
 
 
@@ -63,6 +67,7 @@ def test_minimal_run_and_plain_savez_files_read(tmp_path):
     minimal = io.RunData(run.points, run.normals, run.step, run.finger, run.region, run.wrist_poses)
     back = io.read_run(io.write_run(tmp_path / "min.npz", minimal))
     assert back.object_pose is None and back.viewpoint_origin is None and back.mesh is None and back.meta == {}
+    assert back.contact_offset == 0.0
     # a cloud a user saved with plain np.savez (float64, points and normals only) is a valid cloud
     np.savez(tmp_path / "user.npz", points=run.points, normals=run.normals)
     cloud = io.read_cloud(tmp_path / "user.npz")
@@ -101,6 +106,10 @@ def _good_arrays():
         (lambda a: a.update(finger=a["finger"] + 300), "not int8 integers"),
         (lambda a: a.update(meta=np.array("{not json")), "not valid JSON"),
         (lambda a: a.update(mesh=np.arange(3)), "'mesh' must be a string"),
+        (lambda a: a.update(contact_offset=np.float32(-0.001)), "'contact_offset' must be one finite number"),
+        (lambda a: a.update(contact_offset=np.float32(np.nan)), "'contact_offset' must be one finite number"),
+        (lambda a: a.update(contact_offset=np.float32(1.5)), "'contact_offset' must be one finite number"),
+        (lambda a: a.update(contact_offset=np.zeros(2)), "'contact_offset' must be one finite number"),
     ],
 )
 def test_read_run_validation_errors(tmp_path, change, message):

@@ -82,6 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh", required=True, metavar="PATH", help="the object's model mesh, metres")
     p.add_argument("--scale", type=float, default=1.0, help="multiply mesh coordinates by S")
     p.add_argument("--seed", type=int_at_least(0), default=0)
+    p.add_argument("--contact-offset", type=float, default=None, metavar="M",
+                   help="metres from each contact, along its normal, to the surface it sensed (default: the file's, else 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", metavar="POSE.json")
     p.add_argument("--plot", metavar="PNG")

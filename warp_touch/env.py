@@ -109,6 +109,13 @@ class TouchConfig:
     threads: int = 0
     """CPU threads to shard the worlds over; 0 = one per core (capped by the world count)."""
 
+    @property
+    def contact_offset(self) -> float:
+        """Distance [m] from a recorded contact, along its normal, to the surface it sensed: the
+        middle of the band (``contact_tol``, ``contact_tol + converge_tol``] in which the firing
+        proxies stop. The pose estimator takes it as ``contact_offset``."""
+        return self.contact_tol + 0.5 * self.converge_tol
+
 
 @dataclass
 class TouchModel:

@@ -34,7 +34,7 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None) -> d
     }
     try:
         est = estimate(run.points, run.normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
-                       free_space=run.free_space, seed=seed, device=device)
+                       free_space=run.free_space, seed=seed, device=device, contact_offset=run.contact_offset)
     except InputError as e:
         row["error"] = str(e)
         return row

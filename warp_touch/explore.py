@@ -113,6 +113,7 @@ def explore(
             object_pose=env.object_pose_matrix(0),
             mesh=obj.source,
             free_space=free_space_points(hand_points, contacts["points"]),
+            contact_offset=config.contact_offset,
             meta=meta,
         )
     finally:

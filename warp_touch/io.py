@@ -8,7 +8,9 @@ The ``.npz`` exploration run of DESIGN.md:
 - optional: ``viewpoint_origin`` (3,) float32 (the explorer's start position),
   ``object_pose`` (4, 4) float64 (ground-truth object-to-world), ``mesh`` str (the model's path),
   ``free_space`` (M, 3) float32 (world points known to lie outside the object; an extension
-  used by synthetic clouds)
+  used by synthetic clouds), ``contact_offset`` () float32 (how far, in metres, the object's
+  surface lies in front of each contact along its normal: the touch sensor's sensing distance;
+  0 when absent; an extension written by ``warp-touch explore``)
 - ``meta`` str, JSON (version, seed, explorer, object, config)
 
 Every write goes to a temporary file in the target's folder and is renamed over the target only
@@ -50,6 +52,8 @@ class RunData:
         object_pose: (4, 4) float64 ground-truth object-to-world, or None.
         mesh: path of the object model, or None.
         free_space: (M, 3) float32 world points known to be outside the object, or None.
+        contact_offset: distance [m] from each contact, along its normal, to the object's
+            surface it sensed (the simulated FSRs fire ``contact_tol`` in front of the surface).
         meta: JSON-serialisable dict.
     """
 
@@ -63,6 +67,7 @@ class RunData:
     object_pose: np.ndarray | None = None
     mesh: str | None = None
     free_space: np.ndarray | None = None
+    contact_offset: float = 0.0
     meta: dict = field(default_factory=dict)
 
 
@@ -77,6 +82,7 @@ class Cloud:
     object_pose: np.ndarray | None = None
     mesh: str | None = None
     free_space: np.ndarray | None = None
+    contact_offset: float = 0.0
     meta: dict = field(default_factory=dict)
 
 
@@ -164,6 +170,18 @@ def _check_pose(pose: np.ndarray) -> None:
                          "pass an object-to-world rigid pose")
 
 
+MAX_CONTACT_OFFSET = 0.01
+"""Largest accepted ``contact_offset`` [m]."""
+
+
+def check_contact_offset(value) -> float:
+    """``value`` as a contact offset in [0, MAX_CONTACT_OFFSET] metres; else InputError."""
+    a = np.asarray(value)
+    if a.ndim != 0 or a.dtype.kind not in "biuf" or not np.isfinite(a) or not 0.0 <= float(a) <= MAX_CONTACT_OFFSET:
+        raise InputError(f"'contact_offset' must be one finite number of metres in [0, {MAX_CONTACT_OFFSET}], got {np.asarray(value).tolist()!r}")
+    return float(a)
+
+
 def _validated(run: RunData) -> RunData:
     points = _array("points", run.points, np.float32, (None, 3))
     n = len(points)
@@ -185,7 +203,7 @@ def _validated(run: RunData) -> RunData:
     if not isinstance(run.meta, dict):
         raise InputError(f"'meta' must be a dict (stored as JSON), not {type(run.meta).__name__}")
     return RunData(points, normals, step, finger, region, wrist, origin, pose,
-                   None if run.mesh is None else str(run.mesh), free, dict(run.meta))
+                   None if run.mesh is None else str(run.mesh), free, check_contact_offset(run.contact_offset), dict(run.meta))
 
 
 def write_run(path, run: RunData) -> Path:
@@ -201,6 +219,8 @@ def write_run(path, run: RunData) -> Path:
             arrays[k] = getattr(run, k)
     if run.mesh is not None:
         arrays["mesh"] = np.array(run.mesh)
+    if run.contact_offset:
+        arrays["contact_offset"] = np.float32(run.contact_offset)
     arrays["meta"] = np.array(meta)
 
     def writer(tmp: Path) -> None:
@@ -257,7 +277,8 @@ def read_run(path) -> RunData:
         raise InputError(f"{path} lacks the keys {', '.join(missing)}; a run file needs {', '.join(REQUIRED_RUN_KEYS)}")
     run = RunData(**{k: data[k] for k in REQUIRED_RUN_KEYS},
                   viewpoint_origin=data.get("viewpoint_origin"), object_pose=data.get("object_pose"),
-                  mesh=_string(data, "mesh"), free_space=data.get("free_space"), meta=_meta(data, path))
+                  mesh=_string(data, "mesh"), free_space=data.get("free_space"),
+                  contact_offset=data.get("contact_offset", 0.0), meta=_meta(data, path))
     return _validated(run)
 
 
@@ -414,7 +435,7 @@ def read_cloud(path) -> Cloud:
         cloud = Cloud(points, normals,
                       None if origin is None else _array("viewpoint_origin", origin, np.float32, (3,)), pose,
                       _string(data, "mesh"), None if free is None else _array("free_space", free, np.float32, (None, 3)),
-                      _meta(data, path))
+                      check_contact_offset(data.get("contact_offset", 0.0)), _meta(data, path))
     else:
         raise InputError(f"{path} has suffix '{path.suffix}'; pass a run file (.npz) or a point cloud with normals (.ply)")
     if len(cloud.points) == 0:

@@ -125,7 +125,8 @@ def pose_feedback(env: TouchEnv, worlds: np.ndarray, model_points: list[np.ndarr
         obj = env.model.objects[object_index[w]]
         try:
             est = estimate(contacts["points"], contacts["normals"], obj.vertices, obj.faces,
-                           viewpoint_origin=start[w, :3], seed=seed, device=env.device, config=pose_config)
+                           viewpoint_origin=start[w, :3], seed=seed, device=env.device, config=pose_config,
+                           contact_offset=env.config.contact_offset)
         except InputError:
             continue
         reward[w] = auc_add_s([add_s(est.pose, env.object_pose_matrix(int(w)), model_points[object_index[w]])])

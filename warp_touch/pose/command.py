@@ -1,8 +1,8 @@
-"""``warp-touch estimate-pose RUN --mesh PATH [--scale S] [--seed S] [--json] [--out POSE.json] [--plot PNG]``.
+"""``warp-touch estimate-pose RUN --mesh PATH [--scale S] [--seed S] [--contact-offset M] [--json] [--out POSE.json] [--plot PNG]``.
 
 Reads a run file (``.npz``, DESIGN.md's format) or a ``.ply`` with normals, estimates the
-object's pose with ``warp_touch.pose.estimate`` (using the file's viewpoint origin and free space
-when it has them) and reports it. With ``--json`` it prints exactly one JSON object
+object's pose with ``warp_touch.pose.estimate`` (using the file's viewpoint origin, free space
+and contact offset when it has them; ``--contact-offset`` overrides the offset) and reports it. With ``--json`` it prints exactly one JSON object
 ``{"pose": [[4x4]], "score", "time_s", "add_s_m", "auc_add_s", "add_m"}``; the metrics are null
 unless the file holds the true ``object_pose``. ``--out`` writes that object, plus the ranked
 hypotheses, atomically; ``--plot`` draws the cloud with the model at the estimated (and true) pose.
@@ -54,9 +54,11 @@ def run_estimate_pose(args) -> int:
     check_outputs({"--out": args.out, "--plot": args.plot}, inputs=[args.run, args.mesh], pictures=["--plot"])
     cloud = read_cloud(args.run)
     mesh = load_mesh(args.mesh, args.scale)
+    offset = cloud.contact_offset if args.contact_offset is None else args.contact_offset
     result = estimate(
         cloud.points, cloud.normals, mesh.vertices, mesh.faces,
         viewpoint_origin=cloud.viewpoint_origin, free_space=cloud.free_space, seed=args.seed, device=device,
+        contact_offset=offset,
     )
     record = {"pose": result.pose.tolist(), "score": result.score, "time_s": result.time_s,
               "add_s_m": None, "auc_add_s": None, "add_m": None}

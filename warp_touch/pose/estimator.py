@@ -42,6 +42,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from warp_touch.errors import InputError
+from warp_touch.io import check_contact_offset
 from warp_touch.kernels import pose_loss, render
 from warp_touch.pose.reconstruct import reconstruct_surface
 
@@ -605,6 +606,7 @@ def estimate(
     seed: int = 0,
     device=None,
     config: PoseConfig | None = None,
+    contact_offset: float = 0.0,
 ) -> PoseEstimate:
     """Estimate the object-to-world pose of a model mesh from a contact cloud.
 
@@ -619,6 +621,10 @@ def estimate(
         seed: seeds the rotation grid and the resampling; the same seed gives the same result.
         device: Warp device (None: Warp's default).
         config: ``PoseConfig`` (None: defaults).
+        contact_offset: distance [m] from each contact, along its normal, to the surface it
+            sensed (a sensor that fires before it touches, or sits under a skin; the simulated
+            FSRs fire ``contact_tol`` in front of the surface, ``RunData.contact_offset``). The
+            contacts are moved this far against their normals before the fit.
 
     Returns:
         ``PoseEstimate`` (pose (4, 4) float64 object-to-world, score, ranked, time_s, ...).
@@ -631,6 +637,7 @@ def estimate(
     config = config or PoseConfig()
     device = wp.get_device(device)
     points, normals = validate_cloud(points, normals)
+    points = points - check_contact_offset(contact_offset) * normals
     model = prepare_model(vertices, faces, config, device)
     free = _free_balls(free_space, config.free_space_radius)
     if viewpoint_origin is None:
