@@ -102,7 +102,12 @@ class PoseConfig:
     sigma_free: float = 0.003
     sigma_depth: float = 0.004
     weight_point: float = 1.0
-    weight_normal: float = 0.3
+    weight_normal: float = 0.1
+    """Weight of the normal term. Kinematic normals are poor (the simulator's are a median 34
+    degrees off the surface normal, ``docs/sim.md``): measured against 0.3, weight 0.1 gave
+    simulator runs (13 objects x 4 trials, grid explorer) an AUC of ADD-S of 0.985 against 0.982
+    at 100 steps and 0.983 against 0.976 at 50, and the synthetic bench (5 degree normals, 10
+    trials) the same sparse and dense AUC and 0.962 against 0.958 on local clouds."""
     weight_free: float = 1.0
     free_rank_factor: float = 30.0
     weight_depth: float = 0.0
