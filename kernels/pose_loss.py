@@ -15,7 +15,8 @@ Conventions shared by every array here:
 
 Terms (index into the ``(H, NUM_TERMS)`` outputs):
 
-- ``TERM_POINT``: signed distance of each contact point to the model surface.
+- ``TERM_POINT``: signed distance of each contact point to the model surface, minus the
+  distance ``contact_offset`` at which the contacts were sensed in front of it.
 - ``TERM_NORMAL``: difference of the model's outward normal at the contact and the measured one;
   the model's normal is the one, of the closest face's and those of the 8 grid nodes around the
   contact, that best matches the measured normal (at an edge either face's normal is right).
@@ -195,6 +196,7 @@ def _pose_system_kernel(
     pivot: wp.vec3,
     points_in: wp.array(dtype=wp.vec3),
     normals_in: wp.array(dtype=wp.vec3),
+    contact_offset: float,
     free_in: wp.array(dtype=wp.vec4),
     ray_origin_in: wp.array(dtype=wp.vec3),
     ray_target_in: wp.array(dtype=wp.vec3),
@@ -222,6 +224,8 @@ def _pose_system_kernel(
         pivot: world point the twist's rotation acts about, metres.
         points_in: (N,) contact points, world, metres.
         normals_in: (N,) measured outward unit normals, world.
+        contact_offset: the point residual's zero, metres: the contacts lie this far outside the
+            surface.
         free_in: (M,) free-space balls (x, y, z, radius), world, metres.
         ray_origin_in: (Q,) depth ray origins (camera centres), world, metres.
         ray_target_in: (Q,) observed surface points seen along each ray, world, metres.
@@ -263,7 +267,7 @@ def _pose_system_kernel(
         m = _matching_normal(sdf_normal, grid_lower, grid_cell, x, m, wp.quat_rotate_inv(rot, normals_in[i]))
         gw = wp.quat_rotate(rot, g)
         jac = wp.spatial_vector(-gw, wp.cross(gw, p - pivot))
-        r = d / sigma[0]
+        r = (d - contact_offset) / sigma[0]
         w = 1.0 / (1.0 + r * r)
         lp += weight[0] * 0.5 * wp.log(1.0 + r * r)
         gp += jac * (weight[0] * w * r / sigma[0])
@@ -349,6 +353,7 @@ def pose_system(
     pivot,
     points: wp.array,
     normals: wp.array,
+    contact_offset: float,
     free: wp.array,
     ray_origin: wp.array,
     ray_target: wp.array,
@@ -375,6 +380,7 @@ def pose_system(
             wp.vec3(*pivot),
             points,
             normals,
+            float(contact_offset),
             free,
             ray_origin,
             ray_target,

@@ -51,7 +51,7 @@ def _cube_problem(rng):
     return rot, trans, world(pts), nrm @ rot.T, np.hstack([world(free), free_r]), np.tile(world(origin), (8, 1)), world(targets)
 
 
-def _losses(model, rot, trans, inputs, exact, device):
+def _losses(model, rot, trans, inputs, exact, device, offset=0.0):
     pivot, pts, nrm, free, origins, targets = inputs
     h = len(rot)
     loss = wp.zeros((h, pose_loss.NUM_TERMS), dtype=float, device=device)
@@ -59,26 +59,26 @@ def _losses(model, rot, trans, inputs, exact, device):
     jtj = wp.zeros(h, dtype=wp.spatial_matrix, device=device)
     pose_loss.pose_system(
         model.mesh, model.sdf, model.sdf_normal, model.lower, model.cell, exact, 0.05,
-        to_transforms(rot, trans, device), pivot, _vec3(pts, device), _vec3(nrm, device),
+        to_transforms(rot, trans, device), pivot, _vec3(pts, device), _vec3(nrm, device), offset,
         wp.array(free.astype(np.float32), dtype=wp.vec4, device=device), _vec3(origins, device), _vec3(targets, device),
         (0.003, 0.2, 0.003, 0.004), (1.0, 1.0, 1.0, 1.0), loss, grad, jtj, device=device,
     )
     return loss.numpy().astype(np.float64), grad.numpy().astype(np.float64), jtj.numpy()
 
 
-@pytest.mark.parametrize("exact", [False, True])
-def test_every_loss_term_gradient_matches_central_differences(device, exact):
+@pytest.mark.parametrize("exact, offset", [(False, 0.0), (True, 0.0), (True, 0.0015)])
+def test_every_loss_term_gradient_matches_central_differences(device, exact, offset):
     rng = np.random.default_rng(0)
     model = prepare_model(CUBE.vertices, CUBE.faces, device=device)
     rot, trans, pts, nrm, free, origins, targets = _cube_problem(rng)
     inputs = (pts.mean(axis=0), pts, nrm, free, origins, targets)
     # evaluate slightly off the true pose so that every residual is non-zero
     rot, trans = apply_twist(rot[None], trans[None], np.array([[0.001, -0.0015, 0.001, 0.01, -0.02, 0.015]]), inputs[0])
-    loss, grad, jtj = _losses(model, rot, trans, inputs, exact, device)
+    loss, grad, jtj = _losses(model, rot, trans, inputs, exact, device, offset)
     step = 1e-4
     plus = apply_twist(np.repeat(rot, 6, 0), np.repeat(trans, 6, 0), step * np.eye(6), inputs[0])
     minus = apply_twist(np.repeat(rot, 6, 0), np.repeat(trans, 6, 0), -step * np.eye(6), inputs[0])
-    fd = (_losses(model, *plus, inputs, exact, device)[0] - _losses(model, *minus, inputs, exact, device)[0]) / (2 * step)
+    fd = (_losses(model, *plus, inputs, exact, device, offset)[0] - _losses(model, *minus, inputs, exact, device, offset)[0]) / (2 * step)
     for term, name in enumerate(TERMS):
         assert loss[0, term] > 1e-3, f"term {name} is inactive in this set-up"
         scale = np.abs(fd[:, term]).max()
@@ -86,6 +86,21 @@ def test_every_loss_term_gradient_matches_central_differences(device, exact):
     # the Gauss-Newton matrix is symmetric positive semi-definite
     np.testing.assert_allclose(jtj[0], jtj[0].T, rtol=1e-5, atol=1e-6 * np.abs(jtj[0]).max())
     assert np.linalg.eigvalsh(jtj[0].astype(np.float64)).min() > -1e-5 * np.abs(jtj[0]).max()
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.002])
+def test_point_loss_matches_numpy_on_a_cube_face(device, offset):
+    # contacts off the +x face of the 10 cm cube at the identity pose, away from the edges: their
+    # exact signed distance is x - 0.05, and the point term is the Cauchy loss of (d - offset) / sigma
+    rng = np.random.default_rng(5)
+    model = prepare_model(CUBE.vertices, CUBE.faces, device=device)
+    d = rng.uniform(-0.003, 0.006, 12)
+    pts = np.column_stack([0.05 + d, rng.uniform(-0.03, 0.03, (12, 2))])
+    nrm = np.tile([1.0, 0.0, 0.0], (12, 1))
+    inputs = (pts.mean(axis=0), pts, nrm, np.zeros((0, 4)), np.zeros((0, 3)), np.zeros((0, 3)))
+    loss = _losses(model, np.eye(3)[None], np.zeros((1, 3)), inputs, True, device, offset)[0]
+    r = (d - offset) / 0.003
+    assert loss[0, 0] == pytest.approx(np.sum(0.5 * np.log1p(r * r)), rel=1e-4)
 
 
 def _visible_cloud(vertices, faces, pose, n, rng):

@@ -102,6 +102,13 @@ class PoseConfig:
     sigma_free: float = 0.003
     sigma_depth: float = 0.004
     weight_point: float = 1.0
+    offset_along_normal: float = 0.5
+    """Share of ``estimate``'s ``contact_offset`` taken off by moving each contact along its
+    measured normal; the rest is the point residual's zero (signed distance minus it), which
+    needs no direction. Measured on simulator runs (normal weight 0.1, ``docs/pose.md``): all
+    as a move 0.985 / 0.983 AUC of ADD-S at 100 / 50 grid steps, all in the residual 0.984 /
+    0.973, half of each 0.987 / 0.985 on the development objects; on 11 held-out shapes 0.928,
+    0.951 and 0.944 at 100 steps."""
     weight_normal: float = 0.1
     """Weight of the normal term. Kinematic normals are poor (the simulator's are a median 34
     degrees off the surface normal, ``docs/sim.md``): measured against 0.3, weight 0.1 gave
@@ -327,8 +334,9 @@ def _farthest_points(points, k, rng):
 class _Problem:
     """The Warp arrays of one estimate and the batched Levenberg-Marquardt refinement."""
 
-    def __init__(self, model, config, points, normals, free, rays, viewpoint_origin, device, pool):
+    def __init__(self, model, config, points, normals, free, rays, viewpoint_origin, device, pool, residual_offset=0.0):
         self.model, self.config, self.device = model, config, device
+        self.residual_offset = residual_offset
         self.pool = pool
         self.threads = config.cpu_threads if device.is_cpu else 1
         self.pivot = points.mean(axis=0)
@@ -370,7 +378,7 @@ class _Problem:
             jtj = wp.zeros(len(r), dtype=wp.spatial_matrix, device=self.device)
             pose_loss.pose_system(
                 m.mesh, m.sdf, m.sdf_normal, m.lower, m.cell, stage.exact, c.exact_max_dist,
-                to_transforms(r, t, self.device), self.pivot, pts, nrm, self.free, rays[0], rays[1],
+                to_transforms(r, t, self.device), self.pivot, pts, nrm, self.residual_offset, self.free, rays[0], rays[1],
                 sigma, weight, loss, grad, jtj, device=self.device,
             )
             return loss.numpy(), grad.numpy(), jtj.numpy()
@@ -629,7 +637,8 @@ def estimate(
         contact_offset: distance [m] from each contact, along its normal, to the surface it
             sensed (a sensor that fires before it touches, or sits under a skin; the simulated
             FSRs fire ``contact_tol`` in front of the surface, ``RunData.contact_offset``). The
-            contacts are moved this far against their normals before the fit.
+            share ``config.offset_along_normal`` of it moves the contacts against their normals
+            before the fit; the rest is the point residual's zero.
 
     Returns:
         ``PoseEstimate`` (pose (4, 4) float64 object-to-world, score, ranked, time_s, ...).
@@ -642,7 +651,8 @@ def estimate(
     config = config or PoseConfig()
     device = wp.get_device(device)
     points, normals = validate_cloud(points, normals)
-    points = points - check_contact_offset(contact_offset) * normals
+    contact_offset = check_contact_offset(contact_offset)
+    points = points - config.offset_along_normal * contact_offset * normals
     model = prepare_model(vertices, faces, config, device)
     free = _free_balls(free_space, config.free_space_radius)
     if viewpoint_origin is None:
@@ -658,7 +668,8 @@ def estimate(
         surface = reconstruct_surface(points, normals, config.n_surface_samples, seed)
         surface_method, rays = surface.method, _observed_rays(surface, viewpoint_origin, config, device)
     with ThreadPoolExecutor(max_workers=config.cpu_threads) as pool:
-        problem = _Problem(model, config, points, normals, free, rays, viewpoint_origin, device, pool)
+        problem = _Problem(model, config, points, normals, free, rays, viewpoint_origin, device, pool,
+                           residual_offset=(1.0 - config.offset_along_normal) * contact_offset)
         poses, scores, best_terms = _search(problem, model, config, points, normals, seed)
     return PoseEstimate(
         pose=poses[0],
