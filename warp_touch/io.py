@@ -178,7 +178,7 @@ def check_contact_offset(value) -> float:
     """``value`` as a contact offset in [0, MAX_CONTACT_OFFSET] metres; else InputError."""
     a = np.asarray(value)
     if a.ndim != 0 or a.dtype.kind not in "biuf" or not np.isfinite(a) or not 0.0 <= float(a) <= MAX_CONTACT_OFFSET:
-        raise InputError(f"'contact_offset' must be one finite number of metres in [0, {MAX_CONTACT_OFFSET}], got {np.asarray(value).tolist()!r}")
+        raise InputError(f"'contact_offset' must be one finite number of metres in [0, {MAX_CONTACT_OFFSET}], got {a.tolist()!r}")
     return float(a)
 
 
