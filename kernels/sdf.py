@@ -145,19 +145,27 @@ def _trilinear_grad(a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
 @wp.func
 def _corner_bounds(a: wp.vec4, b: wp.vec4, f: wp.vec3, h: float):
     """Interval (lower, upper) holding the signed distance at the point: d is 1-Lipschitz, so
-    d(c) - |p - c| <= d(p) <= d(c) + |p - c| for every corner c of its cell."""
-    lower = float(-1.0e30)
-    upper = float(1.0e30)
-    for corner in range(8):
-        ci = corner >> 2
-        cj = (corner >> 1) & 1
-        ck = corner & 1
-        value = a[corner & 3]
-        if ci == 1:
-            value = b[corner & 3]
-        r = h * wp.length(wp.vec3(f[0] - float(ci), f[1] - float(cj), f[2] - float(ck)))
-        lower = wp.max(lower, value - r)
-        upper = wp.min(upper, value + r)
+    d(c) - |p - c| <= d(p) <= d(c) + |p - c| for every corner c of its cell. Written out corner
+    by corner (a: i = 0, b: i = 1; lanes jk = 00, 01, 10, 11) so that the compiler can keep the
+    lanes in vector registers."""
+    fy0 = f[1] * f[1]
+    fy1 = (1.0 - f[1]) * (1.0 - f[1])
+    fz0 = f[2] * f[2]
+    fz1 = (1.0 - f[2]) * (1.0 - f[2])
+    fx0 = f[0] * f[0]
+    fx1 = (1.0 - f[0]) * (1.0 - f[0])
+    y0z0 = fy0 + fz0
+    y0z1 = fy0 + fz1
+    y1z0 = fy1 + fz0
+    y1z1 = fy1 + fz1
+    ra = h * wp.vec4(wp.sqrt(fx0 + y0z0), wp.sqrt(fx0 + y0z1), wp.sqrt(fx0 + y1z0), wp.sqrt(fx0 + y1z1))
+    rb = h * wp.vec4(wp.sqrt(fx1 + y0z0), wp.sqrt(fx1 + y0z1), wp.sqrt(fx1 + y1z0), wp.sqrt(fx1 + y1z1))
+    la = a - ra
+    lb = b - rb
+    ua = a + ra
+    ub = b + rb
+    lower = wp.max(wp.max(wp.max(la[0], la[1]), wp.max(la[2], la[3])), wp.max(wp.max(lb[0], lb[1]), wp.max(lb[2], lb[3])))
+    upper = wp.min(wp.min(wp.min(ua[0], ua[1]), wp.min(ua[2], ua[3])), wp.min(wp.min(ub[0], ub[1]), wp.min(ub[2], ub[3])))
     return lower, upper
 
 
