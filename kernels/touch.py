@@ -16,7 +16,7 @@ import warp as wp
 from warp_touch.kernels.hand import finger_bend_transforms
 from warp_touch.kernels.memory import NUM_FINGERS, ContactBuffer, VoxelMemory, contact_append, contact_clear, voxel_clear, voxel_insert
 from warp_touch.kernels.observe import boundary_distance
-from warp_touch.kernels.sdf import ObjectSDFData, object_distance_bounds, object_distance_near
+from warp_touch.kernels.sdf import ObjectSDFData, object_distance_bounds, object_distance_near, object_surface_within
 
 wp.set_module_options({"enable_backward": False, "max_unroll": 4})
 
@@ -96,6 +96,7 @@ class TouchParams:
     cluster_refine: float  # bend clusters nearer than this to contact are resolved into their proxies [m]
     probe_travel: float  # a bend probe moves no proxy more than this beyond its safe distance [m]
     max_iterations: int  # conservative-advancement iterations per sweep
+    exact_queries: int  # 1: distances near the surface are exact mesh queries; 0: grid interpolation (bends), grid lower bounds (moves)
     voxel_size: float  # memory voxel edge [m]
     max_rotation: float  # orientation limit relative to the episode start [rad]
     max_steps: int  # episode horizon
@@ -118,18 +119,24 @@ def _interp_pose(X: wp.transform, delta: wp.vec3, axis: wp.vec3, angle: float, p
 
 
 @wp.func
-def _cluster_clearance(hand: HandData, sdf: ObjectSDFData, obj: int, T: wp.transform, k: int, margin: float) -> float:
+def _cluster_clearance(hand: HandData, sdf: ObjectSDFData, obj: int, T: wp.transform, k: int, margin: float, exact: bool) -> float:
     """A lower bound of (distance - ``margin``) over the sweep proxies of cluster k with the
     open hand's wrist at T in the object frame [m]: the sphere's grid bound while that clears
-    the margin, else the proxies' distances (exact within the margin), so a negative value means
-    a proxy is closer than ``margin``."""
+    the margin, else the proxies' distances (exact within the margin, or with ``exact`` False
+    their grid lower bounds), so a negative value means a proxy may be closer than ``margin``."""
     gap, _upper = object_distance_bounds(sdf, obj, wp.transform_point(T, hand.sweep_cluster_center[k]))
     gap = gap - hand.sweep_cluster_radius[k] - margin
     if gap >= 0.0:
         return gap
     gap = float(_BIG)
     for i in range(hand.sweep_cluster_start[k], hand.sweep_cluster_start[k + 1]):
-        gap = wp.min(gap, object_distance_near(sdf, obj, wp.transform_point(T, hand.sweep_pos[i]), margin) - margin)
+        x = wp.transform_point(T, hand.sweep_pos[i])
+        d = float(0.0)
+        if exact:
+            d = object_distance_near(sdf, obj, x, margin, True)
+        else:
+            d, _up = object_distance_bounds(sdf, obj, x)
+        gap = wp.min(gap, d - margin)
     return gap
 
 
@@ -153,12 +160,14 @@ def _sweep_wrist(
     translation plus the rotation times their lever about the pivot). Where its clearance c is
     positive the cluster cannot reach the margin within c / rate, so the check skips ahead by
     max(c, ``sweep_resolution``) / rate; the first pose where it is closer than the margin is
-    bisected against the last clear one, and the move's fraction is the least over clusters."""
+    bisected against the last clear one, and the move's fraction is the least over clusters,
+    checked again for every cluster at the end."""
     pivot = wp.transform_point(X, hand.palm_center)
     speed = wp.length(delta)
     spin = wp.abs(angle)
     best = alpha_max
     T_start = X_obj_inv * X
+    exact = params.exact_queries != 0
     for k in range(hand.sweep_cluster_radius.shape[0]):
         if best <= 0.0:
             return 0.0
@@ -167,19 +176,21 @@ def _sweep_wrist(
         if rate <= 0.0:
             continue
         alpha = float(0.0)
-        clearance = _cluster_clearance(hand, sdf, obj, T_start, k, params.move_margin)
+        clearance = _cluster_clearance(hand, sdf, obj, T_start, k, params.move_margin, exact)
         samples = int(wp.ceil(rate * best / params.sweep_resolution)) + 1
         for _it in range(samples):
             if alpha + clearance / rate >= best:
                 break
             a = wp.min(alpha + wp.max(clearance, params.sweep_resolution) / rate, best)
-            clearance = _cluster_clearance(hand, sdf, obj, X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, a), k, params.move_margin)
+            clearance = _cluster_clearance(
+                hand, sdf, obj, X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, a), k, params.move_margin, exact
+            )
             if clearance < 0.0:
                 blocked = a
                 for _bisect in range(8):
                     mid = 0.5 * (alpha + blocked)
                     T_mid = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, mid)
-                    if _cluster_clearance(hand, sdf, obj, T_mid, k, params.move_margin) >= 0.0:
+                    if _cluster_clearance(hand, sdf, obj, T_mid, k, params.move_margin, exact) >= 0.0:
                         alpha = mid
                     else:
                         blocked = mid
@@ -188,7 +199,32 @@ def _sweep_wrist(
             alpha = a
             if alpha >= best:
                 break
-    return best
+    # A cluster swept before another one stopped the move may not have been checked at the final
+    # pose (its checks are up to sweep_resolution of travel apart): check every cluster there,
+    # bisect one that is too close between the start and there, and repeat (at most 4 rounds,
+    # else the move is dropped).
+    for _round in range(4):
+        if best <= 0.0:
+            return 0.0
+        T_best = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, best)
+        clear = bool(True)
+        for k in range(hand.sweep_cluster_radius.shape[0]):
+            if _cluster_clearance(hand, sdf, obj, T_best, k, params.move_margin, exact) < 0.0:
+                clear = False
+                lo = float(0.0)
+                hi = best
+                for _bisect in range(8):
+                    mid = 0.5 * (lo + hi)
+                    T_mid = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, mid)
+                    if _cluster_clearance(hand, sdf, obj, T_mid, k, params.move_margin, exact) >= 0.0:
+                        lo = mid
+                    else:
+                        hi = mid
+                best = lo
+                T_best = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, best)
+        if clear:
+            return best
+    return 0.0
 
 
 @wp.func
@@ -202,13 +238,14 @@ def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
 @wp.func
 def _finger_gap(
     hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s: float,
-    params: TouchParams, bound: ClusterBounds, bound_at: ClusterBounds,
+    exact: bool, params: TouchParams, bound: ClusterBounds, bound_at: ClusterBounds,
 ):
     """(min proxy distance to the surface [m], safe bend step, bold bend step [rad], bound,
     bound_at, firing) of finger f at bend s. In the safe step no proxy can reach ``contact_tol``;
     in the bold one no proxy travels more than ``probe_travel`` beyond its own safe distance.
     ``firing[r]`` is the FSR proxy of region r nearest to the surface within the contact band, or
-    -1.
+    -1. Distances within the contact band come from exact mesh queries with ``exact``, from the
+    grid's interpolation without.
 
     ``bound[j]`` is a lower bound of the distance of the finger's cluster j, valid at bend
     ``bound_at[j]``; it decays by the cluster's reach per radian of bend away from there. A
@@ -242,7 +279,7 @@ def _finger_gap(
                 resolved = True
                 gap = float(_BIG)
                 for i in range(hand.cluster_start[k], hand.cluster_start[k + 1]):
-                    d = object_distance_near(sdf, obj, wp.transform_point(T, hand.proxy_pos[i]), exact_within)
+                    d = object_distance_near(sdf, obj, wp.transform_point(T, hand.proxy_pos[i]), exact_within, exact)
                     gap = wp.min(gap, d)
                     r = hand.proxy_region[i]
                     if r >= 0 and d <= firing_d[r]:
@@ -264,7 +301,7 @@ def _finger_gap(
 @wp.func
 def _bracketed_contact(
     hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int,
-    lo: float, g_lo: float, firing_lo: wp.vec4i, hi: float, g_hi: float, params: TouchParams, bound: ClusterBounds,
+    lo: float, g_lo: float, firing_lo: wp.vec4i, hi: float, g_hi: float, exact: bool, params: TouchParams, bound: ClusterBounds,
     bound_at: ClusterBounds,
 ):
     """The bend in [lo, hi] where finger f's gap minus ``contact_tol`` crosses zero (g_lo > 0 >=
@@ -275,7 +312,7 @@ def _bracketed_contact(
     for _it in range(12):
         mid = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
         mid = wp.clamp(mid, lo + 0.01 * (hi - lo), hi - 0.01 * (hi - lo))
-        d, _safe, _bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, params, bound, bound_at)
+        d, _safe, _bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, exact, params, bound, bound_at)
         g = d - params.contact_tol
         if g > 0.0:
             lo = mid
@@ -296,6 +333,56 @@ def _bracketed_contact(
 
 
 @wp.func
+def _bend_search(
+    hand: HandData,
+    sdf: ObjectSDFData,
+    obj: int,
+    X_obj_inv: wp.transform,
+    X_wrist: wp.transform,
+    f: int,
+    s_start: float,
+    exact: bool,
+    params: TouchParams,
+):
+    """Bend finger f from ``s_start`` until it comes within ``contact_tol`` of the surface or
+    reaches its threshold (distances near contact exact with ``exact``, else interpolated).
+    Returns (bend s [rad], stop reason, firing proxies per region at s).
+
+    Conservative advancement (steps in which no proxy can cross ``contact_tol``); where the safe
+    step is shorter than the bold one (near contact, or a proxy sliding along the surface), the
+    bend probes the bold step ahead instead, and a probe that finds contact brackets it for
+    regula falsi. A surface thinner than ``probe_travel`` could be passed over."""
+    s = s_start
+    s_max = hand.finger_s_threshold[f]
+    bound = ClusterBounds(-_BIG)
+    bound_at = ClusterBounds(0.0)
+    d, safe, bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, exact, params, bound, bound_at)
+    for _it in range(params.max_iterations):
+        if d <= params.contact_tol + params.converge_tol:
+            return s, STOP_CONTACT, firing
+        if s >= s_max:
+            return s_max, STOP_THRESHOLD, firing
+        if safe >= bold:
+            s = wp.min(s + safe, s_max)
+            d, safe, bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, exact, params, bound, bound_at)
+        else:
+            s_probe = wp.min(s + bold, s_max)
+            d_probe, safe, bold, bound, bound_at, firing_probe = _finger_gap(
+                hand, sdf, obj, X_obj_inv, X_wrist, f, s_probe, exact, params, bound, bound_at
+            )
+            if d_probe <= params.contact_tol:
+                s_hit, firing_hit = _bracketed_contact(
+                    hand, sdf, obj, X_obj_inv, X_wrist, f, s, d - params.contact_tol, firing, s_probe, d_probe - params.contact_tol,
+                    exact, params, bound, bound_at,
+                )
+                return s_hit, STOP_CONTACT, firing_hit
+            s = s_probe
+            d = d_probe
+            firing = firing_probe
+    return s, STOP_ITERATIONS, firing
+
+
+@wp.func
 def _close_finger(
     hand: HandData,
     sdf: ObjectSDFData,
@@ -305,41 +392,33 @@ def _close_finger(
     f: int,
     params: TouchParams,
 ):
-    """Bend finger f from open until it comes within ``contact_tol`` of the surface or reaches its
-    threshold. Returns (bend s [rad], stop reason, firing proxies per region at s).
+    """Bend finger f from open until an FSR region fires or it reaches its threshold. Returns
+    (bend s [rad], stop reason, firing proxies per region at s).
 
-    Conservative advancement (steps in which no proxy can cross ``contact_tol``); where the safe
-    step is shorter than the bold one (near contact, or a proxy sliding along the surface), the
-    bend probes the bold step ahead instead, and a probe that finds contact brackets it for
-    regula falsi. A surface thinner than ``probe_travel`` could be passed over."""
-    s = hand.finger_s_open[f]
-    s_max = hand.finger_s_threshold[f]
-    bound = ClusterBounds(-_BIG)
-    bound_at = ClusterBounds(0.0)
-    d, safe, bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params, bound, bound_at)
-    for _it in range(params.max_iterations):
-        if d <= params.contact_tol + params.converge_tol:
-            return s, STOP_CONTACT, firing
-        if s >= s_max:
-            return s_max, STOP_THRESHOLD, firing
-        if safe >= bold:
-            s = wp.min(s + safe, s_max)
-            d, safe, bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, params, bound, bound_at)
-        else:
-            s_probe = wp.min(s + bold, s_max)
-            d_probe, safe, bold, bound, bound_at, firing_probe = _finger_gap(
-                hand, sdf, obj, X_obj_inv, X_wrist, f, s_probe, params, bound, bound_at
-            )
-            if d_probe <= params.contact_tol:
-                s_hit, firing_hit = _bracketed_contact(
-                    hand, sdf, obj, X_obj_inv, X_wrist, f, s, d - params.contact_tol, firing, s_probe, d_probe - params.contact_tol,
-                    params, bound, bound_at,
-                )
-                return s_hit, STOP_CONTACT, firing_hit
-            s = s_probe
-            d = d_probe
-            firing = firing_probe
-    return s, STOP_ITERATIONS, firing
+    With ``params.exact_queries`` the search uses exact distances throughout. Without, it uses
+    the grid's interpolation near contact, and at a stop at a contact each region's firing proxy
+    is checked with an exact distance: a region fires only where that proxy lies within the
+    contact band of the surface (an exact unsigned mesh query), and where every region fails the
+    check the search goes on with exact distances from there."""
+    exact = params.exact_queries != 0
+    s, stop, firing = _bend_search(hand, sdf, obj, X_obj_inv, X_wrist, f, hand.finger_s_open[f], exact, params)
+    if stop != STOP_CONTACT or exact:
+        return s, stop, firing
+    _X1, X2 = _finger_links(hand, X_wrist, f, s)
+    T2 = X_obj_inv * X2
+    kept = int(0)
+    dropped = int(0)
+    for r in range(NUM_REGIONS):
+        i = firing[r]
+        if i >= 0:
+            if object_surface_within(sdf, obj, wp.transform_point(T2, hand.proxy_pos[i]), params.contact_tol + params.converge_tol):
+                kept += 1
+            else:
+                firing[r] = -1
+                dropped += 1
+    if kept == 0 and dropped > 0:
+        return _bend_search(hand, sdf, obj, X_obj_inv, X_wrist, f, s, True, params)
+    return s, stop, firing
 
 
 @wp.func

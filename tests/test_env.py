@@ -24,9 +24,10 @@ def _palm_down_pose(hand, height: float) -> np.ndarray:
     return np.concatenate([palm - R @ hand.palm_center, Rotation.from_matrix(R).as_quat()])
 
 
-def test_finger_stops_where_numpy_bisection_predicts(device):
+@pytest.mark.parametrize("exact", [True, False])
+def test_finger_stops_where_numpy_bisection_predicts(device, exact):
     slab = make_primitive("cuboid", (0.3, 0.3, 0.02))
-    cfg = TouchConfig()
+    cfg = TouchConfig(exact_queries=exact)
     env = TouchEnv([slab], 1, config=cfg, device=device)
     env.set_object_poses(np.eye(4)[None])
     env.reset()
@@ -68,14 +69,16 @@ def test_finger_stops_where_numpy_bisection_predicts(device):
     assert checked >= 3
 
 
+@pytest.mark.parametrize("exact", [True, False])
 @pytest.mark.parametrize("action", [4, 5, 6, 7])
-def test_move_is_clipped_where_numpy_predicts(device, action):
+def test_move_is_clipped_where_numpy_predicts(device, action, exact):
     """The open hand 4 mm above a slab, palm down: +forward (down) and the two tilts about the
     right axis are clipped where the lowest proxy meets move_margin (NumPy bisection on the
     rigidly moved proxies), -forward (up) runs whole. The explorer's side is +z, so the
-    workspace (the wrist above the slab's mid-plane) does not clip these moves."""
+    workspace (the wrist above the slab's mid-plane) does not clip these moves. With the grid
+    alone the move stops early by at most the grid's error bound (sqrt(3) node spacings)."""
     slab = make_primitive("cuboid", (0.3, 0.3, 0.02))
-    cfg = TouchConfig(explorer_side=(0.0, 0.0, 1.0))
+    cfg = TouchConfig(explorer_side=(0.0, 0.0, 1.0), exact_queries=exact)
     env = TouchEnv([slab], 1, config=cfg, device=device)
     env.set_object_poses(np.eye(4)[None])
     env.reset()
@@ -111,7 +114,10 @@ def test_move_is_clipped_where_numpy_predicts(device, action):
         lo, hi = (mid, hi) if clearance(mid) >= 0 else (lo, mid)
     assert lo > 0.1
     assert alpha <= lo + 1e-4
-    assert alpha == pytest.approx(lo, abs=0.01)
+    if exact:
+        assert alpha == pytest.approx(lo, abs=0.01)
+    else:
+        assert clearance(alpha) <= np.sqrt(3.0) * env.model.sdf.grids[0].spacing + 1e-4
 
 
 def _signed_distance_scene(obj):
@@ -128,16 +134,17 @@ def _to_object_frame(points_world, pose_xyzw):
     return np.einsum("wnj,wjk->wnk", points_world - pose_xyzw[:, None, :3], R)
 
 
-def _check_steps(obj, steps: int, worlds: int, device):
+def _check_steps(obj, steps: int, worlds: int, device, exact: bool):
     """Deepest penetration of any hand proxy (fingers open after each move and bent at each
-    stop) and the largest distance of a recorded contact from the surface, over random steps."""
-    env = TouchEnv([obj], worlds, seed=1, device=device)
+    stop), the least distance of the open hand's proxies after a move, and the largest distance
+    of a recorded contact from the surface, over random steps."""
+    env = TouchEnv([obj], worlds, seed=1, device=device, config=TouchConfig(exact_queries=exact))
     env.reset()
     agent = RandomExplorer(env, seed=1)
     scene = _signed_distance_scene(obj)
     hand = env.model.hand
     s_open = np.broadcast_to(hand.finger_s_min.numpy(), (worlds, 5))
-    deepest, farthest, n_contacts = 0.0, 0.0, 0
+    deepest, closest_open, farthest, n_contacts = 0.0, np.inf, 0.0, 0
     for _ in range(steps):
         prev_count = env.state.contacts.count.numpy().copy()
         restarted = env.state.done.numpy().astype(bool)
@@ -148,6 +155,8 @@ def _check_steps(obj, steps: int, worlds: int, device):
             local = _to_object_frame(pts, pose).reshape(-1, 3).astype(np.float32)
             d = scene.compute_signed_distance(o3d.core.Tensor(local), nsamples=5).numpy()
             deepest = max(deepest, -d.min())
+            if bends is s_open:
+                closest_open = min(closest_open, d.min())
         count, points = env.state.contacts.count.numpy(), env.state.contacts.point.numpy()
         for w in range(worlds):
             new = points[w, 0 if restarted[w] else prev_count[w]:count[w]]
@@ -156,11 +165,14 @@ def _check_steps(obj, steps: int, worlds: int, device):
                 farthest = max(farthest, scene.compute_distance(o3d.core.Tensor(local)).numpy().max())
                 n_contacts += len(new)
     env.close()
-    return deepest, farthest, n_contacts
+    return deepest, closest_open, farthest, n_contacts
 
 
-@pytest.mark.parametrize("name", ["box", "cylinder", "ycb"])
-def test_random_steps_never_penetrate_and_contacts_lie_on_the_surface(device, name):
+@pytest.mark.parametrize("name, exact", [("box", False), ("cylinder", False), ("ycb", False), ("ycb", True)])
+def test_random_steps_never_penetrate_and_contacts_lie_on_the_surface(device, name, exact):
+    """Over 10,048 random steps: no proxy more than 1 mm inside, the open hand never nearer
+    than ``move_margin`` after a move, and every contact within the contact band (1.6 mm) of
+    the surface, in both query modes."""
     if name == "ycb":
         obj = load_mesh(require_shared(YCB_DEV / "035_power_drill.obj"))
     elif name == "box":
@@ -168,10 +180,12 @@ def test_random_steps_never_penetrate_and_contacts_lie_on_the_surface(device, na
     else:
         obj = make_primitive("cylinder", (0.035, 0.14))
     worlds, steps = 64, 157  # 10,048 env steps
-    pen, contact, n = _check_steps(obj, steps, worlds, device)
+    pen, closest_open, contact, n = _check_steps(obj, steps, worlds, device, exact)
+    cfg = TouchConfig()
     assert n > 100
     assert pen <= 0.001
-    assert contact <= 0.002
+    assert closest_open >= cfg.move_margin - 2e-5
+    assert contact <= cfg.contact_tol + cfg.converge_tol + 2e-5
 
 
 def test_same_seed_same_run(device):

@@ -70,32 +70,73 @@ def test_box_matches_analytic_distance(device):
 
 
 @wp.kernel
-def _distance_near_kernel(sdf_data: sdf_kernels.ObjectSDFData, points: wp.array(dtype=wp.vec3), within: float,
+def _distance_near_kernel(sdf_data: sdf_kernels.ObjectSDFData, points: wp.array(dtype=wp.vec3), within: float, exact: bool,
                           out: wp.array(dtype=wp.float32)):
     n = wp.tid()
-    out[n] = sdf_kernels.object_distance_near(sdf_data, 0, points[n], within)
+    out[n] = sdf_kernels.object_distance_near(sdf_data, 0, points[n], within, exact)
 
 
-def test_distance_near_is_the_distance_near_the_surface_and_the_lower_bound_elsewhere(device):
-    """``object_distance_near`` against the box's analytic distance and the two queries it fuses."""
+@wp.kernel
+def _surface_within_kernel(sdf_data: sdf_kernels.ObjectSDFData, points: wp.array(dtype=wp.vec3), radius: float,
+                           out: wp.array(dtype=wp.int32)):
+    n = wp.tid()
+    out[n] = wp.where(sdf_kernels.object_surface_within(sdf_data, 0, points[n], radius), 1, 0)
+
+
+def _trilinear_numpy(grid: sdf.SDFGrid, points: np.ndarray) -> np.ndarray:
+    """NumPy trilinear interpolation of the grid's node values at points inside the grid box."""
+    u = (points - grid.origin) / grid.spacing
+    i = np.clip(np.floor(u).astype(int), 0, np.array(grid.values.shape) - 2)
+    f = u - i
+    out = np.zeros(len(points))
+    for corner in np.ndindex(2, 2, 2):
+        c = np.array(corner)
+        w = np.prod(np.where(c == 1, f, 1.0 - f), axis=1)
+        out += w * grid.values[i[:, 0] + c[0], i[:, 1] + c[1], i[:, 2] + c[2]]
+    return out
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_distance_near_is_the_distance_near_the_surface_and_the_lower_bound_elsewhere(device, exact):
+    """``object_distance_near`` against the box's analytic distance and the queries it fuses:
+    near the surface the exact distance, or without ``exact`` a NumPy trilinear interpolation
+    of the grid; elsewhere the grid's lower bound."""
     size = np.array([0.09, 0.06, 0.12])
     model = sdf.ObjectSDF.build([objects.make_primitive("cuboid", size)], spacing=SPACING, device=device)
     points = np.concatenate(list(_sample_categories(np.random.default_rng(2), size / 2, sdf.DEFAULT_PADDING).values()))
     within = 0.004
     index, wp_points = _wp_inputs(points, device)
     out = wp.empty(len(points), dtype=wp.float32, device=device)
-    wp.launch(_distance_near_kernel, dim=len(points), inputs=[model.data, wp_points, within, out], device=device)
+    wp.launch(_distance_near_kernel, dim=len(points), inputs=[model.data, wp_points, within, exact, out], device=device)
     near = out.numpy()
     lower = sdf_kernels.query_distance_bounds(model.data, index, wp_points)[0].numpy()
-    exact = model.query_distance(0, points)
     close = lower <= within
     assert 1000 < close.sum() < len(points) - 1000
-    np.testing.assert_array_equal(near[close], exact[close])
     np.testing.assert_array_equal(near[~close], lower[~close])
     ref = _box_sdf(points, size / 2)
     assert np.all(near[~close] <= ref[~close] + 1e-6)
-    band = np.abs(ref) < model.band
-    np.testing.assert_allclose(near[band], ref[band], atol=2e-6)
+    if exact:
+        np.testing.assert_array_equal(near[close], model.query_distance(0, points)[close])
+        band = np.abs(ref) < model.band
+        np.testing.assert_allclose(near[band], ref[band], atol=2e-6)
+    else:
+        inside_box = _grid_box_distance(points, model.grids[0]) == 0
+        np.testing.assert_allclose(near[close & inside_box], _trilinear_numpy(model.grids[0], points[close & inside_box]), atol=2e-6)
+        assert np.all(np.abs(near[close] - ref[close]) <= GRID_ERROR + 1e-6)
+
+
+def test_surface_within_matches_the_analytic_distance(device):
+    size = np.array([0.09, 0.06, 0.12])
+    model = sdf.ObjectSDF.build([objects.make_primitive("cuboid", size)], spacing=SPACING, device=device)
+    points = np.concatenate(list(_sample_categories(np.random.default_rng(3), size / 2, sdf.DEFAULT_PADDING).values()))
+    radius = 0.0016
+    _, wp_points = _wp_inputs(points, device)
+    out = wp.empty(len(points), dtype=wp.int32, device=device)
+    wp.launch(_surface_within_kernel, dim=len(points), inputs=[model.data, wp_points, radius, out], device=device)
+    distance = np.abs(_box_sdf(points, size / 2))
+    clear = np.abs(distance - radius) > 1e-6
+    assert 100 < (distance[clear] <= radius).sum() < clear.sum() - 100
+    np.testing.assert_array_equal(out.numpy()[clear].astype(bool), distance[clear] <= radius)
 
 
 def test_sphere_matches_analytic_distance_and_normal(device):

@@ -40,6 +40,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M (and A, the last action, beyond the paper)")
     p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback every C steps of an episode")
     p.add_argument("--max-steps", type=int, default=400, help="episode horizon")
+    p.add_argument("--exact-queries", action="store_true",
+                   help="exact mesh queries near the surface in the simulator (default: the grid alone, faster; docs/sim.md)")
     p.add_argument("--demo-steps", type=int, default=64,
                    help="warm start: steps of grid-search demonstrations per world to clone before PPO (0: none)")
     p.add_argument("--alpha", type=float, default=RewardConfig.alpha, help="touch reward per touching finger")
@@ -102,7 +104,8 @@ def main(argv=None) -> int:
         raise InputError(f"--out {out} is a file: pass a folder for the checkpoints, logs and curve")
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
-    env = TouchEnv(objects, args.worlds, config=TouchConfig(max_steps=args.max_steps), seed=args.seed, device=args.device)
+    config = TouchConfig(max_steps=args.max_steps, exact_queries=args.exact_queries)
+    env = TouchEnv(objects, args.worlds, config=config, seed=args.seed, device=args.device)
     try:
         vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed)
         cfg = train_config(num_steps_per_env=args.steps_per_env)

@@ -1,12 +1,14 @@
 """``warp-touch bench sim``: env-steps per second and memory over world counts and meshes.
 
+Every configuration runs twice, with exact mesh queries near the surface (``TouchConfig``'s
+default) and with the grid alone (``exact_queries=False``, as the training script runs).
 Objects: the demo primitive, a 16k-triangle YCB mesh from ``../shared/assets/ycb_dev`` (when
 present beside the checkout or under ``$WARP_TOUCH_YCB_DEV``), and that mesh decimated to about
 1k triangles, subdivided to 262k and that decimated to about 100k, to show how the cost per
 step depends on the triangle count. Each configuration runs random actions with auto-reset, after a warm-up step
 that compiles the kernels and bakes (or loads) the signed-distance grids.
 
-``steps_per_s`` counts env steps (one touch step of one world each); ``peak_mem_mb`` is the
+``queries`` is "exact" or "grid"; ``steps_per_s`` counts env steps (one touch step of one world each); ``peak_mem_mb`` is the
 process's peak resident memory so far (configurations run in increasing world count per object),
 ``state_mb`` the env's own arrays.
 """
@@ -26,7 +28,7 @@ import trimesh
 import warp as wp
 from tqdm import tqdm
 
-from warp_touch.env import TouchEnv
+from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.explorers import RandomExplorer
 from warp_touch.objects import DEMO_OBJECT, ObjectMesh, load_mesh, load_object
@@ -62,8 +64,8 @@ def _state_mb(env: TouchEnv) -> float:
     return sum(a.capacity for a in arrays) / 2**20
 
 
-def bench_one(obj: ObjectMesh, worlds: int, steps: int, device=None, seed: int = 0) -> dict:
-    env = TouchEnv([obj], worlds, seed=seed, device=device)
+def bench_one(obj: ObjectMesh, worlds: int, steps: int, device=None, seed: int = 0, exact: bool = True) -> dict:
+    env = TouchEnv([obj], worlds, seed=seed, device=device, config=TouchConfig(exact_queries=exact))
     try:
         agent = RandomExplorer(env, seed=seed)
         env.reset()
@@ -78,6 +80,7 @@ def bench_one(obj: ObjectMesh, worlds: int, steps: int, device=None, seed: int =
             "object": obj.name,
             "triangles": int(len(obj.faces)),
             "worlds": worlds,
+            "queries": "exact" if exact else "grid",
             "steps_per_s": worlds * steps / dt,
             "peak_mem_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "state_mb": _state_mb(env),
@@ -104,15 +107,15 @@ def run(args) -> int:
         objects.append(mesh)
         fine = _subdivided(mesh, 100_000)
         extra = [_decimated(mesh, 1000, mesh.name), _decimated(fine, 100_000, mesh.name), fine]
-    configs = [(o, w) for o in objects for w in worlds] + [(o, 256) for o in extra]
+    configs = [(o, w, e) for o in objects for w in worlds for e in (True, False)] + [(o, 256, e) for o in extra for e in (True, False)]
     rows = []
-    for obj, w in tqdm(configs, desc="bench sim", unit="config", file=sys.stderr):
-        rows.append(bench_one(obj, w, args.steps, device=args.device))
+    for obj, w, exact in tqdm(configs, desc="bench sim", unit="config", file=sys.stderr):
+        rows.append(bench_one(obj, w, args.steps, device=args.device, exact=exact))
     if args.json:
         print(json.dumps({"rows": rows}))
     else:
-        print(f"{'object':28s} {'triangles':>9s} {'worlds':>6s} {'steps/s':>10s} {'peak MB':>8s} {'state MB':>8s}")
+        print(f"{'object':28s} {'triangles':>9s} {'worlds':>6s} {'queries':>7s} {'steps/s':>10s} {'peak MB':>8s} {'state MB':>8s}")
         for r in rows:
-            print(f"{r['object']:28s} {r['triangles']:9d} {r['worlds']:6d} {r['steps_per_s']:10.0f} "
+            print(f"{r['object']:28s} {r['triangles']:9d} {r['worlds']:6d} {r['queries']:>7s} {r['steps_per_s']:10.0f} "
                   f"{r['peak_mem_mb']:8.0f} {r['state_mb']:8.1f}")
     return 0

@@ -78,6 +78,15 @@ class TouchConfig:
     """Where the bend search's safe steps are short, it probes ahead by a step in which no proxy
     travels more than this beyond its own safe distance [m], and locates a contact the probe
     finds by regula falsi; a surface thinner than this could be passed over."""
+    exact_queries: bool = True
+    """Exact mesh queries near the surface (True, the default), or the signed-distance grid alone
+    (False), which ``train/train_explorer.py`` uses. With the grid alone the finger bend search
+    takes the grid's trilinear interpolation where a proxy is near contact and checks each
+    firing proxy with an exact query at the stop, and the wrist moves keep the grid's lower bound
+    of every proxy's distance at least ``move_margin``. Measured in ``docs/sim.md``: the grid
+    alone runs about 1.25 times the steps per second; its contacts lie 1.26 to 1.60 mm from the
+    surface (5th percentile to largest) against 1.50 to 1.60 mm, and after a move the open hand
+    is between ``move_margin`` and about 2.7 mm from the surface instead of at ``move_margin``."""
     max_iterations: int = 64
     """Conservative-advancement iterations per sweep (a finger still short of contact then
     stops with reason ``STOP_ITERATIONS``)."""
@@ -348,6 +357,7 @@ class TouchEnv:
         params.probe_travel = cfg.probe_travel
         params.cluster_refine = cfg.cluster_refine
         params.max_iterations = cfg.max_iterations
+        params.exact_queries = int(cfg.exact_queries)
         params.voxel_size = cfg.voxel_size
         params.max_rotation = cfg.max_rotation
         params.max_steps = cfg.max_steps
