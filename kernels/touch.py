@@ -168,6 +168,7 @@ def _sweep_wrist(
     best = alpha_max
     T_start = X_obj_inv * X
     exact = params.exact_queries != 0
+    last_stop = int(0)  # clusters before the one that last shortened the move are checked again
     for k in range(hand.sweep_cluster_radius.shape[0]):
         if best <= 0.0:
             return 0.0
@@ -195,20 +196,21 @@ def _sweep_wrist(
                     else:
                         blocked = mid
                 best = alpha
+                last_stop = k
                 break
             alpha = a
             if alpha >= best:
                 break
-    # A cluster swept before another one stopped the move may not have been checked at the final
-    # pose (its checks are up to sweep_resolution of travel apart): check every cluster there,
-    # bisect one that is too close between the start and there, and repeat (at most 4 rounds,
-    # else the move is dropped).
+    # A cluster swept before another one shortened the move may not have been checked at the final
+    # pose (its checks are up to sweep_resolution of travel apart): check those clusters there,
+    # bisect one that is too close between the start and there, and repeat over every cluster
+    # while that shortens the move (at most 4 rounds, else the move is dropped).
     for _round in range(4):
         if best <= 0.0:
             return 0.0
         T_best = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, best)
         clear = bool(True)
-        for k in range(hand.sweep_cluster_radius.shape[0]):
+        for k in range(last_stop):
             if _cluster_clearance(hand, sdf, obj, T_best, k, params.move_margin, exact) < 0.0:
                 clear = False
                 lo = float(0.0)
@@ -224,6 +226,7 @@ def _sweep_wrist(
                 T_best = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, best)
         if clear:
             return best
+        last_stop = hand.sweep_cluster_radius.shape[0]
     return 0.0
 
 
