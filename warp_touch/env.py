@@ -84,9 +84,10 @@ class TouchConfig:
     takes the grid's trilinear interpolation where a proxy is near contact and checks each
     firing proxy with an exact query at the stop, and the wrist moves keep the grid's lower bound
     of every proxy's distance at least ``move_margin``. Measured in ``docs/sim.md``: the grid
-    alone runs about 1.25 times the steps per second; its contacts lie 1.26 to 1.60 mm from the
-    surface (5th percentile to largest) against 1.50 to 1.60 mm, and after a move the open hand
-    is between ``move_margin`` and about 2.7 mm from the surface instead of at ``move_margin``."""
+    alone runs 1.23 to 1.33 times the steps per second; its contacts lie 1.25 to 1.60 mm from
+    the surface (5th percentile to largest) against 1.50 to 1.60 mm, and after a clipped move the
+    open hand is 1.23 to 1.31 mm (median) and up to 2.0 mm (95th percentile) from the surface
+    against 1.00 to 1.01 mm, never nearer than ``move_margin``."""
     max_iterations: int = 64
     """Conservative-advancement iterations per sweep (a finger still short of contact then
     stops with reason ``STOP_ITERATIONS``)."""
