@@ -30,8 +30,8 @@ Query (``object_distance``):
   largest magnitude. The value jumps by at most the grid error where that switch happens.
 - ``object_distance_bounds`` returns the interval itself (grid only, never the mesh);
   ``object_distance_near`` returns its lower end unless that is within a given distance of the
-  surface, and ``object_distance`` (or, on request, the grid's interpolation) otherwise, from
-  one cell lookup.
+  surface, and ``object_distance`` otherwise, from one cell lookup (or, on request, the grid's
+  interpolation everywhere).
 
 Signs: the grid's are robust (see ``warp_touch.sdf.bake_grid``: normal test, winding number where
 a node breaks the Lipschitz property, winding number throughout for open meshes); the exact
@@ -227,12 +227,15 @@ def object_distance(sdf: ObjectSDFData, obj: int, p: wp.vec3):
 
 @wp.func
 def object_distance_near(sdf: ObjectSDFData, obj: int, p: wp.vec3, exact_within: float, exact: bool):
-    """Where the grid's lower bound is within ``exact_within`` of the surface, ``object_distance``
-    of p (``exact``) or the grid's trilinear interpolation (not ``exact``: within
-    ``GRID_ERROR_FACTOR * h`` of the truth, and exact where the surface is a plane across the
-    cell's neighbourhood); elsewhere that lower bound [m]. The cell is looked up once."""
+    """With ``exact``: ``object_distance`` of p where the grid's lower bound is within
+    ``exact_within`` of the surface, else that lower bound [m]. Without: the grid's trilinear
+    interpolation (plus the distance to the grid box outside it), within ``GRID_ERROR_FACTOR * h``
+    of the truth and exact where the surface is a plane across the cell's neighbourhood. The
+    cell is looked up once."""
     base, si, sj, f, h, e = _grid_cell(sdf, obj, p)
     a, b = _cell_corners(sdf.grid, base, si, sj)
+    if not exact:
+        return _trilinear(a, b, f) + wp.length(e)
     lower, upper = _corner_bounds(a, b, f, h)
     de = wp.length(e)
     if de != 0.0:
@@ -243,7 +246,7 @@ def object_distance_near(sdf: ObjectSDFData, obj: int, p: wp.vec3, exact_within:
     if lower > exact_within:
         return lower
     d = _trilinear(a, b, f)
-    if not exact or wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:
+    if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:
         return d
     dist, _n = _exact_near_surface(sdf, obj, p, d, wp.vec3(0.0), lower, upper)
     return dist

@@ -247,8 +247,9 @@ def _finger_gap(
     bound_at, firing) of finger f at bend s. In the safe step no proxy can reach ``contact_tol``;
     in the bold one no proxy travels more than ``probe_travel`` beyond its own safe distance.
     ``firing[r]`` is the FSR proxy of region r nearest to the surface within the contact band, or
-    -1. Distances within the contact band come from exact mesh queries with ``exact``, from the
-    grid's interpolation without.
+    -1. With ``exact`` a proxy's distance is the grid's lower bound, or an exact mesh query within
+    the contact band; without, the grid's trilinear interpolation (cluster spheres always take
+    the grid's lower bound).
 
     ``bound[j]`` is a lower bound of the distance of the finger's cluster j, valid at bend
     ``bound_at[j]``; it decays by the cluster's reach per radian of bend away from there. A

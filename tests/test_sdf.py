@@ -99,8 +99,8 @@ def _trilinear_numpy(grid: sdf.SDFGrid, points: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("exact", [True, False])
 def test_distance_near_is_the_distance_near_the_surface_and_the_lower_bound_elsewhere(device, exact):
     """``object_distance_near`` against the box's analytic distance and the queries it fuses:
-    near the surface the exact distance, or without ``exact`` a NumPy trilinear interpolation
-    of the grid; elsewhere the grid's lower bound."""
+    with ``exact`` the exact distance near the surface and the grid's lower bound elsewhere;
+    without, a NumPy trilinear interpolation of the grid (plus the distance to the grid box)."""
     size = np.array([0.09, 0.06, 0.12])
     model = sdf.ObjectSDF.build([objects.make_primitive("cuboid", size)], spacing=SPACING, device=device)
     points = np.concatenate(list(_sample_categories(np.random.default_rng(2), size / 2, sdf.DEFAULT_PADDING).values()))
@@ -109,20 +109,25 @@ def test_distance_near_is_the_distance_near_the_surface_and_the_lower_bound_else
     out = wp.empty(len(points), dtype=wp.float32, device=device)
     wp.launch(_distance_near_kernel, dim=len(points), inputs=[model.data, wp_points, within, exact, out], device=device)
     near = out.numpy()
-    lower = sdf_kernels.query_distance_bounds(model.data, index, wp_points)[0].numpy()
-    close = lower <= within
-    assert 1000 < close.sum() < len(points) - 1000
-    np.testing.assert_array_equal(near[~close], lower[~close])
     ref = _box_sdf(points, size / 2)
-    assert np.all(near[~close] <= ref[~close] + 1e-6)
     if exact:
+        lower = sdf_kernels.query_distance_bounds(model.data, index, wp_points)[0].numpy()
+        close = lower <= within
+        assert 1000 < close.sum() < len(points) - 1000
+        np.testing.assert_array_equal(near[~close], lower[~close])
+        assert np.all(near[~close] <= ref[~close] + 1e-6)
         np.testing.assert_array_equal(near[close], model.query_distance(0, points)[close])
         band = np.abs(ref) < model.band
         np.testing.assert_allclose(near[band], ref[band], atol=2e-6)
     else:
-        inside_box = _grid_box_distance(points, model.grids[0]) == 0
-        np.testing.assert_allclose(near[close & inside_box], _trilinear_numpy(model.grids[0], points[close & inside_box]), atol=2e-6)
-        assert np.all(np.abs(near[close] - ref[close]) <= GRID_ERROR + 1e-6)
+        grid = model.grids[0]
+        upper = grid.origin + grid.spacing * (np.array(grid.values.shape) - 1)
+        clamped = np.clip(points, grid.origin, upper)
+        expected = _trilinear_numpy(grid, clamped) + np.linalg.norm(points - clamped, axis=1)
+        np.testing.assert_allclose(near, expected, atol=2e-6)
+        inside_box = _grid_box_distance(points, grid) == 0
+        assert inside_box.sum() > 1000 and (~inside_box).sum() > 100
+        assert np.all(np.abs(near[inside_box] - ref[inside_box]) <= GRID_ERROR + 1e-6)
 
 
 def test_surface_within_matches_the_analytic_distance(device):

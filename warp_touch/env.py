@@ -81,8 +81,8 @@ class TouchConfig:
     exact_queries: bool = True
     """Exact mesh queries near the surface (True, the default), or the signed-distance grid alone
     (False), which ``train/train_explorer.py`` uses. With the grid alone the finger bend search
-    takes the grid's trilinear interpolation where a proxy is near contact and checks each
-    firing proxy with an exact query at the stop, and the wrist moves keep the grid's lower bound
+    takes the grid's trilinear interpolation for the proxies' distances and checks each firing
+    proxy with an exact query at the stop, and the wrist moves keep the grid's lower bound
     of every proxy's distance at least ``move_margin``. Measured in ``docs/sim.md``: the grid
     alone runs 1.23 to 1.33 times the steps per second; its contacts lie 1.25 to 1.60 mm from
     the surface (5th percentile to largest) against 1.50 to 1.60 mm, and after a clipped move the
