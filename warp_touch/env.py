@@ -84,7 +84,7 @@ class TouchConfig:
     takes the grid's trilinear interpolation for the proxies' distances and checks each firing
     proxy with an exact query at the stop, and the wrist moves keep the grid's lower bound
     of every proxy's distance at least ``move_margin``. Measured in ``docs/sim.md``: the grid
-    alone runs 1.23 to 1.33 times the steps per second; its contacts lie 1.25 to 1.60 mm from
+    alone runs 1.33 to 1.43 times the steps per second; its contacts lie 1.25 to 1.60 mm from
     the surface (5th percentile to largest) against 1.50 to 1.60 mm, and after a clipped move the
     open hand is 1.23 to 1.31 mm (median) and up to 2.0 mm (95th percentile) from the surface
     against 1.00 to 1.01 mm, never nearer than ``move_margin``."""
