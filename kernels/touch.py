@@ -141,6 +141,23 @@ def _cluster_clearance(hand: HandData, sdf: ObjectSDFData, obj: int, T: wp.trans
 
 
 @wp.func
+def _bisect_move(
+    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X: wp.transform, delta: wp.vec3, axis: wp.vec3,
+    angle: float, pivot: wp.vec3, k: int, lo: float, hi: float, exact: bool, params: TouchParams,
+) -> float:
+    """The clear end of [lo, hi] (cluster k clear of ``move_margin`` at fraction lo, not at hi)
+    after 8 bisections."""
+    for _bisect in range(8):
+        mid = 0.5 * (lo + hi)
+        T_mid = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, mid)
+        if _cluster_clearance(hand, sdf, obj, T_mid, k, params.move_margin, exact) >= 0.0:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@wp.func
 def _sweep_wrist(
     hand: HandData,
     sdf: ObjectSDFData,
@@ -187,15 +204,7 @@ def _sweep_wrist(
                 hand, sdf, obj, X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, a), k, params.move_margin, exact
             )
             if clearance < 0.0:
-                blocked = a
-                for _bisect in range(8):
-                    mid = 0.5 * (alpha + blocked)
-                    T_mid = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, mid)
-                    if _cluster_clearance(hand, sdf, obj, T_mid, k, params.move_margin, exact) >= 0.0:
-                        alpha = mid
-                    else:
-                        blocked = mid
-                best = alpha
+                best = _bisect_move(hand, sdf, obj, X_obj_inv, X, delta, axis, angle, pivot, k, alpha, a, exact, params)
                 last_stop = k
                 break
             alpha = a
@@ -213,16 +222,7 @@ def _sweep_wrist(
         for k in range(last_stop):
             if _cluster_clearance(hand, sdf, obj, T_best, k, params.move_margin, exact) < 0.0:
                 clear = False
-                lo = float(0.0)
-                hi = best
-                for _bisect in range(8):
-                    mid = 0.5 * (lo + hi)
-                    T_mid = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, mid)
-                    if _cluster_clearance(hand, sdf, obj, T_mid, k, params.move_margin, exact) >= 0.0:
-                        lo = mid
-                    else:
-                        hi = mid
-                best = lo
+                best = _bisect_move(hand, sdf, obj, X_obj_inv, X, delta, axis, angle, pivot, k, 0.0, best, exact, params)
                 T_best = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, best)
         if clear:
             return best

@@ -96,20 +96,26 @@ def _trilinear_numpy(grid: sdf.SDFGrid, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def _box_and_points(device, seed: int):
+    """(half extents, ObjectSDF of a 9 x 6 x 12 cm box, sample points of every category)."""
+    size = np.array([0.09, 0.06, 0.12])
+    model = sdf.ObjectSDF.build([objects.make_primitive("cuboid", size)], spacing=SPACING, device=device)
+    points = np.concatenate(list(_sample_categories(np.random.default_rng(seed), size / 2, sdf.DEFAULT_PADDING).values()))
+    return size / 2, model, points
+
+
 @pytest.mark.parametrize("exact", [True, False])
 def test_distance_near_is_the_distance_near_the_surface_and_the_lower_bound_elsewhere(device, exact):
     """``object_distance_near`` against the box's analytic distance and the queries it fuses:
     with ``exact`` the exact distance near the surface and the grid's lower bound elsewhere;
     without, a NumPy trilinear interpolation of the grid (plus the distance to the grid box)."""
-    size = np.array([0.09, 0.06, 0.12])
-    model = sdf.ObjectSDF.build([objects.make_primitive("cuboid", size)], spacing=SPACING, device=device)
-    points = np.concatenate(list(_sample_categories(np.random.default_rng(2), size / 2, sdf.DEFAULT_PADDING).values()))
+    half, model, points = _box_and_points(device, seed=2)
     within = 0.004
     index, wp_points = _wp_inputs(points, device)
     out = wp.empty(len(points), dtype=wp.float32, device=device)
     wp.launch(_distance_near_kernel, dim=len(points), inputs=[model.data, wp_points, within, exact, out], device=device)
     near = out.numpy()
-    ref = _box_sdf(points, size / 2)
+    ref = _box_sdf(points, half)
     if exact:
         lower = sdf_kernels.query_distance_bounds(model.data, index, wp_points)[0].numpy()
         close = lower <= within
@@ -131,14 +137,12 @@ def test_distance_near_is_the_distance_near_the_surface_and_the_lower_bound_else
 
 
 def test_surface_within_matches_the_analytic_distance(device):
-    size = np.array([0.09, 0.06, 0.12])
-    model = sdf.ObjectSDF.build([objects.make_primitive("cuboid", size)], spacing=SPACING, device=device)
-    points = np.concatenate(list(_sample_categories(np.random.default_rng(3), size / 2, sdf.DEFAULT_PADDING).values()))
+    half, model, points = _box_and_points(device, seed=3)
     radius = 0.0016
     _, wp_points = _wp_inputs(points, device)
     out = wp.empty(len(points), dtype=wp.int32, device=device)
     wp.launch(_surface_within_kernel, dim=len(points), inputs=[model.data, wp_points, radius, out], device=device)
-    distance = np.abs(_box_sdf(points, size / 2))
+    distance = np.abs(_box_sdf(points, half))
     clear = np.abs(distance - radius) > 1e-6
     assert 100 < (distance[clear] <= radius).sum() < clear.sum() - 100
     np.testing.assert_array_equal(out.numpy()[clear].astype(bool), distance[clear] <= radius)
