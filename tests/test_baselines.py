@@ -3,16 +3,16 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from conftest import YCB_DEV, require_shared
+from conftest import CONCAVE_MESHES, concave_mesh
 from warp_touch.errors import InputError
 from warp_touch.metrics import add, sample_surface
 from warp_touch.pose import baselines, synthetic
 
 
-@pytest.fixture(scope="module")
-def drill():
+@pytest.fixture(scope="module", params=CONCAVE_MESHES)
+def drill(request):
     o3d.utility.set_max_threads(1)
-    return trimesh.load(require_shared(YCB_DEV / "035_power_drill.obj"), force="mesh")
+    return concave_mesh(request.param).to_trimesh()
 
 
 def _pose(seed):

@@ -7,11 +7,11 @@ import pytest
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from conftest import YCB_DEV, require_shared
+from conftest import CONCAVE_MESHES, concave_mesh
 from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.explorers import GridExplorer, RandomExplorer
-from warp_touch.objects import load_mesh, make_primitive
+from warp_touch.objects import make_primitive
 
 
 def _palm_down_pose(hand, height: float) -> np.ndarray:
@@ -168,13 +168,13 @@ def _check_steps(obj, steps: int, worlds: int, device, exact: bool):
     return deepest, closest_open, farthest, n_contacts
 
 
-@pytest.mark.parametrize("name, exact", [("box", False), ("cylinder", False), ("ycb", False), ("ycb", True)])
+@pytest.mark.parametrize("name, exact", [("box", False), ("cylinder", False)] + [(m, e) for m in CONCAVE_MESHES for e in (False, True)])
 def test_random_steps_never_penetrate_and_contacts_lie_on_the_surface(device, name, exact):
     """Over 10,048 random steps: no proxy more than 1 mm inside, the open hand never nearer
     than ``move_margin`` after a move, and every contact within the contact band (1.6 mm) of
     the surface, in both query modes."""
-    if name == "ycb":
-        obj = load_mesh(require_shared(YCB_DEV / "035_power_drill.obj"))
+    if name in CONCAVE_MESHES:
+        obj = concave_mesh(name)
     elif name == "box":
         obj = make_primitive("cuboid", (0.08, 0.12, 0.16))
     else:

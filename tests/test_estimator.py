@@ -7,7 +7,7 @@ import trimesh
 import warp as wp
 from scipy.spatial.transform import Rotation
 
-from conftest import YCB_DEV, require_shared
+from conftest import CONCAVE_MESHES, concave_mesh
 from warp_touch.cli import main
 from warp_touch.errors import InputError
 from warp_touch.io import write_run
@@ -114,9 +114,9 @@ def _visible_cloud(vertices, faces, pose, n, rng):
     return world[pick], normals[pick]
 
 
-@pytest.mark.parametrize("name, weight_depth", [("035_power_drill", 0.0), ("011_banana", 0.0), ("035_power_drill", 0.1)])
+@pytest.mark.parametrize("name, weight_depth", [("tool", 0.0), ("tool", 0.1), ("035_power_drill", 0.0), ("011_banana", 0.0), ("035_power_drill", 0.1)])
 def test_noise_free_cloud_is_recovered_below_1mm(device, name, weight_depth):
-    mesh = trimesh.load(require_shared(YCB_DEV / f"{name}.obj"), force="mesh")
+    mesh = concave_mesh(name)
     rng = np.random.default_rng(7)
     pose = np.eye(4)
     pose[:3, :3] = Rotation.random(random_state=rng).as_matrix()
@@ -132,9 +132,10 @@ def test_noise_free_cloud_is_recovered_below_1mm(device, name, weight_depth):
     assert result.ranked[0][1] == result.score and all(a[1] >= b[1] for a, b in zip(result.ranked, result.ranked[1:]))
 
 
-def test_contact_offset_is_taken_off_the_contacts(device):
+@pytest.mark.parametrize("name", CONCAVE_MESHES)
+def test_contact_offset_is_taken_off_the_contacts(device, name):
     # contacts sensed 2 mm in front of the surface, as a sensor under a skin reports them
-    mesh = trimesh.load(require_shared(YCB_DEV / "035_power_drill.obj"), force="mesh")
+    mesh = concave_mesh(name)
     rng = np.random.default_rng(3)
     pose = np.eye(4)
     pose[:3, :3] = Rotation.random(random_state=rng).as_matrix()

@@ -169,8 +169,12 @@ def test_open_mesh_loads_with_warning(tmp_path):
 
 
 def test_ycb_folder_layouts_and_object_resolution(tmp_path, monkeypatch):
-    flat = objects.load_ycb_folder(require_shared(YCB_DEV))
-    assert "003_cracker_box" in flat and len(flat) == 7
+    flat_root = tmp_path / "flat"  # the layout of ../shared/assets/ycb_dev: one ID.obj per object
+    flat_root.mkdir()
+    for key, size in (("003_cracker_box", (0.06, 0.16, 0.21)), ("011_banana", (0.04, 0.18, 0.04))):
+        _box(size).export(flat_root / f"{key}.obj")
+    flat = objects.load_ycb_folder(flat_root)
+    assert set(flat) == {"003_cracker_box", "011_banana"}
     std = tmp_path / "ycb"
     (std / "077_rubiks_cube" / "google_16k").mkdir(parents=True)
     _box((0.057, 0.057, 0.057)).export(std / "077_rubiks_cube" / "google_16k" / "textured.obj")
@@ -178,7 +182,7 @@ def test_ycb_folder_layouts_and_object_resolution(tmp_path, monkeypatch):
     cube = objects.load_object("rubiks_cube", ycb_root=std)
     assert cube.name == "077_rubiks_cube"
     np.testing.assert_allclose(cube.extent, 0.057, atol=1e-9)
-    monkeypatch.setenv(objects.YCB_ENV, str(YCB_DEV))
+    monkeypatch.setenv(objects.YCB_ENV, str(flat_root))
     for key in ("003_cracker_box", "003", "cracker_box"):
         assert objects.load_object(key).name == "003_cracker_box"
     assert objects.load_object(str(flat["011_banana"])).name == "011_banana"
@@ -207,3 +211,29 @@ def test_run_list_prints_every_primitive(capsys):
     for name, spec in objects.PRIMITIVES.items():
         assert name in out and spec.kind in out
     assert "demo default" in out
+
+
+def test_generated_tool_is_a_closed_concave_solid():
+    """The generated tool against trimesh: watertight, outward, centred on its volume centroid,
+    with concave creases and a fin 4 mm thick (rays across it travel 4 mm inside)."""
+    from warp_touch.shapes import tool_shape
+
+    tool = tool_shape()
+    tm = trimesh.Trimesh(tool.vertices, tool.faces, process=False)
+    assert tm.is_watertight and tm.is_winding_consistent and tm.volume > 0
+    np.testing.assert_allclose(tm.center_mass, 0.0, atol=1e-9)
+    assert tool.volume == pytest.approx(tm.volume, rel=1e-9)
+    assert (~tm.face_adjacency_convex).sum() > 50
+    assert objects.MIN_EXTENT < tool.extent.max() < 0.25
+    np.testing.assert_array_equal(tool_shape().vertices, tool.vertices)  # deterministic
+    # the fin: rays along y on a 1 mm grid; a few hundred cross the solid on a chord of exactly 4 mm
+    lo, hi = tool.bounds
+    x, z = np.meshgrid(np.arange(lo[0], hi[0], 0.001), np.arange(lo[2], hi[2], 0.001), indexing="ij")
+    origins = np.stack([x.ravel(), np.full(x.size, lo[1] - 0.01), z.ravel()], axis=1)
+    hits, ray, _ = tm.ray.intersects_location(origins, np.tile([0.0, 1.0, 0.0], (len(origins), 1)))
+    chords = []
+    for r in np.unique(ray):
+        y = np.sort(hits[ray == r, 1])
+        if len(y) == 2:
+            chords.append(y[1] - y[0])
+    assert np.sum(np.abs(np.array(chords) - 0.004) < 1e-6) > 100

@@ -3,7 +3,7 @@ import open3d as o3d
 import pytest
 import trimesh
 import warp as wp
-from conftest import YCB_DEV, require_shared
+from conftest import CONCAVE_MESHES, concave_mesh
 
 from warp_touch import objects, sdf
 from warp_touch.kernels import sdf as sdf_kernels
@@ -214,8 +214,9 @@ def _brute_force_distance(mesh, points):
     return out
 
 
-def test_ycb_mesh_matches_reference_near_surface(device):
-    mesh = objects.load_mesh(require_shared(YCB_DEV) / "035_power_drill.obj")
+@pytest.mark.parametrize("name", CONCAVE_MESHES)
+def test_concave_mesh_matches_reference_near_surface(device, name):
+    mesh = concave_mesh(name)
     model = sdf.ObjectSDF.build([mesh], device=device)
     tm = mesh.to_trimesh()
     rng = np.random.default_rng(4)
@@ -236,11 +237,11 @@ def test_ycb_mesh_matches_reference_near_surface(device):
     np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-4)
 
 
-@pytest.mark.parametrize("name", ["box", "035_power_drill"])
+@pytest.mark.parametrize("name", ["box"] + CONCAVE_MESHES)
 def test_baked_signs_match_winding_number(name, device):
-    """The fast normal test gets some node signs wrong on both meshes; the Lipschitz repair must
-    leave exactly the winding number's signs."""
-    mesh = objects.load_object(name, ycb_root=require_shared(YCB_DEV))
+    """The fast normal test gets some node signs wrong on every one of these meshes; the
+    Lipschitz repair must leave exactly the winding number's signs."""
+    mesh = objects.load_object(name) if name == "box" else concave_mesh(name)
     wp_mesh = sdf.make_wp_mesh(mesh, device)
     origin, step, dims = sdf.grid_layout(mesh, 0.004)
     axes = [origin[a] + step * np.arange(dims[a]) for a in range(3)]
@@ -348,10 +349,11 @@ def test_grid_layout_pads_and_caps_node_count():
     assert dims.max() <= sdf.MAX_NODES_PER_AXIS and spacing > 0.002
 
 
-def test_exact_sign_near_concave_features_agrees_with_containment(device):
-    """Points near the drill's concave edges get the sign of Open3D's independent ray-casting
+@pytest.mark.parametrize("name", CONCAVE_MESHES)
+def test_exact_sign_near_concave_features_agrees_with_containment(device, name):
+    """Points near a mesh's concave edges get the sign of Open3D's independent ray-casting
     occupancy (a vote of 7 rays); the angle-weighted normal test alone flips some there."""
-    mesh = objects.load_mesh(require_shared(YCB_DEV / "035_power_drill.obj"))
+    mesh = concave_mesh(name)
     tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     rng = np.random.default_rng(11)
     concave = tm.face_adjacency_edges[~tm.face_adjacency_convex]
@@ -360,9 +362,9 @@ def test_exact_sign_near_concave_features_agrees_with_containment(device):
     direction = rng.normal(size=mid.shape)
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     pts = mid + rng.uniform(0.0005, 0.003, (len(mid), 1)) * direction
-    # and around two places where the simulator once recorded such a flipped sign
-    for centre in ([-0.0626, -0.0208, -0.0704], [-0.0615, -0.0240, 0.0588]):
-        pts = np.concatenate([pts, centre + rng.uniform(-0.006, 0.006, (2000, 3))])
+    if name == "035_power_drill":  # and around two places where the simulator once recorded such a flipped sign
+        for centre in ([-0.0626, -0.0208, -0.0704], [-0.0615, -0.0240, 0.0588]):
+            pts = np.concatenate([pts, centre + rng.uniform(-0.006, 0.006, (2000, 3))])
     pts = pts.astype(np.float32)
     grid = sdf.ObjectSDF.build([mesh], band=0.0025, device=device)
     d = grid.query_distance(np.zeros(len(pts), dtype=np.int32), pts)

@@ -3,7 +3,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from conftest import YCB_DEV, require_shared
+from conftest import CONCAVE_MESHES, concave_mesh
 from warp_touch import io
 from warp_touch.errors import InputError
 from warp_touch.pose import synthetic
@@ -16,9 +16,9 @@ def sphere():
     return trimesh.creation.icosphere(subdivisions=5, radius=RADIUS)
 
 
-@pytest.fixture(scope="module")
-def drill():
-    return trimesh.load(require_shared(YCB_DEV / "035_power_drill.obj"), force="mesh")
+@pytest.fixture(scope="module", params=CONCAVE_MESHES)
+def drill(request):
+    return concave_mesh(request.param).to_trimesh()
 
 
 def _world(mesh, pose):
@@ -147,11 +147,10 @@ def test_only_the_reachable_side_is_touched(monkeypatch, drill, density):
     assert len(counts) == synthetic.PATCHES[density] and counts.max() <= 6
     assert np.count_nonzero(counts) >= 0.8 * synthetic.PATCHES[density]
     # free space: outside the object, 2 mm or more from the surface, on the explorer's side
-    free_closest, free_normals = _closest(v, drill.faces, clean.free_space)
-    gap = clean.free_space - free_closest
+    free_closest, _ = _closest(v, drill.faces, clean.free_space)
     assert len(clean.free_space) >= synthetic.PATCHES[density]
-    assert np.all(np.linalg.norm(gap, axis=1) >= synthetic.FREE_MARGIN - 1e-5)
-    assert np.all(np.einsum("ij,ij->i", gap, free_normals) > 0.0)
+    assert np.all(np.linalg.norm(clean.free_space - free_closest, axis=1) >= synthetic.FREE_MARGIN - 1e-5)
+    assert not trimesh.Trimesh(v, drill.faces, process=False).contains(clean.free_space).any()
 
 
 def test_dense_cloud_covers_more_than_sparse(drill):
@@ -161,8 +160,8 @@ def test_dense_cloud_covers_more_than_sparse(drill):
     np.testing.assert_allclose(sparse.viewpoint_origin, synthetic.WORKSPACE_CENTRE + 0.3 * synthetic.EXPLORER_SIDE)
 
 
-def test_local_patches_surround_one_reachable_anchor(drill):
-    big = trimesh.load(require_shared(YCB_DEV / "003_cracker_box.obj"), force="mesh")
+def test_local_patches_surround_one_reachable_anchor():
+    big = trimesh.creation.box(extents=(0.06, 0.16, 0.21))  # the size of a cereal box
     spans = {}
     for density in ("local", "dense"):
         cloud = synthetic.make_cloud(big.vertices, big.faces, density, seed=8)

@@ -1,4 +1,4 @@
-"""The ``warp-touch`` command line (contract in DESIGN.md: keep it stable, extend compatibly).
+"""The ``warp-touch`` command line (its contract is docs/cli.md: keep it stable, extend it compatibly).
 
 Each sub-command is defined here and implemented by a ``run(args)`` function in its module,
 imported only when the command runs so that ``--help`` stays fast. Exit codes: 0 success,

@@ -20,7 +20,7 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None) -> d
     """Estimate the pose of ``obj`` from ``run`` (with the run's free space) and score it against
     the run's true pose.
 
-    Returns a row: object, contacts, steps, iou (coverage, DESIGN.md), voxel_iou, add_s_m,
+    Returns a row: object, contacts, steps, iou (coverage, docs/cli.md), voxel_iou, add_s_m,
     auc_add_s, add_m, pose_s (seconds of the estimate) and pose (4x4 list); the pose metrics are
     None when the run has too few contacts for an estimate (the reason is in ``error``).
     """

@@ -1,6 +1,6 @@
 """Run files (.npz), point clouds with normals (.ply) and atomic writes.
 
-The ``.npz`` exploration run of DESIGN.md:
+The ``.npz`` exploration run (every key, dtype, shape and unit: docs/formats.md):
 
 - ``points`` (N, 3) float32, world frame, metres; ``normals`` (N, 3) float32 unit;
   ``step`` (N,) int32; ``finger`` (N,) int8; ``region`` (N,) int8
@@ -207,7 +207,7 @@ def _validated(run: RunData) -> RunData:
 
 
 def write_run(path, run: RunData) -> Path:
-    """Validate ``run`` and write it as the DESIGN.md ``.npz`` run file, atomically."""
+    """Validate ``run`` and write it as a ``.npz`` run file (docs/formats.md), atomically."""
     run = _validated(run)
     try:
         meta = json.dumps(run.meta)
@@ -269,7 +269,7 @@ def _meta(data: dict, path: Path) -> dict:
 
 
 def read_run(path) -> RunData:
-    """Read and validate a DESIGN.md ``.npz`` run file; InputError (one line) on any problem."""
+    """Read and validate a ``.npz`` run file (docs/formats.md); InputError (one line) on any problem."""
     path = Path(path)
     data = _load_npz(path)
     missing = [k for k in REQUIRED_RUN_KEYS if k not in data]

@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 from warp_touch.errors import InputError
 
 MODEL_POINTS = 2000
-"""Number of uniform surface samples for ADD and ADD-S (DESIGN.md)."""
+"""Number of uniform surface samples for ADD and ADD-S (fixed seed)."""
 
 AUC_MAX_THRESHOLD = 0.1
 """Largest ADD-S threshold of the AUC curve, metres."""

@@ -1,6 +1,6 @@
 """``warp-touch estimate-pose RUN --mesh PATH [--scale S] [--seed S] [--contact-offset M] [--json] [--out POSE.json] [--plot PNG]``.
 
-Reads a run file (``.npz``, DESIGN.md's format) or a ``.ply`` with normals, estimates the
+Reads a run file (``.npz``, docs/formats.md) or a ``.ply`` with normals, estimates the
 object's pose with ``warp_touch.pose.estimate`` (using the file's viewpoint origin, free space
 and contact offset when it has them; ``--contact-offset`` overrides the offset) and reports it. With ``--json`` it prints exactly one JSON object
 ``{"pose": [[4x4]], "score", "time_s", "add_s_m", "auc_add_s", "add_m"}``; the metrics are null
