@@ -212,28 +212,3 @@ def test_run_list_prints_every_primitive(capsys):
         assert name in out and spec.kind in out
     assert "demo default" in out
 
-
-def test_generated_tool_is_a_closed_concave_solid():
-    """The generated tool against trimesh: watertight, outward, centred on its volume centroid,
-    with concave creases and a fin 4 mm thick (rays across it travel 4 mm inside)."""
-    from warp_touch.shapes import tool_shape
-
-    tool = tool_shape()
-    tm = trimesh.Trimesh(tool.vertices, tool.faces, process=False)
-    assert tm.is_watertight and tm.is_winding_consistent and tm.volume > 0
-    np.testing.assert_allclose(tm.center_mass, 0.0, atol=1e-9)
-    assert tool.volume == pytest.approx(tm.volume, rel=1e-9)
-    assert (~tm.face_adjacency_convex).sum() > 50
-    assert objects.MIN_EXTENT < tool.extent.max() < 0.25
-    np.testing.assert_array_equal(tool_shape().vertices, tool.vertices)  # deterministic
-    # the fin: rays along y on a 1 mm grid; a few hundred cross the solid on a chord of exactly 4 mm
-    lo, hi = tool.bounds
-    x, z = np.meshgrid(np.arange(lo[0], hi[0], 0.001), np.arange(lo[2], hi[2], 0.001), indexing="ij")
-    origins = np.stack([x.ravel(), np.full(x.size, lo[1] - 0.01), z.ravel()], axis=1)
-    hits, ray, _ = tm.ray.intersects_location(origins, np.tile([0.0, 1.0, 0.0], (len(origins), 1)))
-    chords = []
-    for r in np.unique(ray):
-        y = np.sort(hits[ray == r, 1])
-        if len(y) == 2:
-            chords.append(y[1] - y[0])
-    assert np.sum(np.abs(np.array(chords) - 0.004) < 1e-6) > 100

@@ -271,6 +271,10 @@ def test_training_objects_add_seeded_random_primitives():
         assert lo - 1e-6 <= o.extent.min() and o.extent.max() <= hi + 1e-6
     with pytest.raises(InputError, match="no training objects"):
         train.training_objects("", 0, seed=0)
+    shapes = train.training_objects("", 2, seed=4, generated_shapes=3)
+    assert [o.name for o in shapes[:2]] == [o.name for o in b[:2]] and len(shapes) == 5
+    assert all(o.source.startswith("generated:") for o in shapes[2:])
+    assert [o.name for o in train.training_objects("", 2, seed=4, generated_shapes=3)] == [o.name for o in shapes]
 
 
 def test_train_script_rejects_bad_variants(tmp_path):

@@ -33,6 +33,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--objects", default=DEFAULT_OBJECTS, help="comma-separated training objects (primitive names or mesh paths)")
     p.add_argument("--random-primitives", type=int_at_least(0), default=0, metavar="N",
                    help="add N random primitives (cuboids, cylinders, spheres, seeded by --seed) to the objects")
+    p.add_argument("--generated-shapes", type=int_at_least(0), default=0, metavar="N",
+                   help="add N generated shapes (unions, handles, notches, deformed; warp_touch.shapes, seeded by --seed)")
     p.add_argument("--worlds", type=int, default=64)
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per PPO iteration")
@@ -68,16 +70,19 @@ def _plot(curve: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
-def training_objects(names: str, random_primitives: int, seed: int) -> list:
+def training_objects(names: str, random_primitives: int, seed: int, generated_shapes: int = 0) -> list:
     """The objects named in the comma-separated ``names`` (primitive names, mesh paths or YCB ids,
-    see ``load_object``), then ``random_primitives`` random primitives drawn with ``seed``."""
+    see ``load_object``), then ``random_primitives`` random primitives and ``generated_shapes``
+    generated shapes (``warp_touch.shapes.random_shape``), both drawn with ``seed``."""
     from warp_touch.objects import load_object, random_primitive
+    from warp_touch.shapes import random_shape
 
     objects = [load_object(name.strip()) for name in names.split(",") if name.strip()]
     rng = np.random.default_rng(seed)
     objects += [random_primitive(rng) for _ in range(random_primitives)]
+    objects += [random_shape(rng) for _ in range(generated_shapes)]
     if not objects:
-        raise InputError("no training objects: pass --objects or --random-primitives N")
+        raise InputError("no training objects: pass --objects, --random-primitives N or --generated-shapes N")
     return objects
 
 
@@ -98,7 +103,7 @@ def main(argv=None) -> int:
                               gamma=args.gamma)
     except ValueError as e:
         raise InputError(str(e)) from None
-    objects = training_objects(args.objects, args.random_primitives, args.seed)
+    objects = training_objects(args.objects, args.random_primitives, args.seed, args.generated_shapes)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} is a file: pass a folder for the checkpoints, logs and curve")
