@@ -263,7 +263,10 @@ def test_batched_worlds_match_one_grasp_at_a_time():
     assert eps.shape == (5,) and eps.dtype == np.float64
     for w, (p, n) in enumerate(grasps):
         one = grasp.grasp_epsilon(p + centers[w], n, centers[w], radii[w], mu=0.5)[0]
-        assert eps[w] == one
+        # the contacts reach Qhull in another order, so its joggle differs (about 1e-11)
+        assert eps[w] == pytest.approx(one, rel=1e-9, abs=1e-12)
+    again = grasp.grasp_epsilon(points[order], normals[order], centers, radii, world[order], mu=0.5)
+    np.testing.assert_array_equal(eps, again)   # the same input gives the same epsilon
     assert eps[1] == 0.0 and eps[4] == 0.0   # a single contact, and a world without contacts
     assert grasp.force_closure(eps).tolist() == (eps > 0.0).tolist()
 

@@ -28,7 +28,7 @@ Qhull call per grasp is the cost, ``docs/grasp.md`` has the measured figure).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial import ConvexHull
 
 from warp_touch.errors import InputError
 
@@ -123,11 +123,9 @@ def wrench_epsilon(wrenches) -> float:
     s = np.linalg.svd(centred, compute_uv=False)
     if s[-1] <= HULL_TOLERANCE * max(1.0, s[0]):
         return 0.0
-    try:
-        hull = ConvexHull(w)
-    except QhullError:
-        # full rank by the singular values yet too thin for Qhull's precision: joggle the input
-        hull = ConvexHull(w, qhull_options="QJ")
+    # joggled input (perturbed by about 1e-11 of the wrenches' size): simplicial facets, no
+    # precision errors on the many coplanar edge wrenches, faster than Qhull's facet merging
+    hull = ConvexHull(w, qhull_options="QJ")
     # facet equations: unit outward normal a and offset b, a . x + b <= 0 inside; the origin's
     # distance to a facet's plane is -b, negative when the origin lies outside that facet
     distance = -hull.equations[:, 6].max()

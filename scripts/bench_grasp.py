@@ -1,0 +1,51 @@
+"""Cost of the Ferrari-Canny epsilon (warp_touch.grasp) against the number of contacts.
+
+Random grasps of a 4 cm sphere (seeded), 8-edge cones, mu = 0.5: median milliseconds per grasp
+of ``grasp_epsilon`` over a batch of worlds, the hull's facet count, and, on the same wrenches in
+the same run, Qhull with its default facet merging against the joggled input ``grasp`` uses.
+
+    .venv/bin/python scripts/bench_grasp.py [--worlds 16] [--contacts 2,4,8,12,16,24]
+"""
+
+import argparse
+import time
+
+import numpy as np
+from scipy.spatial import ConvexHull
+
+from warp_touch import grasp
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--worlds", type=int, default=16, help="grasps per contact count")
+    parser.add_argument("--contacts", default="2,4,8,12,16,24", help="comma-separated contacts per grasp")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    rng = np.random.default_rng(args.seed)
+    print("contacts  ms/grasp  force-closure  facets  ms Qhull default  ms Qhull QJ")
+    for k in (int(c) for c in args.contacts.split(",")):
+        normals = rng.normal(size=(args.worlds * k, 3))
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        points = 0.04 * normals
+        world = np.repeat(np.arange(args.worlds), k)
+        start = time.perf_counter()
+        eps = grasp.grasp_epsilon(points, normals, np.zeros(3), 0.04, world, args.worlds)
+        per_grasp = (time.perf_counter() - start) / args.worlds * 1e3
+        wrenches = grasp.contact_wrenches(points, normals, np.zeros(3), 0.04).reshape(args.worlds, -1, 6)
+        default, joggled, facets = [], [], []
+        for w in wrenches:
+            if np.linalg.matrix_rank(w - w.mean(axis=0)) < 6:   # flat: grasp returns 0 without Qhull
+                continue
+            start = time.perf_counter()
+            ConvexHull(w)
+            default.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            facets.append(len(ConvexHull(w, qhull_options="QJ").equations))
+            joggled.append(time.perf_counter() - start)
+        print(f"{k:8d}  {per_grasp:8.2f}  {np.mean(eps > 0):13.2f}  {np.median(facets) if facets else 0:6.0f}"
+              f"  {np.median(default) * 1e3 if default else 0:15.2f}  {np.median(joggled) * 1e3 if joggled else 0:11.2f}")
+
+
+if __name__ == "__main__":
+    main()
