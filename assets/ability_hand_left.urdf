@@ -101,6 +101,30 @@
       <geometry><box size="0.015 0.052 0.011"/></geometry>
     </collision>
   </link>
+  <link name="palm_fsr0"/>
+  <joint name="palm_fsr0" type="fixed">
+    <parent link="base"/>
+    <child link="palm_fsr0"/>
+    <origin xyz="-0.017203384 0.016734075 0.027036223" rpy="6.6613381e-16 -1.4029877 -1.3366631"/>
+  </joint>
+  <link name="palm_fsr1"/>
+  <joint name="palm_fsr1" type="fixed">
+    <parent link="base"/>
+    <child link="palm_fsr1"/>
+    <origin xyz="0.01568458 0.017184612 0.027036223" rpy="0 -1.4642289 -1.8575139"/>
+  </joint>
+  <link name="palm_fsr2"/>
+  <joint name="palm_fsr2" type="fixed">
+    <parent link="base"/>
+    <child link="palm_fsr2"/>
+    <origin xyz="-0.017203384 0.0054408076 0.078103656" rpy="-2.220446e-16 -1.3180421 -1.5556636"/>
+  </joint>
+  <link name="palm_fsr3"/>
+  <joint name="palm_fsr3" type="fixed">
+    <parent link="base"/>
+    <child link="palm_fsr3"/>
+    <origin xyz="0.01568458 0.0059385307 0.078103656" rpy="-2.220446e-16 -1.3180421 -1.5556636"/>
+  </joint>
   <link name="thumb_L1">
     <collision name="thumb_L1_box0">
       <origin xyz="0.0021958611 0.0054228901 0.0041637608" rpy="1.745861 0.50898129 -0.12674867"/>

@@ -4,7 +4,8 @@ The kinematic numbers below (joint origins, axes, limits, mimic multiplier, fing
 and FSR frames) are the measured dimensions of PSYONIC's published URDFs (MIT licence),
 written out here as tables; the right reference spells the last FSR's ``rpy`` as ``rrpy``,
 we use the orientation the left reference gives it (the thumb-tip sensor's outward axis).
-The collision geometry is our own: each link's reference convex hull (STL) is measured with
+The holding (left) hand gets four palm FSR frames of our own on the palm hull's front face
+(``palm_fsrs``). The collision geometry is our own: each link's reference convex hull (STL) is measured with
 trimesh and replaced by boxes on a grid of cells in the hull's principal frame (slabs along its
 longest axis times layers along its thinnest), each box the extent of the hull's part in its
 cell, so that the union of the boxes encloses the hull (``fit_boxes``). The generated files
@@ -114,6 +115,10 @@ FINGER_HULLS = {
 }
 # Boxes per link: (slabs along the hull's principal axis, layers along its thinnest axis).
 CELLS = {"base": (6, 4), "L1": (5, 3), "L2": (5, 3), "thumb_L1": (4, 3), "thumb_L2": (6, 3)}
+# The holding hand's four palm FSRs (links palm_fsr0..3 fixed to the base): on the palm hull's
+# front face, the hull facets whose outward normal is within 30 degrees of the palm normal +y.
+PALM_FSR_SIDES = ("left",)
+PALM_FRONT_COS = float(np.cos(np.radians(30.0)))
 
 
 def _matrix(xyz, rpy) -> np.ndarray:
@@ -168,6 +173,39 @@ def fit_boxes(
     return boxes
 
 
+def palm_fsrs(mesh: trimesh.Trimesh) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The four palm FSR frames on the palm hull's front face.
+
+    The front face is the hull's facets whose outward normal is within 30 degrees of the palm
+    normal (+y); the FSRs sit at the centres of the four quadrants of its extent in x and z
+    (order: proximal -x, proximal +x, distal -x, distal +x), on the hull's surface (where a ray
+    along -y enters it), with +z the outward normal of the facet there (the convention of the
+    fingertip FSRs) and +x the finger direction (+z of the wrist) in the facet's plane.
+
+    Args:
+        mesh: the palm hull in the wrist frame (metres).
+
+    Returns:
+        list of 4 (xyz (3,), rpy (3,)) in the wrist frame, metres and radians.
+    """
+    hull = ConvexHull(mesh.vertices)
+    a, b = hull.equations[:, :3], hull.equations[:, 3]
+    corners = hull.points[np.unique(hull.simplices[a[:, 1] > PALM_FRONT_COS])]
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    facing = a[:, 1] > 1e-9
+    frames = []
+    for z in (0.75 * lo[2] + 0.25 * hi[2], 0.25 * lo[2] + 0.75 * hi[2]):
+        for x in (0.75 * lo[0] + 0.25 * hi[0], 0.25 * lo[0] + 0.75 * hi[0]):
+            # the ray's entry point: the lowest y over the facets that face +y (the hull is convex)
+            y = (-b[facing] - a[facing, 0] * x - a[facing, 2] * z) / a[facing, 1]
+            normal = a[facing][np.argmin(y)]
+            along = np.array([0.0, 0.0, 1.0]) - normal[2] * normal
+            along /= np.linalg.norm(along)
+            rot = np.column_stack([along, np.cross(normal, along), normal])
+            frames.append((np.array([x, y.min(), z]), Rotation.from_matrix(rot).as_euler("xyz")))
+    return frames
+
+
 def _fmt(values) -> str:
     return " ".join(f"{v:.8g}" for v in values)
 
@@ -207,11 +245,14 @@ def hand_urdf(side: str, reference: Path) -> str:
     cfg = SIDES[side]
     models = reference / "models"
 
-    def boxes(hull, cells):
+    def load(hull):
         filename, xyz, rpy = hull
         mesh = trimesh.load(models / filename)
         mesh.apply_transform(_matrix(xyz, rpy))
-        return fit_boxes(mesh, *cells)
+        return mesh
+
+    def boxes(hull, cells):
+        return fit_boxes(load(hull), *cells)
 
     parts = [
         '<?xml version="1.0"?>',
@@ -221,6 +262,9 @@ def hand_urdf(side: str, reference: Path) -> str:
         f'<robot name="ability_hand_{side}">',
         _link("base", boxes(cfg["hulls"]["base"], CELLS["base"])),
     ]
+    if side in PALM_FSR_SIDES:
+        for k, (xyz, rpy) in enumerate(palm_fsrs(load(cfg["hulls"]["base"]))):
+            parts += [f'  <link name="palm_fsr{k}"/>', _joint(f"palm_fsr{k}", "fixed", "base", f"palm_fsr{k}", xyz, rpy)]
     for finger in FINGERS:
         if finger == "thumb":
             l1 = boxes(cfg["hulls"]["thumb_L1"], CELLS["thumb_L1"])

@@ -20,6 +20,12 @@ long axis, bottom = the pad sensor, the other four are sides, "right" facing up 
 proxy gets the region of the FSR area it lies in (``_partition``); the nail side and the
 proximal end face of link 2 get -1, as do link 1 and the palm (no FSRs there).
 
+Palm FSRs: a description may add frames ``palm_fsr0``, ``palm_fsr1``, ... fixed to the base
+(the project's left, holding hand has four on the palm's front face, ``assets/make_hand.py``),
+each with its outward normal along its frame's +z. A palm proxy facing a palm FSR's way (within
+45 degrees) and within ``PALM_FSR_RADIUS`` of its axis belongs to its region
+(``proxy_palm_region``; the nearest axis wins); the kernels do not read them yet.
+
 Units metres and radians; quaternions are Warp's (x, y, z, w) everywhere.
 """
 
@@ -55,6 +61,10 @@ axis) belong to the fingertip's sensing surface."""
 BACK_COS = float(np.cos(np.radians(45.0)))
 """Link-2 proxies whose normal is within 45 degrees of the nail side (minus the bottom FSR's
 normal) or of the link's proximal end face get no FSR region (-1)."""
+PALM_FSR_RADIUS = 0.015
+"""Radius [m] of a palm FSR's sensing area about its frame's +z axis."""
+PALM_FSR_COS = float(np.cos(np.radians(45.0)))
+"""Palm proxies whose normal is within 45 degrees of a palm FSR's normal can belong to its region."""
 REGION_LENGTH = 0.005
 """Length [m] that weighs one radian of normal mismatch against distance when a fingertip proxy
 picks the FSR whose area it lies in."""
@@ -141,6 +151,10 @@ class HandModel:
     fsr_normal: wp.array  # (30,) vec3: outward unit normal (the frame's +z), link-2 frame
     fsr_region: wp.array  # (30,) int32: 0 tip, 1 bottom, 2 left, 3 right
 
+    palm_fsr_X: wp.array  # (K,) transform: palm FSR frame in the wrist frame (K = 4 for the left hand, else 0)
+    palm_fsr_normal: wp.array  # (K,) vec3: outward unit normal (the frame's +z), wrist frame
+    proxy_palm_region: wp.array  # (P,) int32: the palm FSR k whose area a palm proxy lies in, -1 none
+
     @staticmethod
     def build(
         side: str = "right",
@@ -197,6 +211,9 @@ class HandModel:
         prx = _proxies(shapes, names, bodies["base"], chains, fsr, (spacing_palm, spacing_link1, spacing), seed)
         reach = _proxy_reach(prx["pos"], prx["link"], prx["finger"], chains, rate1, rate2)
         start = prx["start"]
+        palm = _palm_fsrs(builder, bodies, joint_of, prx["pos"][: start[0]], prx["normal"][: start[0]])
+        palm_region = np.full(len(prx["pos"]), -1, np.int32)
+        palm_region[: start[0]] = palm["region"]
 
         def arr(a, dtype):
             return wp.array(a, dtype=dtype, device=device)
@@ -232,6 +249,9 @@ class HandModel:
             fsr_link_X=arr(fsr["X"], wp.transform),
             fsr_normal=arr(prx["fsr_normal"], wp.vec3),
             fsr_region=arr(prx["fsr_region"], wp.int32),
+            palm_fsr_X=arr(palm["X"], wp.transform),
+            palm_fsr_normal=arr(palm["normal"], wp.vec3),
+            proxy_palm_region=arr(palm_region, wp.int32),
         )
 
     @property
@@ -571,6 +591,28 @@ def _fsrs(builder, bodies, joint_of, chains) -> dict:
         finger[k], X[k] = l2_finger[parent], np.asarray(builder.joint_X_p[j])
     rot = Rotation.from_quat(X[:, 3:7]).as_matrix()
     return {"finger": finger, "X": X, "rot": rot, "pos": X[:, 0:3]}
+
+
+def _palm_fsrs(builder, bodies, joint_of, pos, normal) -> dict:
+    """The palm FSR frames palm_fsr0, palm_fsr1, ... (as many as the URDF has, each fixed to the
+    base) and the region of every palm proxy (positions and normals (P_palm, 3), wrist frame).
+
+    Returns X (K, 7) transforms and normal (K, 3) in the wrist frame, region (P_palm,) int32.
+    """
+    X = []
+    while (body := bodies.get(f"palm_fsr{len(X)}")) is not None:
+        j = joint_of[body]
+        if builder.joint_type[j] != newton.JointType.FIXED or builder.joint_parent[j] != bodies["base"]:
+            raise InputError(f"hand URDF link palm_fsr{len(X)} is not fixed to the base (palm): fix the URDF")
+        X.append(np.asarray(builder.joint_X_p[j], dtype=np.float64))
+    X = np.asarray(X, dtype=np.float64).reshape(-1, 7)
+    fsr_normal = Rotation.from_quat(X[:, 3:7]).as_matrix()[:, :, 2] if len(X) else np.zeros((0, 3))
+    d = pos[:, None, :] - X[None, :, 0:3]
+    lateral = np.linalg.norm(d - np.einsum("pkj,kj->pk", d, fsr_normal)[..., None] * fsr_normal, axis=2)
+    lateral[(normal @ fsr_normal.T <= PALM_FSR_COS) | (lateral > PALM_FSR_RADIUS)] = np.inf
+    region = np.argmin(lateral, axis=1) if len(X) else np.zeros(len(pos), np.int64)
+    region = np.where(np.isfinite(lateral.min(axis=1, initial=np.inf)), region, -1)
+    return {"X": X, "normal": fsr_normal, "region": region.astype(np.int32)}
 
 
 def _fsr_regions(pos, rot, axis2) -> tuple[np.ndarray, np.ndarray]:
