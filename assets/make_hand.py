@@ -264,7 +264,8 @@ def hand_urdf(side: str, reference: Path) -> str:
     ]
     if side in PALM_FSR_SIDES:
         for k, (xyz, rpy) in enumerate(palm_fsrs(load(cfg["hulls"]["base"]))):
-            parts += [f'  <link name="palm_fsr{k}"/>', _joint(f"palm_fsr{k}", "fixed", "base", f"palm_fsr{k}", xyz, rpy)]
+            name = f"palm_fsr{k}"
+            parts += [f'  <link name="{name}"/>', _joint(name, "fixed", "base", name, xyz, rpy)]
     for finger in FINGERS:
         if finger == "thumb":
             l1 = boxes(cfg["hulls"]["thumb_L1"], CELLS["thumb_L1"])

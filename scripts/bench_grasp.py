@@ -43,8 +43,10 @@ def main() -> None:
             start = time.perf_counter()
             facets.append(len(ConvexHull(w, qhull_options="QJ").equations))
             joggled.append(time.perf_counter() - start)
+        ms_default = np.median(default) * 1e3 if default else 0.0
+        ms_joggled = np.median(joggled) * 1e3 if joggled else 0.0
         print(f"{k:8d}  {per_grasp:8.2f}  {np.mean(eps > 0):13.2f}  {np.median(facets) if facets else 0:6.0f}"
-              f"  {np.median(default) * 1e3 if default else 0:15.2f}  {np.median(joggled) * 1e3 if joggled else 0:11.2f}")
+              f"  {ms_default:15.2f}  {ms_joggled:11.2f}")
 
 
 if __name__ == "__main__":

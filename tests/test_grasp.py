@@ -3,7 +3,8 @@
 - the polar construction: the hull of the wrenches W contains the origin-centred ball of radius r
   exactly when every vertex of the polar polytope {u : w . u <= 1 for all w in W} lies within
   1 / r of the origin, so epsilon = 1 / (the largest vertex norm); its vertices come from SciPy's
-  halfspace intersection (the dual problem, not the hull's facet equations);
+  halfspace intersection (the dual problem, not the hull's facet equations), and the farthest
+  one is checked as a witness: no wrench reaches beyond 1 / its norm along its direction;
 - linear programs (HiGHS): how far the hull reaches from the origin along a wrench direction,
   and whether a wrench lies in the cone the contacts can apply at all.
 """
@@ -33,7 +34,10 @@ def _polar_epsilon(w):
     """1 / the largest vertex norm of {u : w . u <= 1}; needs the origin strictly inside the hull of w."""
     halfspaces = np.hstack([w, -np.ones((len(w), 1))])
     vertices = HalfspaceIntersection(halfspaces, np.zeros(6)).intersections
-    return 1.0 / np.linalg.norm(vertices, axis=1).max()
+    far = vertices[np.argmax(np.linalg.norm(vertices, axis=1))]
+    # the witness: along far's direction no wrench reaches beyond 1 / |far|, so no larger ball fits
+    assert (w @ far).max() == pytest.approx(1.0, rel=1e-9)
+    return 1.0 / np.linalg.norm(far)
 
 
 def _reach(w, u):
@@ -306,8 +310,8 @@ def test_object_radius_is_the_farthest_vertex():
     ],
 )
 def test_bad_input_raises_input_error(kwargs, message):
-    args = dict(points=np.array([[0.03, 0.0, 0.0], [-0.03, 0.0, 0.0]]), normals=np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]),
-                center=np.zeros(3), radius=0.05)
+    args = dict(points=np.array([[0.03, 0.0, 0.0], [-0.03, 0.0, 0.0]]),
+                normals=np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]), center=np.zeros(3), radius=0.05)
     args.update(kwargs)
     with pytest.raises(InputError, match=message):
         grasp.grasp_epsilon(**args)

@@ -47,7 +47,9 @@ def object_radius(vertices, center) -> float:
     v = np.asarray(vertices, dtype=np.float64)
     c = np.asarray(center, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or c.shape != (3,):
-        raise InputError(f"vertices have shape {v.shape} and center {c.shape}; pass vertices (V, 3) with V > 0 and a center (3,)")
+        raise InputError(
+            f"vertices have shape {v.shape} and center {c.shape}; pass vertices (V, 3) with V > 0 and a center (3,)"
+        )
     return float(np.linalg.norm(v - c, axis=1).max())
 
 
@@ -75,7 +77,9 @@ def friction_cone_edges(normals, mu: float = DEFAULT_FRICTION, edges: int = CONE
     return -n[:, None, :] + mu * tangent
 
 
-def contact_wrenches(points, normals, center, radius, mu: float = DEFAULT_FRICTION, edges: int = CONE_EDGES) -> np.ndarray:
+def contact_wrenches(
+    points, normals, center, radius, mu: float = DEFAULT_FRICTION, edges: int = CONE_EDGES
+) -> np.ndarray:
     """Wrenches of the friction cone edges of point contacts.
 
     Args:
@@ -98,7 +102,9 @@ def contact_wrenches(points, normals, center, radius, mu: float = DEFAULT_FRICTI
         raise InputError(f"center has shape {c.shape}; pass a finite (3,) centre or one (N, 3) per contact")
     r = np.asarray(radius, dtype=np.float64)
     if r.shape not in ((), (len(p),)) or not np.all(r > 0.0) or not np.all(np.isfinite(r)):
-        raise InputError(f"radius {radius!r} is not a positive finite scalar or (N,) array; pass the object's radius in metres")
+        raise InputError(
+            f"radius {radius!r} is not a positive finite scalar or (N,) array; pass the object's radius in metres"
+        )
     arm = (p - c) / (r[..., None] if r.ndim else r)
     torque = np.cross(arm[:, None, :], f)
     return np.concatenate([f, torque], axis=2)
@@ -161,7 +167,9 @@ def grasp_epsilon(points, normals, center, radius, world=None, num_worlds: int |
         num_worlds = 1
     world = np.asarray(world)
     if world.shape != (len(p),) or not np.issubdtype(world.dtype, np.integer):
-        raise InputError(f"world has shape {world.shape} and dtype {world.dtype}; pass one integer world index per contact ({len(p)},)")
+        raise InputError(
+            f"world has shape {world.shape} and dtype {world.dtype}; pass one integer world index per contact ({len(p)},)"
+        )
     c = np.asarray(center, dtype=np.float64)
     r = np.asarray(radius, dtype=np.float64)
     if num_worlds is None:
@@ -169,14 +177,18 @@ def grasp_epsilon(points, normals, center, radius, world=None, num_worlds: int |
         sizes += [len(r)] if r.ndim == 1 else []
         num_worlds = sizes[0] if sizes else int(world.max(initial=-1)) + 1
     if num_worlds < 0 or world.max(initial=-1) >= num_worlds:
-        raise InputError(f"a contact's world index {int(world.max(initial=-1))} is not below num_worlds={num_worlds}; pass indices in [0, num_worlds)")
+        raise InputError(
+            f"a contact's world index {int(world.max(initial=-1))} is not below num_worlds={num_worlds}; "
+            "pass indices in [0, num_worlds)"
+        )
     if c.shape not in ((3,), (num_worlds, 3)):
         raise InputError(f"center has shape {c.shape}; pass (3,) or one (W, 3) per world with W = {num_worlds}")
     if r.shape not in ((), (num_worlds,)):
         raise InputError(f"radius has shape {r.shape}; pass a scalar or one (W,) per world with W = {num_worlds}")
     keep = world >= 0
     idx = world[keep]
-    wrenches = contact_wrenches(p[keep], n[keep], c[idx] if c.ndim == 2 else c, r[idx] if r.ndim == 1 else r, mu, edges)
+    c_rows = c[idx] if c.ndim == 2 else c
+    wrenches = contact_wrenches(p[keep], n[keep], c_rows, r[idx] if r.ndim == 1 else r, mu, edges)
     epsilon = np.zeros(num_worlds, dtype=np.float64)
     order = np.argsort(idx, kind="stable")
     starts = np.searchsorted(idx[order], np.arange(num_worlds + 1))
