@@ -62,8 +62,6 @@ def test_palm_fsrs_lie_on_the_reference_palm_front():
     assert np.ptp(pos[:, 2]) > 0.04 and len(np.unique(pos[:, 2].round(6))) == 2
     gaps = np.linalg.norm(pos[:, None] - pos[None], axis=2)[np.triu_indices(4, 1)]
     assert gaps.min() > 2.0 * PALM_FSR_RADIUS
-    # the explorer has none
-    assert hand_for("right").palm_fsr_X.shape == (0,) and (hand_for("right").proxy_palm_region.numpy() == -1).all()
 
 
 def test_palm_fsr_frames_follow_the_wrist_through_newton():
@@ -84,34 +82,45 @@ def test_palm_fsr_frames_follow_the_wrist_through_newton():
             np.testing.assert_allclose(b[0:3], wrist @ pos[k] + wrist_pos[w], atol=1e-5)
             angle = (Rotation.from_quat(b[3:7]).inv() * Rotation.from_matrix(wrist @ rot[k])).magnitude()
             assert angle < 1e-4
+    # the explorer has none
+    assert hand_for("right").palm_fsr_X.shape == (0,) and (hand_for("right").proxy_palm_region.numpy() == -1).all()
 
 
-def test_palm_regions_are_the_sensing_areas_on_the_palm_surface():
-    spacing = 0.002
-    hand = hand_for("left", spacing_palm=spacing)
+SPACING = 0.002  # dense palm proxies for the sensing-area tests [m]
+
+
+def test_palm_regions_are_discs_of_the_sensing_radius():
+    hand = hand_for("left", spacing_palm=SPACING)
     region = hand.proxy_palm_region.numpy()
     palm = np.arange(len(region)) < hand.finger_proxy_start.numpy()[0]
     assert (region[~palm] == -1).all()
     p, n = hand.proxy_pos.numpy().astype(np.float64), hand.proxy_normal.numpy().astype(np.float64)
     pos, rot = frames(hand)
-    hull = reference_palm_hull()
     for k in range(4):
         mine = region == k
         d = p[mine] - pos[k]
         lateral = np.linalg.norm(d - np.outer(d @ rot[k][:, 2], rot[k][:, 2]), axis=1)
         assert lateral.max() <= PALM_FSR_RADIUS + 1e-6
         assert (n[mine] @ rot[k][:, 2] > np.cos(np.radians(45.0))).all()
-        # on the collision boxes over the reference palm's front: outside the hull but for the
-        # box fit's 1 mm grid (trimesh: negative outside), close to it (the palm boxes lie up to
-        # 15 mm out at their corners)
-        depth = trimesh.proximity.signed_distance(hull, p[mine])
-        assert depth.max() < 1e-3 and np.median(depth) > -3e-3 and depth.min() > -1e-2
         # the area is a disc of the sensing radius seen along the normal: the proxies, one per
         # spacing^2 of box surface, cover about pi r^2 (a little more where the boxes step)
-        area = mine.sum() * spacing**2
+        area = mine.sum() * SPACING**2
         assert 0.8 * np.pi * PALM_FSR_RADIUS**2 < area < 1.5 * np.pi * PALM_FSR_RADIUS**2
     # nothing off the palm front: every region proxy faces the palm's way
     assert (n[region >= 0][:, 1] > 0.5).all()
+
+
+def test_palm_regions_lie_over_the_reference_palm_front():
+    hand = hand_for("left", spacing_palm=SPACING)
+    region = hand.proxy_palm_region.numpy()
+    p = hand.proxy_pos.numpy().astype(np.float64)
+    hull = reference_palm_hull()
+    for k in range(4):
+        # on the collision boxes over the reference palm's front: outside the hull but for the
+        # box fit's 1 mm grid (trimesh: negative outside), close to it (the palm boxes lie up to
+        # 15 mm out at their corners)
+        depth = trimesh.proximity.signed_distance(hull, p[region == k])
+        assert depth.max() < 1e-3 and np.median(depth) > -3e-3 and depth.min() > -1e-2
 
 
 def test_palm_fsr_not_on_the_base_is_input_error(tmp_path):
