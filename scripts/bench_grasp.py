@@ -1,8 +1,11 @@
 """Cost of the Ferrari-Canny epsilon (warp_touch.grasp) against the number of contacts.
 
-Random grasps of a 4 cm sphere (seeded), 8-edge cones, mu = 0.5: median milliseconds per grasp
-of ``grasp_epsilon`` over a batch of worlds, the hull's facet count, and, on the same wrenches in
-the same run, Qhull with its default facet merging against the joggled input ``grasp`` uses.
+Random grasps of a 4 cm sphere (seeded), 8-edge cones, mu = 0.5, two kinds: contacts all around
+(normals uniform on the sphere) and contacts on one side (normals within 60 degrees of +z: every
+edge force points down, so no force closure). Per kind and contact count: median milliseconds
+per grasp of ``grasp_epsilon`` over a batch of worlds, the share in force closure, the hull's
+facet count, and, on the same wrenches in the same run, Qhull alone with its default facet
+merging and with the joggled input ``grasp`` uses (the hull is skipped for flat wrench sets).
 
     .venv/bin/python scripts/bench_grasp.py [--worlds 16] [--contacts 2,4,8,12,16,24]
 """
@@ -23,10 +26,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)
-    print("contacts  ms/grasp  force-closure  facets  ms Qhull default  ms Qhull QJ")
-    for k in (int(c) for c in args.contacts.split(",")):
+    print("kind        contacts  ms/grasp  force-closure  facets  ms Qhull default  ms Qhull QJ")
+    for kind, k in ((kind, int(c)) for kind in ("all around", "one side") for c in args.contacts.split(",")):
         normals = rng.normal(size=(args.worlds * k, 3))
         normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        if kind == "one side":
+            normals[:, 2] = np.abs(normals[:, 2])
+            while (low := normals[:, 2] < 0.5).any():   # rejection-sample the cap n_z >= cos 60
+                redo = rng.normal(size=(low.sum(), 3))
+                normals[low] = redo / np.linalg.norm(redo, axis=1, keepdims=True)
         points = 0.04 * normals
         world = np.repeat(np.arange(args.worlds), k)
         start = time.perf_counter()
@@ -45,7 +53,7 @@ def main() -> None:
             joggled.append(time.perf_counter() - start)
         ms_default = np.median(default) * 1e3 if default else 0.0
         ms_joggled = np.median(joggled) * 1e3 if joggled else 0.0
-        print(f"{k:8d}  {per_grasp:8.2f}  {np.mean(eps > 0):13.2f}  {np.median(facets) if facets else 0:6.0f}"
+        print(f"{kind:10s}  {k:8d}  {per_grasp:8.2f}  {np.mean(eps > 0):13.2f}  {np.median(facets) if facets else 0:6.0f}"
               f"  {ms_default:15.2f}  {ms_joggled:11.2f}")
 
 

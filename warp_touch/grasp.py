@@ -125,6 +125,10 @@ def wrench_epsilon(wrenches) -> float:
         raise InputError(f"wrenches have shape {w.shape} or are not finite; pass finite (M, 6) wrenches")
     if len(w) < 7:
         return 0.0
+    # all wrenches on one side of a coordinate plane: the origin is not strictly inside the hull
+    # (a cheap first test, the common case of contacts that all push one way)
+    if (w.max(axis=0) <= HULL_TOLERANCE).any() or (w.min(axis=0) >= -HULL_TOLERANCE).any():
+        return 0.0
     centred = w - w.mean(axis=0)
     s = np.linalg.svd(centred, compute_uv=False)
     if s[-1] <= HULL_TOLERANCE * max(1.0, s[0]):
