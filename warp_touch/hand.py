@@ -26,21 +26,29 @@ each with its outward normal along its frame's +z. A palm proxy facing a palm FS
 45 degrees) and within ``PALM_FSR_RADIUS`` of its axis belongs to its region
 (``proxy_palm_region``; the nearest axis wins); the kernels do not read them yet.
 
+Cache: what is built from the URDF (Newton parses it, the collision shapes are sampled) is stored
+as NumPy arrays in ``<cache>/hand/<key>.npz`` (``warp_touch.cache``; the key is
+``hand_cache_key``: this module's source, the URDF's bytes and its mesh files, the build
+parameters), so a later build reads them back and imports neither Newton nor trimesh; an
+unreadable or ill-shaped entry is rebuilt and rewritten.
+
 Units metres and radians; quaternions are Warp's (x, y, z, w) everywhere.
 """
 
 from __future__ import annotations
 
+import hashlib
+import warnings
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
-import newton
 import numpy as np
-import trimesh
 import warp as wp
 from scipy.spatial.transform import Rotation
 
 from warp_touch.assets import ASSET_DIR
+from warp_touch.cache import CACHE_ENV, cache_root, read_npz, write_npz_atomic
 from warp_touch.errors import InputError
 from warp_touch.kernels import hand as hand_kernels
 
@@ -165,6 +173,7 @@ class HandModel:
         spacing_palm: float = 0.012,
         thumb_rotator: float | None = None,
         seed: int = 0,
+        cache: bool = True,
     ) -> HandModel:
         """Build the hand from a URDF.
 
@@ -178,6 +187,8 @@ class HandModel:
             spacing_palm: proxy spacing on the palm [m].
             thumb_rotator: thumb_q1 held during bends [rad] (None: its lower limit, opposed).
             seed: seed of the mesh surface sampling (only used for mesh collision shapes).
+            cache: read the built arrays from the cache, or build and store them there
+                (``hand_cache_key``); False always builds and stores nothing.
         """
         if side not in ("right", "left"):
             raise InputError(f"hand side {side!r} is not known: use 'right' or 'left'")
@@ -185,73 +196,19 @@ class HandModel:
         if not path.is_file():
             raise InputError(f"hand URDF {path} does not exist: pass an existing Ability Hand URDF file")
         device = wp.get_device(device)
-        builder = newton.ModelBuilder()
-        try:
-            builder.add_urdf(str(path), floating=False)
-        except Exception as exc:  # the URDF parser raises many types for a malformed file
-            raise InputError(f"hand URDF {path} cannot be read ({exc}): pass a valid Ability Hand URDF") from exc
-        bodies = {_label(name): i for i, name in enumerate(builder.body_label)}
-        joint_of = {builder.joint_child[j]: j for j in range(builder.joint_count)}
-
-        chains = [_finger_chain(builder, bodies, joint_of, name) for name in URDF_FINGERS]
-        thumb = chains[0]
-        rotator = thumb["j1_limit"][0] if thumb_rotator is None else float(thumb_rotator)
-        if not thumb["j1_limit"][0] <= rotator <= thumb["j1_limit"][1]:
-            limits = thumb["j1_limit"]
-            raise InputError(f"thumb rotator {rotator} rad is outside its limits {limits}: pick a value inside")
-        offset1 = np.array([rotator] + [0.0] * 4)
-        rate1 = np.array([0.0] + [1.0] * 4)
-        offset2 = np.array([0.0] + [c["mimic"][0] for c in chains[1:]])
-        rate2 = np.array([1.0] + [c["mimic"][1] for c in chains[1:]])
-        s_min, s_max = _bend_range(chains, offset1, rate1, offset2, rate2)
-
-        names = [_label(name) for name in builder.body_label]
-        shapes = _collision_shapes(builder)
-        fsr = _fsrs(builder, bodies, joint_of, chains)
-        prx = _proxies(shapes, names, bodies["base"], chains, fsr, (spacing_palm, spacing_link1, spacing), seed)
-        reach = _proxy_reach(prx["pos"], prx["link"], prx["finger"], chains, rate1, rate2)
-        start = prx["start"]
-        palm = _palm_fsrs(builder, bodies, joint_of, prx["pos"][: start[0]], prx["normal"][: start[0]])
-        palm_region = np.full(len(prx["pos"]), -1, np.int32)
-        palm_region[: start[0]] = palm["region"]
-
-        def arr(a, dtype):
-            return wp.array(a, dtype=dtype, device=device)
-
+        spacings = (float(spacing_palm), float(spacing_link1), float(spacing))
+        rotator = None if thumb_rotator is None else float(thumb_rotator)
+        arrays = _cached_hand_arrays(path, spacings, rotator, int(seed), cache)
         return HandModel(
             side=side,
             urdf_path=path,
             device=device,
-            thumb_rotator=rotator,
+            thumb_rotator=float(arrays["thumb_rotator"]),
             palm_normal=wp.vec3(*PALM_NORMAL),
             finger_direction=wp.vec3(*FINGER_DIRECTION),
-            palm_center=prx["pos"][: start[0]].mean(axis=0),
-            finger_X_j1=arr(np.stack([c["X_j1"] for c in chains]), wp.transform),
-            finger_axis_j1=arr(np.stack([c["axis1"] for c in chains]), wp.vec3),
-            finger_X_j2=arr(np.stack([c["X_j2"] for c in chains]), wp.transform),
-            finger_axis_j2=arr(np.stack([c["axis2"] for c in chains]), wp.vec3),
-            finger_j1_offset=arr(offset1, float),
-            finger_j1_rate=arr(rate1, float),
-            finger_j2_offset=arr(offset2, float),
-            finger_j2_rate=arr(rate2, float),
-            finger_s_min=arr(s_min, float),
-            finger_s_max=arr(s_max, float),
-            finger_s_threshold=arr(s_max, float),
-            finger_reach=arr([reach[start[f] : start[f + 1]].max() for f in range(5)], float),
-            proxy_pos=arr(prx["pos"], wp.vec3),
-            proxy_normal=arr(prx["normal"], wp.vec3),
-            proxy_link=arr(prx["link"], wp.int32),
-            proxy_finger=arr(prx["finger"], wp.int32),
-            proxy_region=arr(prx["region"], wp.int32),
-            finger_proxy_start=arr(start, wp.int32),
+            palm_center=arrays["palm_center"],
             fsr_names=tuple(f"fsr{k}" for k in range(NUM_FSR)),
-            fsr_finger=arr(fsr["finger"], wp.int32),
-            fsr_link_X=arr(fsr["X"], wp.transform),
-            fsr_normal=arr(prx["fsr_normal"], wp.vec3),
-            fsr_region=arr(prx["fsr_region"], wp.int32),
-            palm_fsr_X=arr(palm["X"], wp.transform),
-            palm_fsr_normal=arr(palm["normal"], wp.vec3),
-            proxy_palm_region=arr(palm_region, wp.int32),
+            **{name: wp.array(arrays[name], dtype=dtype, device=device) for name, (dtype, _) in _DEVICE_ARRAYS.items()},
         )
 
     @property
@@ -332,6 +289,8 @@ class HandModel:
     def to_newton_model(self, num_worlds: int) -> NewtonHand:
         """The hand's URDF as a Newton model with a free base, replicated over ``num_worlds``
         worlds (``newton.ModelBuilder.replicate``), on this hand's device."""
+        import newton
+
         hand = newton.ModelBuilder()
         hand.add_urdf(str(self.urdf_path), floating=True)
         builder = newton.ModelBuilder()
@@ -350,6 +309,165 @@ class HandModel:
         )
 
 
+_DEVICE_ARRAYS = {
+    "finger_X_j1": (wp.transform, (5, 7)),
+    "finger_axis_j1": (wp.vec3, (5, 3)),
+    "finger_X_j2": (wp.transform, (5, 7)),
+    "finger_axis_j2": (wp.vec3, (5, 3)),
+    "finger_j1_offset": (float, (5,)),
+    "finger_j1_rate": (float, (5,)),
+    "finger_j2_offset": (float, (5,)),
+    "finger_j2_rate": (float, (5,)),
+    "finger_s_min": (float, (5,)),
+    "finger_s_max": (float, (5,)),
+    "finger_s_threshold": (float, (5,)),
+    "finger_reach": (float, (5,)),
+    "proxy_pos": (wp.vec3, ("P", 3)),
+    "proxy_normal": (wp.vec3, ("P", 3)),
+    "proxy_link": (wp.int32, ("P",)),
+    "proxy_finger": (wp.int32, ("P",)),
+    "proxy_region": (wp.int32, ("P",)),
+    "finger_proxy_start": (wp.int32, (6,)),
+    "fsr_finger": (wp.int32, (NUM_FSR,)),
+    "fsr_link_X": (wp.transform, (NUM_FSR, 7)),
+    "fsr_normal": (wp.vec3, (NUM_FSR, 3)),
+    "fsr_region": (wp.int32, (NUM_FSR,)),
+    "palm_fsr_X": (wp.transform, ("K", 7)),
+    "palm_fsr_normal": (wp.vec3, ("K", 3)),
+    "proxy_palm_region": (wp.int32, ("P",)),
+}
+"""HandModel's device arrays: Warp dtype and the shape of the NumPy array they are made from
+(P proxies, K palm FSRs). With ``thumb_rotator`` () and ``palm_center`` (3,) they are what is built from the
+URDF and cached."""
+_HOST_ARRAYS = {"thumb_rotator": (), "palm_center": (3,)}
+
+
+def hand_cache_key(path: Path, spacings: tuple, thumb_rotator: float | None, seed: int) -> str | None:
+    """Cache key of the arrays built from the URDF ``path``: a hash of this module's source, the
+    Newton and trimesh versions, the build parameters, the URDF's bytes and those of every file
+    it names by a plain path (collision and visual meshes, relative to its folder). None (not
+    cached) when the URDF is not well-formed XML or names a file by URI (package://, file:,
+    http://), which Newton resolves by rules the key does not follow."""
+    from importlib.metadata import version
+
+    urdf = path.read_bytes()
+    try:
+        root = ET.fromstring(urdf)
+    except ET.ParseError:
+        return None
+    h = hashlib.sha256()
+    h.update(Path(__file__).read_bytes())
+    h.update(repr((version("newton"), version("trimesh"), spacings, thumb_rotator, seed)).encode())
+    h.update(urdf)
+    for element in root.iter():
+        name = element.get("filename")
+        if name is None:
+            continue
+        if ":" in name.split("/", 1)[0]:
+            return None
+        asset = path.parent / name
+        h.update(name.encode() + b"\0" + (asset.read_bytes() if asset.is_file() else b"(missing)"))
+    return h.hexdigest()[:32]
+
+
+def _cached_hand_arrays(path: Path, spacings: tuple, thumb_rotator: float | None, seed: int, cache: bool) -> dict:
+    """``_hand_arrays``, read from ``<cache>/hand/<key>.npz`` when a whole, well-shaped entry is
+    there, else built and written there (a failed write only warns)."""
+    key = hand_cache_key(path, spacings, thumb_rotator, seed) if cache else None
+    file = cache_root() / "hand" / f"{key}.npz"
+    if key is not None:
+        arrays = read_npz(file)
+        if arrays is not None and _well_shaped(arrays):
+            return arrays
+    arrays = _hand_arrays(path, spacings, thumb_rotator, seed)
+    if key is not None:
+        try:
+            write_npz_atomic(file, **arrays)
+        except OSError as e:
+            warnings.warn(f"cannot cache the hand model in {file.parent} ({e}); set {CACHE_ENV} to a writable folder", stacklevel=3)
+    return arrays
+
+
+def _well_shaped(arrays: dict) -> bool:
+    """Whether ``arrays`` has every array of ``_DEVICE_ARRAYS`` and ``_HOST_ARRAYS`` with its
+    shape, numeric, and proxy ranges that end at P."""
+    if any(arrays.get(name) is None or arrays[name].ndim != 2 for name in ("proxy_pos", "palm_fsr_X")):
+        return False
+    count = {"P": arrays["proxy_pos"].shape[0], "K": arrays["palm_fsr_X"].shape[0]}
+    shapes = {name: shape for name, (_, shape) in _DEVICE_ARRAYS.items()} | _HOST_ARRAYS
+    for name, shape in shapes.items():
+        a = arrays.get(name)
+        if a is None or a.dtype.kind not in "fi" or a.shape != tuple(count.get(n, n) for n in shape):
+            return False
+    return int(arrays["finger_proxy_start"][-1]) == count["P"]
+
+
+def _hand_arrays(path: Path, spacings: tuple, thumb_rotator: float | None, seed: int) -> dict:
+    """Build the hand's arrays from the URDF with Newton's parser (``HandModel.build``'s
+    arguments; ``spacings`` = (palm, link 1, link 2) [m]): the NumPy arrays of
+    ``_DEVICE_ARRAYS`` and ``_HOST_ARRAYS`` (float64 and int32)."""
+    import newton
+
+    builder = newton.ModelBuilder()
+    try:
+        builder.add_urdf(str(path), floating=False)
+    except Exception as exc:  # the URDF parser raises many types for a malformed file
+        raise InputError(f"hand URDF {path} cannot be read ({exc}): pass a valid Ability Hand URDF") from exc
+    bodies = {_label(name): i for i, name in enumerate(builder.body_label)}
+    joint_of = {builder.joint_child[j]: j for j in range(builder.joint_count)}
+
+    chains = [_finger_chain(builder, bodies, joint_of, name) for name in URDF_FINGERS]
+    thumb = chains[0]
+    rotator = thumb["j1_limit"][0] if thumb_rotator is None else thumb_rotator
+    if not thumb["j1_limit"][0] <= rotator <= thumb["j1_limit"][1]:
+        limits = thumb["j1_limit"]
+        raise InputError(f"thumb rotator {rotator} rad is outside its limits {limits}: pick a value inside")
+    offset1 = np.array([rotator] + [0.0] * 4)
+    rate1 = np.array([0.0] + [1.0] * 4)
+    offset2 = np.array([0.0] + [c["mimic"][0] for c in chains[1:]])
+    rate2 = np.array([1.0] + [c["mimic"][1] for c in chains[1:]])
+    s_min, s_max = _bend_range(chains, offset1, rate1, offset2, rate2)
+
+    names = [_label(name) for name in builder.body_label]
+    shapes = _collision_shapes(builder)
+    fsr = _fsrs(builder, bodies, joint_of, chains)
+    prx = _proxies(shapes, names, bodies["base"], chains, fsr, spacings, seed)
+    reach = _proxy_reach(prx["pos"], prx["link"], prx["finger"], chains, rate1, rate2)
+    start = prx["start"]
+    palm = _palm_fsrs(builder, bodies, joint_of, prx["pos"][: start[0]], prx["normal"][: start[0]])
+    palm_region = np.full(len(prx["pos"]), -1, np.int32)
+    palm_region[: start[0]] = palm["region"]
+    return {
+        "thumb_rotator": np.float64(rotator),
+        "palm_center": prx["pos"][: start[0]].mean(axis=0),
+        "finger_X_j1": np.stack([c["X_j1"] for c in chains]),
+        "finger_axis_j1": np.stack([c["axis1"] for c in chains]),
+        "finger_X_j2": np.stack([c["X_j2"] for c in chains]),
+        "finger_axis_j2": np.stack([c["axis2"] for c in chains]),
+        "finger_j1_offset": offset1,
+        "finger_j1_rate": rate1,
+        "finger_j2_offset": offset2,
+        "finger_j2_rate": rate2,
+        "finger_s_min": s_min,
+        "finger_s_max": s_max,
+        "finger_s_threshold": s_max.copy(),
+        "finger_reach": np.array([reach[start[f] : start[f + 1]].max() for f in range(5)]),
+        "proxy_pos": prx["pos"],
+        "proxy_normal": prx["normal"],
+        "proxy_link": prx["link"],
+        "proxy_finger": prx["finger"],
+        "proxy_region": prx["region"],
+        "finger_proxy_start": start,
+        "fsr_finger": fsr["finger"],
+        "fsr_link_X": fsr["X"],
+        "fsr_normal": prx["fsr_normal"],
+        "fsr_region": prx["fsr_region"],
+        "palm_fsr_X": palm["X"],
+        "palm_fsr_normal": palm["normal"],
+        "proxy_palm_region": palm_region,
+    }
+
+
 def _label(name: str) -> str:
     """A Newton body/joint label without its articulation prefix ("ability_hand/fsr3" -> "fsr3")."""
     return name.rsplit("/", 1)[-1]
@@ -363,6 +481,8 @@ def _np_transform(X) -> tuple[np.ndarray, np.ndarray]:
 
 def _finger_chain(builder, bodies, joint_of, name: str) -> dict:
     """Joint frames, axes, limits and mimic (offset, multiplier) of one finger's 2 joints."""
+    import newton
+
     for link in ("L1", "L2"):
         if f"{name}_{link}" not in bodies:
             raise InputError(
@@ -404,14 +524,17 @@ def _bend_range(chains, offset1, rate1, offset2, rate2) -> tuple[np.ndarray, np.
 
 
 def _collision_shapes(builder) -> dict[int, list[tuple]]:
-    """Collision shapes per body: (GeoType, scale (3,), rotation (3, 3), translation (3,), source)."""
+    """Collision shapes per body: (type, scale (3,), rotation (3, 3), translation (3,), source),
+    the type a ``newton.GeoType`` name in lower case ("box", "sphere", "cylinder", "capsule", "mesh")."""
+    import newton
+
     shapes = {}
     for i in range(builder.shape_count):
         if not builder.shape_flags[i] & newton.ShapeFlags.COLLIDE_SHAPES:
             continue
         rot, t = _np_transform(builder.shape_transform[i])
         scale = np.asarray(builder.shape_scale[i], dtype=np.float64)
-        shape = (builder.shape_type[i], scale, rot, t, builder.shape_source[i])
+        shape = (newton.GeoType(builder.shape_type[i]).name.lower(), scale, rot, t, builder.shape_source[i])
         shapes.setdefault(builder.shape_body[i], []).append(shape)
     return shapes
 
@@ -475,21 +598,23 @@ def _sample_disk(r: float, z: float, spacing: float) -> tuple[np.ndarray, np.nda
 def _sample_shape(shape, spacing: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Surface points and outward normals of one collision shape, in its body's frame."""
     geo, scale, rot, t, source = shape
-    if geo == newton.GeoType.BOX:
+    if geo == "box":
         p, n = _sample_box(scale, spacing)
-    elif geo == newton.GeoType.SPHERE:
+    elif geo == "sphere":
         p, n = _sample_sphere_cap(scale[0], spacing, None)
-    elif geo in (newton.GeoType.CYLINDER, newton.GeoType.CAPSULE):
+    elif geo in ("cylinder", "capsule"):
         r, hh = scale[0], scale[1]
         parts = [_sample_cylinder_side(r, hh, spacing)]
         for z in (hh, -hh):
-            if geo == newton.GeoType.CYLINDER:
+            if geo == "cylinder":
                 parts.append(_sample_disk(r, z, spacing))
             else:
                 cap_p, cap_n = _sample_sphere_cap(r, spacing, np.sign(z))
                 parts.append((cap_p + [0.0, 0.0, z], cap_n))
         p, n = (np.concatenate(x) for x in zip(*parts))
-    elif geo == newton.GeoType.MESH:
+    elif geo == "mesh":
+        import trimesh
+
         faces = np.asarray(source.indices).reshape(-1, 3)
         mesh = trimesh.Trimesh(np.asarray(source.vertices) * scale, faces, process=True)
         count = max(1, round(mesh.area / spacing**2))
@@ -507,15 +632,15 @@ def shape_sdf(shape, points: np.ndarray) -> np.ndarray:
     (box, sphere, cylinder, capsule); +inf for meshes (never treated as containing a point)."""
     geo, scale, rot, t, _ = shape
     q = (points - t) @ rot
-    if geo == newton.GeoType.BOX:
+    if geo == "box":
         d = np.abs(q) - scale
         return np.linalg.norm(np.maximum(d, 0.0), axis=1) + np.minimum(d.max(axis=1), 0.0)
-    if geo == newton.GeoType.SPHERE:
+    if geo == "sphere":
         return np.linalg.norm(q, axis=1) - scale[0]
-    if geo == newton.GeoType.CYLINDER:
+    if geo == "cylinder":
         d = np.stack([np.linalg.norm(q[:, :2], axis=1) - scale[0], np.abs(q[:, 2]) - scale[1]], axis=1)
         return np.linalg.norm(np.maximum(d, 0.0), axis=1) + np.minimum(d.max(axis=1), 0.0)
-    if geo == newton.GeoType.CAPSULE:
+    if geo == "capsule":
         q[:, 2] -= np.clip(q[:, 2], -scale[1], scale[1])
         return np.linalg.norm(q, axis=1) - scale[0]
     return np.full(len(points), np.inf)
@@ -576,6 +701,8 @@ def _proxies(shapes, names, palm_body, chains, fsr, spacings, seed) -> dict:
 
 def _fsrs(builder, bodies, joint_of, chains) -> dict:
     """The 30 FSR frames: finger (30,), transform in link 2 (30, 7), rotation (30, 3, 3), position (30, 3)."""
+    import newton
+
     l2_finger = {c["l2"]: f for f, c in enumerate(chains)}
     finger, X = np.zeros(NUM_FSR, np.int32), np.zeros((NUM_FSR, 7))
     for k in range(NUM_FSR):
@@ -599,6 +726,8 @@ def _palm_fsrs(builder, bodies, joint_of, pos, normal) -> dict:
 
     Returns X (K, 7) transforms and normal (K, 3) in the wrist frame, region (P_palm,) int32.
     """
+    import newton
+
     X = []
     while (body := bodies.get(f"palm_fsr{len(X)}")) is not None:
         j = joint_of[body]

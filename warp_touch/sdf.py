@@ -18,8 +18,6 @@ faces and the grid parameters. ``<cache>`` is ``$WARP_TOUCH_CACHE`` if set, else
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from warp_touch.cache import CACHE_ENV, READ_ERRORS, cache_root, write_npz_atomic
 from warp_touch.kernels import sdf as sdf_kernels
 from warp_touch.objects import ObjectMesh
 
@@ -34,13 +33,12 @@ DEFAULT_SPACING = 0.002
 DEFAULT_PADDING = 0.03
 DEFAULT_BAND = 0.003
 MAX_NODES_PER_AXIS = 256
-CACHE_ENV = "WARP_TOUCH_CACHE"
 _CACHE_FORMAT = 5
 
 
 def cache_dir() -> Path:
     """Directory of cached grids: ``$WARP_TOUCH_CACHE/sdf`` or ``~/.cache/warp_touch/sdf``."""
-    return Path(os.environ.get(CACHE_ENV) or "~/.cache/warp_touch").expanduser() / "sdf"
+    return cache_root() / "sdf"
 
 
 @dataclass
@@ -86,23 +84,11 @@ def make_wp_mesh(mesh: ObjectMesh, device=None) -> wp.Mesh:
     )
 
 
-def _write_atomic(path: Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def _read_cached(path: Path) -> SDFGrid | None:
     try:
         with np.load(path) as f:
             return SDFGrid(f["values"].astype(np.float32), f["origin"].astype(np.float64), float(f["spacing"]))
-    except (OSError, KeyError, ValueError):
+    except READ_ERRORS:
         return None
 
 
@@ -169,7 +155,7 @@ def bake_grid(
     grid = SDFGrid(values.reshape(tuple(dims)), origin, step)
     if cache:
         try:
-            _write_atomic(path, values=grid.values, origin=grid.origin, spacing=np.float64(grid.spacing))
+            write_npz_atomic(path, values=grid.values, origin=grid.origin, spacing=np.float64(grid.spacing))
         except OSError as e:
             warnings.warn(f"cannot cache the distance grid in {path.parent} ({e}); set {CACHE_ENV} to a writable folder", stacklevel=2)
     return grid

@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial import cKDTree
 
 MIN_BPA_POINTS = 12
@@ -45,6 +44,8 @@ def point_spacing(points: np.ndarray) -> float:
 
 def ball_pivoting(points: np.ndarray, normals: np.ndarray, spacing: float) -> np.ndarray:
     """Triangles (T, 3) int64 of Open3D's ball pivoting through the points, radii = spacing x factors."""
+    import open3d as o3d  # about a second to import: only the surface reconstruction needs it
+
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
     pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
     radii = o3d.utility.DoubleVector([spacing * f for f in BPA_RADIUS_FACTORS])
