@@ -152,6 +152,15 @@ def test_damaged_hand_entry_is_rebuilt(how):
     assert hand._well_shaped(cache.read_npz(entry))
 
 
+def test_unwritable_cache_warns_and_still_builds(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv(cache.CACHE_ENV, str(blocker))
+    with pytest.warns(UserWarning, match="cannot cache the hand model"):
+        built = HandModel.build("right", device="cpu")
+    _assert_same_hand(built, HandModel.build("right", device="cpu", cache=False))
+
+
 @pytest.mark.parametrize("how", ["truncated", "bit flip"])
 def test_damaged_grid_entry_is_rebuilt(how):
     mesh = objects.make_primitive("cuboid", (0.05, 0.06, 0.07))
