@@ -3,7 +3,8 @@
     python scripts/bench_startup.py --mesh ../shared/assets/ycb_dev/011_banana.obj \
         --policy runs/tmb/explorer.pt --repeat 5 /path/to/old/checkout .
 
-Each checkout is run with its own ``.venv``; the rounds interleave the checkouts (round 1: every
+Each checkout is run with its own ``.venv`` and in its own folder (``python -c`` imports the
+package from the current folder first); the rounds interleave the checkouts (round 1: every
 command of every checkout, round 2: ...) so that a change in the machine's load hits all of
 them alike. Every command runs once untimed first, so the caches (Warp kernels, distance grids,
 the hand model) are warm; Python's bytecode goes to a temporary folder (``PYTHONPYCACHEPREFIX``),
@@ -42,11 +43,11 @@ def commands(mesh: str, policy: str | None, out: Path) -> dict[str, list[str]]:
     return cmds
 
 
-def timed(argv: list[str], env: dict) -> tuple[float, float]:
-    """(wall seconds, CPU seconds of the child) of one run; raises when it fails."""
+def timed(argv: list[str], env: dict, cwd: str) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of the child) of one run in ``cwd``; raises when it fails."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    done = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    done = subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env, cwd=cwd)
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
@@ -74,14 +75,14 @@ def main() -> int:
             bin_dir = root / ".venv" / "bin"
             cmds = commands(mesh, policy, out)
             trees[str(root)] = {k: [str(bin_dir / v[0]), *v[1:]] for k, v in cmds.items()}
-        for cmds in trees.values():  # warm every cache
+        for root, cmds in trees.items():  # warm every cache
             for argv in cmds.values():
-                timed(argv, env)
+                timed(argv, env, root)
         times = {root: {label: [] for label in cmds} for root, cmds in trees.items()}
         for _ in range(args.repeat):
             for root, cmds in trees.items():
                 for label, argv in cmds.items():
-                    times[root][label].append(timed(argv, env))
+                    times[root][label].append(timed(argv, env, root))
     result = {
         root: {
             label: {
