@@ -58,13 +58,14 @@ def _mesh_urdf(folder: Path, extents=(0.014, 0.052, 0.011)) -> Path:
     return path
 
 
-def test_cached_hand_is_identical_and_read_without_building(monkeypatch):
-    fresh = HandModel.build("right", device="cpu", thumb_rotator=0.0, cache=False)
+@pytest.mark.parametrize("side", ["right", "left"])  # the left hand has palm FSRs (K = 4), the right none
+def test_cached_hand_is_identical_and_read_without_building(side, monkeypatch):
+    fresh = HandModel.build(side, device="cpu", thumb_rotator=0.0, cache=False)
     assert _hand_files() == []
-    first = HandModel.build("right", device="cpu", thumb_rotator=0.0)
+    first = HandModel.build(side, device="cpu", thumb_rotator=0.0)
     assert len(_hand_files()) == 1
     monkeypatch.setattr(hand, "_hand_arrays", _no_build)
-    second = HandModel.build("right", device="cpu", thumb_rotator=0.0)
+    second = HandModel.build(side, device="cpu", thumb_rotator=0.0)
     _assert_same_hand(fresh, first)
     _assert_same_hand(fresh, second)
     assert not [f for f in _hand_files() if f.suffix != ".npz"]
