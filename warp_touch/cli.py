@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-offset", type=float, default=None, metavar="M",
                    help="metres from each contact, along its normal, to the surface it sensed (default: the file's, else 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--accept-poor-fit", action="store_true",
+                   help="report the pose even when too few contacts lie on the posed model (docs/pose.md)")
     p.add_argument("--out", metavar="POSE.json")
     p.add_argument("--plot", metavar="PNG")
     _add_device_arg(p)
@@ -120,19 +122,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _init_warp_quietly(wp) -> None:
-    """Initialise Warp with the process's stderr muted: on a machine without a CUDA driver its
-    native library writes a warning there, which would make a one-line error two lines. A
-    failing initialisation still raises (with Warp's message)."""
+def _muted_stderr(fn):
+    """``fn()`` with the process's stderr muted (Warp's native library writes warnings there,
+    which would make a one-line error several lines); exceptions pass through."""
     sys.stderr.flush()
     saved = os.dup(2)
     try:
         with open(os.devnull, "w") as devnull:
             os.dup2(devnull.fileno(), 2)
-            wp.init()
+            return fn()
     finally:
         os.dup2(saved, 2)
         os.close(saved)
+
+
+def _init_warp_quietly(wp) -> None:
+    """Initialise Warp with the process's stderr muted: on a machine without a CUDA driver its
+    native library writes a warning there. A failing initialisation still raises (with Warp's
+    message)."""
+    _muted_stderr(wp.init)
+
+
+def check_device(wp, device) -> None:
+    """InputError unless Warp can use ``device`` (None: Warp's default), before any work."""
+    if device is None:
+        return
+    try:
+        _muted_stderr(lambda: wp.get_device(device))
+    except (ValueError, RuntimeError) as e:
+        available = ", ".join(str(d) for d in wp.get_devices())
+        raise InputError(f"--device {device}: {str(e).strip()}; pass one of the available devices ({available})") from None
 
 
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
@@ -145,26 +164,33 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2, its one line already printed)
         return int(e.code or 0)
-    warnings.formatwarning = _one_line_warning
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING  # stdout carries only results
     _init_warp_quietly(wp)
     module_name, func_name = args.target.split(":")
-    try:
-        func = getattr(importlib.import_module(module_name), func_name)
-        return int(func(args) or 0)
-    except InputError as e:
-        print(f"warp-touch: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("warp-touch: interrupted", file=sys.stderr)
-        return 130
-    except Exception as e:  # an internal error: one line, the traceback on request
-        if os.environ.get("WARP_TOUCH_DEBUG"):
-            raise
-        print(f"warp-touch: internal error: {type(e).__name__}: {e} (set WARP_TOUCH_DEBUG=1 for the traceback)", file=sys.stderr)
-        return 1
+    # warnings are held until the command ends: a bad input is then one line (the error), and
+    # a command that succeeds prints each warning after its work
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")
+        try:
+            check_device(wp, getattr(args, "device", None))
+            func = getattr(importlib.import_module(module_name), func_name)
+            code = int(func(args) or 0)
+        except InputError as e:
+            print(f"warp-touch: error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("warp-touch: interrupted", file=sys.stderr)
+            return 130
+        except Exception as e:  # an internal error: one line, the traceback on request
+            if os.environ.get("WARP_TOUCH_DEBUG"):
+                raise
+            print(f"warp-touch: internal error: {type(e).__name__}: {e} (set WARP_TOUCH_DEBUG=1 for the traceback)", file=sys.stderr)
+            return 1
+    for w in caught:
+        print(_one_line_warning(w.message, w.category, w.filename, w.lineno), end="", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -21,8 +23,9 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None) -> d
     the run's true pose.
 
     Returns a row: object, contacts, steps, iou (coverage, docs/cli.md), voxel_iou, add_s_m,
-    auc_add_s, add_m, pose_s (seconds of the estimate) and pose (4x4 list); the pose metrics are
-    None when the run has too few contacts for an estimate (the reason is in ``error``).
+    auc_add_s, add_m, pose_s (seconds of the estimate), pose (4x4 list) and fit (the estimate's
+    ``warp_touch.pose.fit`` verdict as a dict); the pose metrics are None when the run has too
+    few contacts for an estimate (the reason is in ``error``).
     """
     row = {
         "object": obj.name,
@@ -30,7 +33,7 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None) -> d
         "steps": int(run.meta.get("steps", len(run.wrist_poses) - 1)),
         "iou": metrics.coverage_iou(run.points, obj.vertices, obj.faces, run.object_pose),
         "voxel_iou": metrics.voxel_iou(run.points, obj.vertices, obj.faces, run.object_pose),
-        "add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None, "error": None,
+        "add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None, "fit": None, "error": None,
     }
     try:
         est = estimate(run.points, run.normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
@@ -44,11 +47,23 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None) -> d
     row["add_m"] = metrics.add(est.pose, run.object_pose, model_points)
     row["pose_s"] = est.time_s
     row["pose"] = est.pose.tolist()
+    row["fit"] = est.fit.as_dict()
     return row
+
+
+def check_distinct(objects: list[ObjectMesh]) -> None:
+    """InputError when an object is named twice (``--trials`` sets the repeats)."""
+    seen = set()
+    for obj in objects:
+        key = obj.source if obj.source.startswith("primitive:") else str(Path(obj.source).resolve())
+        if key in seen:
+            raise InputError(f"the object {obj.name} is given twice; name each object once (--trials sets the repeats)")
+        seen.add(key)
 
 
 def run(args) -> int:
     objects = objects_from_args(args)
+    check_distinct(objects)
     rows = []
     for obj in objects:
         for trial in range(args.trials):
@@ -57,6 +72,9 @@ def run(args) -> int:
             row = evaluate_run(run_data, obj, seed=seed, device=args.device)
             row["trial"] = trial
             rows.append(row)
+            if row["error"] is not None:
+                warnings.warn(f"{obj.name} trial {trial}: no estimate ({row['error']}); it scores AUC 0 in the mean",
+                              stacklevel=1)
             print(f"{obj.name} trial {trial}: {row['contacts']} contacts, IoU {row['iou']:.3f}, "
                   f"ADD-S {row['add_s_m'] if row['add_s_m'] is None else round(row['add_s_m'], 4)}", file=sys.stderr)
     keys = ["iou", "voxel_iou", "add_s_m", "auc_add_s", "add_m", "contacts"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.explorers import make_explorer
 from warp_touch.hand import HandModel
-from warp_touch.io import RunData, check_outputs, write_ply, write_run
+from warp_touch.io import RunData, atomic_write_all, check_outputs, ply_writer, run_writer
 from warp_touch.objects import ObjectMesh, objects_from_args
 from warp_touch.transforms import parse_pose
 
@@ -22,6 +23,12 @@ FREE_SPACE_VOXEL = 0.005
 """Free-space points are thinned to one per voxel of this edge [m]."""
 FREE_SPACE_MAX = 512
 """At most this many free-space points are kept: those nearest to the contacts."""
+MAX_OBJECT_DISTANCE = 10.0
+"""Largest distance of an object's position from the world origin [m]: float32 positions resolve
+about 1 micrometre there, a thousandth of the touch sensors' 1.5 mm band, and the hand's poses
+stay finite."""
+MAX_STEPS = 1_000_000
+"""Most steps of one run (its wrist poses take 28 bytes a step; the free-space record is bounded)."""
 
 
 def _hand_points(env: TouchEnv, wrist: np.ndarray) -> np.ndarray:
@@ -32,23 +39,66 @@ def _hand_points(env: TouchEnv, wrist: np.ndarray) -> np.ndarray:
     return points.reshape(-1, 3)
 
 
+class FreeSpaceRecord:
+    """The points a run's hand surface occupied, kept as it goes: one per ``voxel`` cube (the
+    first visited, in visiting order), so its memory is bounded by the volume the hand sweeps,
+    not by the run's length."""
+
+    def __init__(self, voxel: float = FREE_SPACE_VOXEL):
+        self.voxel = voxel
+        self._seen: set[tuple[int, int, int]] = set()
+        self._points: list[np.ndarray] = []
+
+    def add(self, points: np.ndarray) -> None:
+        """Record (K, 3) world points [m]: those in voxels not visited before."""
+        points = np.asarray(points, dtype=np.float64)
+        keys, first = np.unique(np.floor(points / self.voxel).astype(np.int64), axis=0, return_index=True)
+        order = np.argsort(first)
+        fresh = [i for i, key in zip(order, map(tuple, keys[order].tolist())) if key not in self._seen]
+        self._seen.update(map(tuple, keys[fresh].tolist()))
+        if fresh:
+            self._points.append(points[first[fresh]])
+
+    def __len__(self) -> int:
+        return len(self._seen)
+
+    def select(self, contacts: np.ndarray, limit: int = FREE_SPACE_MAX) -> np.ndarray:
+        """(M, 3) float32: at most ``limit`` recorded points, those nearest to the ``contacts``
+        (N, 3) (with no contacts, the first visited), in visiting order."""
+        points = np.concatenate(self._points) if self._points else np.zeros((0, 3))
+        if len(points) > limit:
+            if len(contacts):
+                order = np.argsort(cKDTree(contacts).query(points)[0], kind="stable")
+                points = points[np.sort(order[:limit])]
+            else:
+                points = points[:limit]
+        return points.astype(np.float32)
+
+
 def free_space_points(hand_points: list[np.ndarray], contacts: np.ndarray, voxel: float = FREE_SPACE_VOXEL,
                       limit: int = FREE_SPACE_MAX) -> np.ndarray:
     """(M, 3) float32 points the hand's surface occupied during a run, which therefore lie
     outside the object (at least ``min(move_margin, contact_tol)`` from it): one per ``voxel``
     cube (the first visited), at most ``limit`` of them, those nearest to the ``contacts``
-    (N, 3) first (with no contacts, in visiting order)."""
-    points = np.concatenate(hand_points).astype(np.float64)
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
-    points = points[np.sort(first)]
-    if len(points) > limit:
-        if len(contacts):
-            order = np.argsort(cKDTree(contacts).query(points)[0], kind="stable")
-            points = points[np.sort(order[:limit])]
-        else:
-            points = points[:limit]
-    return points.astype(np.float32)
+    (N, 3) first (with no contacts, in visiting order). ``hand_points``: the (K, 3) points of
+    each step, in order (see :class:`FreeSpaceRecord`, which ``explore`` fills as it goes)."""
+    record = FreeSpaceRecord(voxel)
+    for points in hand_points:
+        record.add(points)
+    return record.select(contacts, limit)
+
+
+def check_object_pose(pose) -> np.ndarray:
+    """``pose`` as a finite rigid (4, 4) object-to-world matrix whose position lies within
+    ``MAX_OBJECT_DISTANCE`` of the world origin; else InputError."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.isfinite(pose).all():
+        raise InputError(f"the object pose must be a finite 4x4 object-to-world matrix, got shape {pose.shape}")
+    distance = float(np.linalg.norm(pose[:3, 3]))
+    if distance > MAX_OBJECT_DISTANCE:
+        raise InputError(f"--object-pose puts the object {distance:.3g} m from the world origin, outside the "
+                         f"{MAX_OBJECT_DISTANCE:g} m workspace; give its position in metres within it")
+    return pose
 
 
 def explore(
@@ -73,8 +123,10 @@ def explore(
     (``free_space_points``): the hand's own kinematics, no knowledge of the object.
     ``policy``: the checkpoint of ``explorer="policy"`` (``train/train_explorer.py``).
     """
-    if steps < 1:
-        raise InputError(f"--steps must be at least 1, got {steps}")
+    if not 1 <= steps <= MAX_STEPS:
+        raise InputError(f"--steps must be between 1 and {MAX_STEPS:,}, got {steps}")
+    if object_pose is not None:
+        object_pose = check_object_pose(object_pose)
     config = config or TouchConfig()
     config = dataclasses.replace(config, max_steps=max(config.max_steps, steps))
     env = TouchEnv([obj], 1, config=config, seed=seed, device=device, hand=hand)
@@ -83,14 +135,16 @@ def explore(
             env.set_object_poses(object_pose[None])
         env.reset()
         agent = make_explorer(explorer, env, seed=seed, policy=policy)
-        wrists = [env.state.wrist.numpy()[0].copy()]
-        hand_points = [_hand_points(env, wrists[-1])]
+        wrists = np.empty((steps + 1, 7), dtype=np.float32)
+        wrists[0] = env.state.wrist.numpy()[0]
+        free = FreeSpaceRecord()
+        free.add(_hand_points(env, wrists[0]))
         terminations = []
         for step in tqdm(range(1, steps + 1), desc=f"explore {obj.name}", unit="step", disable=not progress):
             if env.step(agent.act(), auto_reset=False).numpy()[0]:
                 terminations.append(step)
-            wrists.append(env.state.wrist.numpy()[0].copy())
-            hand_points.append(_hand_points(env, wrists[-1]))
+            wrists[step] = env.state.wrist.numpy()[0]
+            free.add(_hand_points(env, wrists[step]))
         contacts = env.contacts(0)
         meta = {
             "version": __version__,
@@ -98,7 +152,7 @@ def explore(
             "explorer": explorer,
             "policy": None if policy is None else str(policy),
             "object": obj.name,
-            "steps": len(wrists) - 1,
+            "steps": steps,
             "terminations": terminations,
             "config": dataclasses.asdict(config),
         }
@@ -108,16 +162,25 @@ def explore(
             step=contacts["step"],
             finger=contacts["finger"],
             region=contacts["region"],
-            wrist_poses=np.asarray(wrists, dtype=np.float32),
+            wrist_poses=wrists,
             viewpoint_origin=env.state.wrist_start.numpy()[0][:3].astype(np.float32),
             object_pose=env.object_pose_matrix(0),
             mesh=obj.source,
-            free_space=free_space_points(hand_points, contacts["points"]),
+            free_space=free.select(contacts["points"]),
             contact_offset=config.contact_offset,
             meta=meta,
         )
     finally:
         env.close()
+
+
+def warn_if_no_contact(run_data: RunData, obj: ObjectMesh) -> None:
+    """A warning (one line on stderr from the command line) when a run ended without a contact:
+    it is still a valid run file, but nothing can be estimated from it."""
+    if len(run_data.points) == 0:
+        warnings.warn(f"the run on {obj.name} ({max(obj.extent):.3g} m across) ended after {run_data.meta['steps']} steps "
+                      "without a contact: nothing to estimate a pose from; explore longer, or check the object's size "
+                      "(--scale) and pose", stacklevel=2)
 
 
 def run(args) -> int:
@@ -126,19 +189,21 @@ def run(args) -> int:
         raise InputError(f"--out {out} must end in .npz")
     check_outputs({"--out": out, "--out (its .ply cloud)": out.with_suffix(".ply"), "--plot": args.plot},
                   inputs=[args.mesh, args.policy, args.hand_urdf], pictures=["--plot"])
-    obj = objects_from_args(args)[0]
     pose = None
     if args.object_pose != "random":
         try:
             pose = parse_pose(args.object_pose)
         except ValueError as e:
             raise InputError(f"--object-pose: {e}") from None
+        check_object_pose(pose)
+    obj = objects_from_args(args)[0]
     hand = None
     if args.hand_urdf:
         hand = HandModel.build("right", device=args.device, urdf_path=args.hand_urdf, thumb_rotator=TouchConfig.thumb_rotator)
     run_data = explore(obj, args.explorer, args.steps, args.seed, pose, device=args.device, hand=hand, policy=args.policy)
-    write_run(out, run_data)
-    write_ply(out.with_suffix(".ply"), run_data.points, run_data.normals)
+    warn_if_no_contact(run_data, obj)
+    # the run and its cloud are one result: both are written, or neither
+    atomic_write_all({out: run_writer(run_data), out.with_suffix(".ply"): ply_writer(run_data.points, run_data.normals)})
     print(f"explored {obj.name}: {run_data.meta['steps']} steps, {len(run_data.points)} contacts -> {out} and {out.with_suffix('.ply')}")
     if args.plot:
         plot_run(run_data, obj, args.plot)

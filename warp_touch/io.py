@@ -14,7 +14,10 @@ The ``.npz`` exploration run (every key, dtype, shape and unit: docs/formats.md)
 - ``meta`` str, JSON (version, seed, explorer, object, config)
 
 Every write goes to a temporary file in the target's folder and is renamed over the target only
-when complete, so an error never leaves a half-written file.
+when complete, so an error never leaves a half-written file; several files written as a unit
+(``atomic_write_all``) are all written before any is renamed. A target that is a special file
+(``/dev/null``, a FIFO) is written directly, never replaced; a symbolic link is followed. New
+files get the permissions the process's umask allows (like any other tool's).
 """
 
 from __future__ import annotations
@@ -86,12 +89,40 @@ class Cloud:
     meta: dict = field(default_factory=dict)
 
 
+def _target(path) -> Path:
+    """``path`` with symbolic links followed (a link is written through, not replaced)."""
+    path = Path(path)
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
+def _special(path: Path) -> bool:
+    """True for an existing file that is neither a regular file nor a folder (a device, a FIFO)."""
+    return path.exists() and not path.is_file() and not path.is_dir()
+
+
+def _check_writable(name: str, path: Path) -> None:
+    """InputError unless a file can be created in ``path``'s folder (tried, then removed: an
+    immutable folder or a read-only file system refuses even root), or ``path`` is a writable
+    special file."""
+    if _special(path):
+        if not os.access(path, os.W_OK):
+            raise InputError(f"{name} {path} is a special file that cannot be written; choose another output path")
+        return
+    try:
+        fd, probe = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".probe")
+    except OSError as e:
+        raise InputError(f"{name} {path}: folder {path.parent} is not writable ({e.strerror}); "
+                         "choose another output path") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
 def check_outputs(outputs: dict, inputs=(), pictures=()) -> None:
     """Before any work, refuse output paths that cannot be written or would destroy something:
     ``outputs`` maps an option name (as the user typed it, e.g. ``"--plot"``) to a path or None;
-    InputError when an output's folder does not exist, when it names an existing folder, when
-    two outputs are the same file, when an output is one of the ``inputs`` paths, or when an
-    output named in ``pictures`` has a suffix that is no picture format."""
+    InputError when an output's folder does not exist or cannot be written to, when it names an
+    existing folder, when two outputs are the same file, when an output is one of the ``inputs``
+    paths, or when an output named in ``pictures`` has a suffix that is no picture format."""
     for name in pictures:
         if outputs.get(name) is not None:
             from warp_touch.plotting import picture_format  # matplotlib only where a picture is asked for
@@ -102,7 +133,7 @@ def check_outputs(outputs: dict, inputs=(), pictures=()) -> None:
     for name, path in outputs.items():
         if path is None:
             continue
-        path = Path(path)
+        path = _target(path)
         if not path.parent.is_dir():
             raise InputError(f"{name} {path}: folder {path.parent} does not exist; create it or choose another output path")
         if path.is_dir():
@@ -110,30 +141,69 @@ def check_outputs(outputs: dict, inputs=(), pictures=()) -> None:
         resolved = path.resolve()
         if resolved in read:
             raise InputError(f"{name} {path} would overwrite the input {read[resolved]}; choose another output path")
-        if resolved in seen:
+        if resolved in seen and not _special(path):
             raise InputError(f"{name} {path} is also the path of {seen[resolved]}; choose different output paths")
+        _check_writable(name, path)
         seen[resolved] = name
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write_all(writers: dict) -> list[Path]:
+    """Write several files as a unit: ``writers`` maps each path to a ``writer_fn(tmp_path)``
+    that writes a temporary file in the path's folder (same suffix as the path). Only when every
+    writer has finished are the temporary files renamed over their paths (``os.replace``, which
+    replaces regular files only: a path that is a special file, such as ``/dev/null``, is
+    written directly instead, and a symbolic link is written through). The new files get mode
+    0666 less the umask.
+
+    If a writer raises, every temporary file is removed and no path is touched; an ``OSError``
+    while writing (a full disk, a vanished folder) becomes an InputError naming the path.
+    Returns the paths as ``Path``.
+    """
+    targets = [(Path(p), _target(p), fn) for p, fn in writers.items()]
+    for _, target, _ in targets:
+        if not target.parent.is_dir():
+            raise InputError(f"folder {target.parent} does not exist; create it or choose another output path")
+        if target.is_dir():
+            raise InputError(f"{target} is a folder; pass a file path")
+    mode = 0o666 & ~_umask()
+    temps = []
+    try:
+        for _, target, fn in targets:
+            if _special(target):
+                continue
+            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=f".tmp{target.suffix}")
+            os.close(fd)
+            temps.append((Path(tmp), target))
+            os.chmod(tmp, mode)
+        tmp_of = {target: tmp for tmp, target in temps}
+        for _, target, fn in targets:
+            try:
+                fn(tmp_of.get(target, target))
+            except OSError as e:
+                raise InputError(f"cannot write {target} ({e.strerror or e}); free space or choose another output path") from None
+        for tmp, target in temps:
+            os.replace(tmp, target)
+    finally:
+        for tmp, _ in temps:
+            tmp.unlink(missing_ok=True)
+    return [path for path, _, _ in targets]
 
 
 def atomic_write(path, writer_fn: Callable[[Path], None]) -> Path:
     """Write ``path`` atomically: ``writer_fn(tmp_path)`` writes a temporary file in the same
-    folder (same suffix as ``path``), which then replaces ``path`` with ``os.replace``.
+    folder (same suffix as ``path``), which then replaces ``path`` with ``os.replace`` (see
+    :func:`atomic_write_all`: special files are written directly, new files respect the umask).
 
     If ``writer_fn`` raises, the temporary file is removed and ``path`` is left untouched.
     Returns ``path`` as a ``Path``.
     """
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise InputError(f"folder {path.parent} does not exist; create it or choose another output path")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=f".tmp{path.suffix}")
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
-        writer_fn(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return atomic_write_all({path: writer_fn})[0]
 
 
 def atomic_write_text(path, text: str) -> Path:
@@ -174,11 +244,12 @@ MAX_CONTACT_OFFSET = 0.01
 """Largest accepted ``contact_offset`` [m]."""
 
 
-def check_contact_offset(value) -> float:
-    """``value`` as a contact offset in [0, MAX_CONTACT_OFFSET] metres; else InputError."""
+def check_contact_offset(value, name: str = "'contact_offset'") -> float:
+    """``value`` as a contact offset in [0, MAX_CONTACT_OFFSET] metres; else InputError naming it
+    as ``name`` (the file key, or the option the user typed)."""
     a = np.asarray(value)
     if a.ndim != 0 or a.dtype.kind not in "biuf" or not np.isfinite(a) or not 0.0 <= float(a) <= MAX_CONTACT_OFFSET:
-        raise InputError(f"'contact_offset' must be one finite number of metres in [0, {MAX_CONTACT_OFFSET}], got {a.tolist()!r}")
+        raise InputError(f"{name} must be one finite number of metres in [0, {MAX_CONTACT_OFFSET}], got {a.tolist()!r}")
     return float(a)
 
 
@@ -208,6 +279,12 @@ def _validated(run: RunData) -> RunData:
 
 def write_run(path, run: RunData) -> Path:
     """Validate ``run`` and write it as a ``.npz`` run file (docs/formats.md), atomically."""
+    return atomic_write(path, run_writer(run))
+
+
+def run_writer(run: RunData) -> Callable[[Path], None]:
+    """Validate ``run`` (InputError on any problem) and return the ``writer_fn`` of
+    :func:`atomic_write_all` that writes it as a run file."""
     run = _validated(run)
     try:
         meta = json.dumps(run.meta)
@@ -227,12 +304,21 @@ def write_run(path, run: RunData) -> Path:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, **arrays)
 
-    return atomic_write(path, writer)
+    return writer
+
+
+def _check_input_file(path: Path, what: str) -> None:
+    """InputError unless ``path`` is an existing regular file (``what`` names what it should hold)."""
+    if path.is_dir():
+        raise InputError(f"{path} is a folder; pass the path of {what}")
+    if not path.exists():
+        raise InputError(f"{path} does not exist; pass the path of {what}")
+    if not path.is_file():
+        raise InputError(f"{path} is not a regular file (a device or a pipe); pass the path of {what}")
 
 
 def _load_npz(path: Path) -> dict:
-    if not path.is_file():
-        raise InputError(f"{path} does not exist; pass the path of a run file")
+    _check_input_file(path, "a run file")
     if not zipfile.is_zipfile(path):
         raise InputError(f"{path} is not an .npz (zip) file; pass a run file written by `warp-touch explore` or np.savez")
     try:
@@ -290,10 +376,16 @@ _PLY_NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": 
 
 
 def write_ply(path, points, normals, extras: dict | None = None, binary: bool = True) -> Path:
-    """Write a point cloud with normals as PLY (readable by Open3D and MeshLab), atomically.
+    """Write a point cloud with normals as PLY (readable by Open3D and MeshLab), atomically
+    (arguments as :func:`ply_writer`'s, after the output ``.ply`` path)."""
+    return atomic_write(path, ply_writer(points, normals, extras, binary))
+
+
+def ply_writer(points, normals, extras: dict | None = None, binary: bool = True) -> Callable[[Path], None]:
+    """Validate a point cloud with normals (InputError on any problem) and return the
+    ``writer_fn`` of :func:`atomic_write_all` that writes it as PLY.
 
     Args:
-        path: output ``.ply`` path.
         points: (N, 3) positions, metres (stored as float x y z).
         normals: (N, 3) unit normals (stored as float nx ny nz).
         extras: optional per-point scalar properties {name: (N,) integer or float array}, e.g.
@@ -325,7 +417,7 @@ def write_ply(path, points, normals, extras: dict | None = None, binary: bool = 
                 fmt = ["%d" if dtype[name].kind in "iu" else "%.9g" for name, _ in columns]
                 np.savetxt(f, np.column_stack([table[name].astype(np.float64) for name, _ in columns]), fmt=fmt)
 
-    return atomic_write(path, writer)
+    return writer
 
 
 def _ply_header(f, path: Path) -> tuple[str, list[tuple[str, int, list]]]:
@@ -343,9 +435,17 @@ def _ply_header(f, path: Path) -> tuple[str, list[tuple[str, int, list]]]:
             break
         if words[0] == "format" and len(words) >= 2:
             fmt = words[1]
-        elif words[0] == "element" and len(words) == 3:
+        elif words[0] == "element":
+            if len(words) != 3 or not words[2].isdigit():
+                raise InputError(f"{path} has a malformed PLY element line {line.strip()!r}; it must be "
+                                 "'element NAME COUNT' with a non-negative integer COUNT")
             elements.append((words[1], int(words[2]), []))
         elif words[0] == "property" and elements:
+            if len(words) != (5 if len(words) > 1 and words[1] == "list" else 3):
+                raise InputError(f"{path} has a malformed PLY property line {line.strip()!r}; it must be "
+                                 "'property TYPE NAME' or 'property list COUNT_TYPE TYPE NAME'")
+            if words[-1] in [p for p, _ in elements[-1][2]]:
+                raise InputError(f"{path} names the PLY property '{words[-1]}' twice in element '{elements[-1][0]}'")
             if words[1] == "list":
                 elements[-1][2].append((words[-1], None))
             elif words[1] in _PLY_TYPES:
@@ -365,8 +465,8 @@ def read_ply(path) -> tuple[np.ndarray, np.ndarray, dict]:
     x y z or nx ny nz, or holds non-finite values or non-unit normals.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path} does not exist; pass the path of a .ply point cloud")
+    _check_input_file(path, "a .ply point cloud")
+    size = path.stat().st_size
     with open(path, "rb") as f:
         fmt, elements = _ply_header(f, path)
         table = None
@@ -378,6 +478,12 @@ def read_ply(path) -> tuple[np.ndarray, np.ndarray, dict]:
                     break
             order = ">" if fmt == "binary_big_endian" else "<"
             dtype = np.dtype([(p, order + t) for p, t in props]) if all(t for _, t in props) else None
+            # the smallest the element's data can be: binary rows of the dtype's size, ASCII rows of
+            # one character and one separator per property; a larger count is a lie of the header
+            least = count * (dtype.itemsize if fmt != "ascii" else 2 * max(len(props), 1))
+            if least > size - f.tell():
+                raise InputError(f"{path} is truncated or its header is wrong: element '{name}' claims {count} rows, "
+                                 f"which need at least {least} bytes, and the file has {size - f.tell()} after the header")
             if name == "vertex":
                 if fmt == "ascii":
                     rows = [f.readline().split() for _ in range(count)]

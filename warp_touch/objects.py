@@ -182,6 +182,21 @@ def _check_scale(scale: float) -> float:
     return scale
 
 
+def check_extent(what: str, extent: float, scale: float) -> None:
+    """InputError unless an object's largest ``extent`` [m] (after ``scale``) lies within
+    [MIN_EXTENT, MAX_EXTENT]; the message suggests the fix (``--scale 0.001`` only where that
+    would bring the object into range: a file in millimetres)."""
+    if extent > MAX_EXTENT:
+        if MIN_EXTENT <= extent * 1e-3 <= MAX_EXTENT:
+            fix = "which looks like millimetres: pass --scale 0.001"
+        else:
+            fix = f"larger than the {MAX_EXTENT:g} m the hand can explore: check --scale (the object must be in metres after scaling)"
+        raise InputError(f"{what} is {extent:.3g} m across (scaled by {scale:g}), {fix}")
+    if extent < MIN_EXTENT:
+        raise InputError(f"{what} is {extent:.2g} m across (scaled by {scale:g}), smaller than the {MIN_EXTENT} m the hand "
+                         "can touch: check --scale (the object must be in metres after scaling)")
+
+
 def _read_trimesh(path: Path) -> trimesh.Trimesh:
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
@@ -222,15 +237,7 @@ def load_mesh(path, scale: float = 1.0, name: str | None = None) -> ObjectMesh:
     if not np.all(np.isfinite(vertices)):
         raise InputError(f"mesh {path} has NaN or infinite vertex coordinates: fix or re-export the file")
     extent = vertices.max(axis=0) - vertices.min(axis=0)
-    if extent.max() > MAX_EXTENT:
-        raise InputError(
-            f"mesh {path} is {extent.max():.1f} m across (scaled), which looks like millimetres: pass --scale 0.001"
-        )
-    if extent.max() < MIN_EXTENT:
-        raise InputError(
-            f"mesh {path} is {extent.max():.2g} m across (scaled by {scale:g}), smaller than the {MIN_EXTENT} m the hand "
-            "can touch: check --scale (the mesh must be in metres after scaling)"
-        )
+    check_extent(f"mesh {path}", float(extent.max()), scale)
     tm = _repair(trimesh.Trimesh(vertices, tm.faces, process=False))
     obj = ObjectMesh(name or path.stem, tm.vertices, tm.faces, str(path), watertight=bool(tm.is_watertight))
     flat = len(obj.faces) == 0 or extent.min() < 1e-6
@@ -285,7 +292,9 @@ def load_object(name_or_path: str, scale: float = 1.0, ycb_root=None) -> ObjectM
     scale = _check_scale(scale)
     if name_or_path in PRIMITIVES:
         spec = PRIMITIVES[name_or_path]
-        return make_primitive(spec.kind, tuple(scale * s for s in spec.size), name=name_or_path)
+        obj = make_primitive(spec.kind, tuple(scale * s for s in spec.size), name=name_or_path)
+        check_extent(f"object {name_or_path}", float(obj.extent.max()), scale)
+        return obj
     path = Path(name_or_path).expanduser()
     if path.is_file():
         return load_mesh(path, scale)

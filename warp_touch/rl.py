@@ -222,13 +222,19 @@ def load_policy(path, device=None):
     info = saved.get("infos", {}).get("warp_touch") if isinstance(saved, dict) and isinstance(saved.get("infos"), dict) else None
     if info is None or "actor_state_dict" not in saved:
         raise InputError(f"{path} is not an explorer checkpoint of train/train_explorer.py (no warp_touch settings or actor)")
-    state = saved["actor_state_dict"]
-    obs_terms, actor_cfg = info["obs_terms"], dict(info["actor"])
-    actor_cfg.pop("class_name")
-    dim = sum(DIMS[t] for t in obs_terms)
-    obs = TensorDict({OBS_GROUP: torch.zeros(1, dim)}, batch_size=[1])
-    actor = MLPModel(obs, {"actor": [OBS_GROUP]}, "actor", NUM_ACTIONS, **actor_cfg)
-    actor.load_state_dict(state)
+    state, obs_terms, actor_cfg = saved["actor_state_dict"], info.get("obs_terms"), info.get("actor")
+    if not isinstance(obs_terms, str) or not obs_terms or set(obs_terms) - set(DIMS) or not isinstance(actor_cfg, dict):
+        raise InputError(f"{path} has observation terms {obs_terms!r} or an actor config this version cannot build "
+                         f"(terms are letters of {''.join(DIMS)}): pass a checkpoint of train/train_explorer.py")
+    actor_cfg = {k: v for k, v in actor_cfg.items() if k != "class_name"}
+    obs = TensorDict({OBS_GROUP: torch.zeros(1, sum(DIMS[t] for t in obs_terms))}, batch_size=[1])
+    try:
+        actor = MLPModel(obs, {"actor": [OBS_GROUP]}, "actor", NUM_ACTIONS, **actor_cfg)
+        actor.load_state_dict(state)
+    except (RuntimeError, TypeError, ValueError, KeyError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(f"{path}: its actor does not match its settings ({first}): pass a checkpoint of "
+                         "train/train_explorer.py written by this version") from None
     actor.eval()
     return actor.to(wp.device_to_torch(wp.get_device(device))), obs_terms
 

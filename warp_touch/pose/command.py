@@ -3,20 +3,23 @@
 Reads a run file (``.npz``, docs/formats.md) or a ``.ply`` with normals, estimates the
 object's pose with ``warp_touch.pose.estimate`` (using the file's viewpoint origin, free space
 and contact offset when it has them; ``--contact-offset`` overrides the offset) and reports it. With ``--json`` it prints exactly one JSON object
-``{"pose": [[4x4]], "score", "time_s", "add_s_m", "auc_add_s", "add_m"}``; the metrics are null
-unless the file holds the true ``object_pose``. ``--out`` writes that object, plus the ranked
+``{"pose": [[4x4]], "score", "time_s", "add_s_m", "auc_add_s", "add_m", "fit"}``; the metrics are null
+unless the file holds the true ``object_pose``; ``fit`` is the verdict of ``warp_touch.pose.fit``
+(accepted, inlier_fraction, median_residual_m, reason). An estimate that fits too few contacts
+is refused (exit 2, nothing written) unless ``--accept-poor-fit`` is given. ``--out`` writes that object, plus the ranked
 hypotheses, atomically; ``--plot`` draws the cloud with the model at the estimated (and true) pose.
 """
 
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import warp as wp
 
 from warp_touch.errors import InputError
-from warp_touch.io import atomic_write_text, check_outputs, read_cloud
+from warp_touch.io import atomic_write_text, check_contact_offset, check_outputs, read_cloud
 from warp_touch.metrics import add, add_s, auc_add_s, sample_model_points, transform_points
 from warp_touch.objects import load_mesh
 from warp_touch.pose.estimator import estimate
@@ -47,11 +50,10 @@ def _plot(path, cloud, vertices, faces, pose, record) -> None:
 def run_estimate_pose(args) -> int:
     """Run the ``estimate-pose`` command (arguments as defined in ``warp_touch.cli``)."""
     wp.config.log_level = wp.LOG_WARNING  # stdout carries only the result (one JSON object with --json)
-    try:
-        device = wp.get_device(args.device)
-    except ValueError as e:
-        raise InputError(f"--device {args.device}: {e}; pass cpu or an available cuda:N") from None
+    device = wp.get_device(args.device)  # checked by the command line
     check_outputs({"--out": args.out, "--plot": args.plot}, inputs=[args.run, args.mesh], pictures=["--plot"])
+    if args.contact_offset is not None:
+        check_contact_offset(args.contact_offset, "--contact-offset")
     cloud = read_cloud(args.run)
     mesh = load_mesh(args.mesh, args.scale)
     offset = cloud.contact_offset if args.contact_offset is None else args.contact_offset
@@ -60,8 +62,12 @@ def run_estimate_pose(args) -> int:
         viewpoint_origin=cloud.viewpoint_origin, free_space=cloud.free_space, seed=args.seed, device=device,
         contact_offset=offset,
     )
+    if not result.fit.accepted:
+        if not args.accept_poor_fit:
+            raise InputError(f"{result.fit.reason}; or pass --accept-poor-fit to report the pose anyway")
+        warnings.warn(f"{result.fit.reason}; reported anyway (--accept-poor-fit)", stacklevel=1)
     record = {"pose": result.pose.tolist(), "score": result.score, "time_s": result.time_s,
-              "add_s_m": None, "auc_add_s": None, "add_m": None}
+              "add_s_m": None, "auc_add_s": None, "add_m": None, "fit": result.fit.as_dict()}
     if cloud.object_pose is not None:
         model_points = sample_model_points(mesh.vertices, mesh.faces)
         record["add_s_m"] = add_s(result.pose, cloud.object_pose, model_points)
@@ -76,7 +82,8 @@ def run_estimate_pose(args) -> int:
         print(json.dumps(record))
     else:
         print(f"pose (object-to-world):\n{np.array2string(result.pose, precision=5, suppress_small=True)}")
-        print(f"score {result.score:.4f}  time {result.time_s:.3f} s  surface {result.surface}")
+        print(f"score {result.score:.4f}  time {result.time_s:.3f} s  surface {result.surface}  "
+              f"fit {100 * result.fit.inlier_fraction:.0f} % of contacts on the model")
         if record["add_s_m"] is not None:
             print(f"ADD-S {record['add_s_m']:.5f} m  ADD {record['add_m']:.5f} m  AUC of ADD-S {record['auc_add_s']:.4f}")
     return 0

@@ -44,6 +44,7 @@ from scipy.spatial.transform import Rotation
 from warp_touch.errors import InputError
 from warp_touch.io import check_contact_offset
 from warp_touch.kernels import pose_loss, render
+from warp_touch.pose.fit import FitVerdict, check_cloud_extent, fit_verdict
 from warp_touch.pose.reconstruct import reconstruct_surface
 
 MIN_POINTS = 8
@@ -142,7 +143,8 @@ class PoseEstimate:
     final stage's hypotheses, the best one refined further); time_s: wall time of the estimate,
     seconds; loss_terms: the best pose's weighted loss per term {"point", "normal", "free",
     "depth"} and its weighted uncovered fraction "uncovered"; surface: reconstruction method
-    ("none" when the depth term is off).
+    ("none" when the depth term is off); fit: whether the pose explains the contacts
+    (``warp_touch.pose.fit``: refused when too few contacts lie on the posed model).
     """
 
     pose: np.ndarray
@@ -151,6 +153,7 @@ class PoseEstimate:
     time_s: float
     loss_terms: dict
     surface: str
+    fit: FitVerdict | None = None
 
 
 @dataclass
@@ -645,15 +648,19 @@ def estimate(
 
     Raises:
         InputError: empty, too small, non-finite, collinear cloud; non-unit normals; missing,
-        malformed or millimetre mesh; malformed viewpoint or free space.
+        malformed or millimetre mesh; a cloud wider than the model (``check_cloud_extent``);
+        malformed viewpoint or free space. A pose that explains too few contacts is returned
+        with ``fit.accepted`` False (``fit_verdict``), not raised.
     """
     start = time.perf_counter()
     config = config or PoseConfig()
     device = wp.get_device(device)
     points, normals = validate_cloud(points, normals)
     contact_offset = check_contact_offset(contact_offset)
-    points = points - config.offset_along_normal * contact_offset * normals
     model = prepare_model(vertices, faces, config, device)
+    check_cloud_extent(points, vertices)
+    contacts = points
+    points = points - config.offset_along_normal * contact_offset * normals
     free = _free_balls(free_space, config.free_space_radius)
     if viewpoint_origin is None:
         viewpoint_origin = default_viewpoint(points, normals)
@@ -684,4 +691,5 @@ def estimate(
             "uncovered": float(best_terms[pose_loss.NUM_TERMS]),
         },
         surface=surface_method,
+        fit=fit_verdict(poses[0], contacts, vertices, faces, contact_offset),
     )

@@ -1,0 +1,103 @@
+"""Does an estimate fit? The cloud's size against the model's, and the contacts' distances to the
+posed model (``docs/pose.md``, "When an estimate is refused").
+
+The estimator always returns its best pose, however badly the model fits: a cloud in
+millimetres, a random cloud or the wrong model still gets one, with a low score. Two checks
+turn that into a verdict:
+
+- ``check_cloud_extent``: contacts lie on the object, so the cloud cannot be wider than the
+  model (its bounding-box diagonal, plus ``EXTENT_SLACK``); a wider cloud is a unit error, bad
+  input, refused before the search.
+- ``fit_verdict``: the fraction of contacts whose distance to the posed model's surface lies
+  within ``FIT_TOLERANCE`` of the contact offset (the distance the sensors fire in front of the
+  surface). Below ``FIT_FLOOR`` the estimate is refused: no pose of the model explains the
+  contacts. Distances are exact (closest points on the triangles, ``trimesh``), independent of
+  the estimator's grids.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from warp_touch.errors import InputError
+
+FIT_TOLERANCE = 0.003
+"""A contact fits when its distance to the posed model's surface is within this of the contact
+offset [m] (twice the simulated sensors' band, beyond the estimator's typical millimetre error)."""
+FIT_FLOOR = 0.8
+"""Smallest fraction of fitting contacts of an accepted estimate."""
+EXTENT_SLACK = 0.01
+"""A cloud may be this much wider than the model's bounding-box diagonal [m] (contact offset, noise)."""
+
+_DIRECTIONS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1],
+                        [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]], dtype=np.float64)
+_DIRECTIONS /= np.linalg.norm(_DIRECTIONS, axis=1, keepdims=True)
+
+
+@dataclass
+class FitVerdict:
+    """Whether an estimated pose explains the contacts.
+
+    accepted: ``inlier_fraction >= FIT_FLOOR``; inlier_fraction: the fraction of contacts within
+    ``FIT_TOLERANCE`` of the contact offset from the posed model's surface; median_residual_m:
+    the median over the contacts of | distance to the surface - contact offset | [m]; reason:
+    why it was refused (one line naming the fix), None when accepted.
+    """
+
+    accepted: bool
+    inlier_fraction: float
+    median_residual_m: float
+    reason: str | None = None
+
+    def as_dict(self) -> dict:
+        return {"accepted": self.accepted, "inlier_fraction": self.inlier_fraction,
+                "median_residual_m": self.median_residual_m, "reason": self.reason}
+
+
+def cloud_width(points: np.ndarray) -> float:
+    """A lower bound of the cloud's diameter [m]: its largest extent along 13 directions (the
+    axes, face and body diagonals), within 1 - cos(27 degrees) of the true diameter."""
+    proj = np.asarray(points, dtype=np.float64) @ _DIRECTIONS.T
+    return float((proj.max(axis=0) - proj.min(axis=0)).max())
+
+
+def check_cloud_extent(points, vertices) -> None:
+    """InputError when the contact cloud (N, 3) [m] is wider than the model with vertices (V, 3)
+    [m] can be at any pose (its bounding-box diagonal plus ``EXTENT_SLACK``): a unit error, and
+    the message says which scale would fix it."""
+    width = cloud_width(points)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    diagonal = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    if width <= diagonal + EXTENT_SLACK:
+        return
+    ratio = width / diagonal
+    if ratio > 100.0:
+        fix = "it looks like millimetres: multiply its points by 0.001"
+    elif ratio > 10.0:
+        fix = "it looks like centimetres: multiply its points by 0.01"
+    else:
+        fix = "check that the cloud and the model (--mesh, --scale) are the same object, both in metres"
+    raise InputError(f"the contact cloud is {width:.3g} m across, {ratio:.3g} times the model's {diagonal:.3g} m, "
+                     f"but contacts lie on the object; {fix}")
+
+
+def fit_verdict(pose, points, vertices, faces, contact_offset: float = 0.0) -> FitVerdict:
+    """The verdict on ``pose`` (4, 4) object-to-world for contacts ``points`` (N, 3) world [m]
+    on the model ``vertices`` (V, 3) [m], ``faces`` (F, 3), whose sensors fire
+    ``contact_offset`` [m] in front of the surface (see the module docstring)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    local = (np.asarray(points, dtype=np.float64) - pose[:3, 3]) @ pose[:3, :3]
+    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
+    _, distance, _ = trimesh.proximity.closest_point(mesh, local)
+    residual = np.abs(distance - contact_offset)
+    inliers = float(np.mean(residual <= FIT_TOLERANCE))
+    median = float(np.median(residual))
+    reason = None
+    if inliers < FIT_FLOOR:
+        reason = (f"the model fits the contacts nowhere: at the best pose only {100 * inliers:.0f} % of them lie within "
+                  f"{1000 * FIT_TOLERANCE:g} mm of its surface (median {1000 * median:.1f} mm off; an accepted estimate "
+                  f"needs {100 * FIT_FLOOR:.0f} %); check the mesh, its --scale and the cloud's units")
+    return FitVerdict(inliers >= FIT_FLOOR, inliers, median, reason)
