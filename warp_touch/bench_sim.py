@@ -98,9 +98,11 @@ def run(args) -> int:
     if not worlds or min(worlds) < 1 or args.steps < 1:
         raise InputError("--worlds must be positive integers and --steps at least 1")
     objects = [load_object(DEMO_OBJECT)]
-    ycb = _ycb_dev_dir()
+    if args.ycb_dir is not None and not (Path(args.ycb_dir) / YCB_MESH).is_file():
+        raise InputError(f"--ycb-dir {args.ycb_dir} holds no {YCB_MESH}; pass the folder of the YCB development meshes")
+    ycb = Path(args.ycb_dir) if args.ycb_dir is not None else _ycb_dev_dir()
     if ycb is None:
-        print("bench sim: ../shared/assets/ycb_dev not found; only the primitive is measured", file=sys.stderr)
+        print(f"bench sim: no {YCB_MESH} found (pass --ycb-dir DIR); only the primitive is measured", file=sys.stderr)
         extra = []
     else:
         mesh = load_mesh(ycb / YCB_MESH)
@@ -111,9 +113,11 @@ def run(args) -> int:
     rows = []
     for obj, w, exact in tqdm(configs, desc="bench sim", unit="config", file=sys.stderr):
         rows.append(bench_one(obj, w, args.steps, device=args.device, exact=exact))
+    measured = sorted({r["object"] for r in rows})
     if args.json:
-        print(json.dumps({"rows": rows}))
+        print(json.dumps({"rows": rows, "objects": measured, "ycb_dir": None if ycb is None else str(ycb)}))
     else:
+        print(f"measured: {', '.join(measured)}" + ("" if ycb is None else f" (YCB mesh from {ycb})"))
         print(f"{'object':28s} {'triangles':>9s} {'worlds':>6s} {'queries':>7s} {'steps/s':>10s} {'peak MB':>8s} {'state MB':>8s}")
         for r in rows:
             print(f"{r['object']:28s} {r['triangles']:9d} {r['worlds']:6d} {r['queries']:>7s} {r['steps_per_s']:10.0f} "

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -41,35 +42,43 @@ def _hand_points(env: TouchEnv, wrist: np.ndarray) -> np.ndarray:
 
 class FreeSpaceRecord:
     """The points a run's hand surface occupied, kept as it goes: one per ``voxel`` cube (the
-    first visited, in visiting order), so its memory is bounded by the volume the hand sweeps,
-    not by the run's length."""
+    first visited, in visiting order), 20 bytes each (its key and its float32 point), so its
+    memory is bounded by the volume the hand sweeps (at most the workspace's), not by the run's
+    length."""
+
+    _BITS = 21  # per axis of a voxel key: +-2^20 voxels, 5 km at 5 mm
 
     def __init__(self, voxel: float = FREE_SPACE_VOXEL):
         self.voxel = voxel
-        self._seen: set[tuple[int, int, int]] = set()
-        self._points: list[np.ndarray] = []
+        self._keys = np.zeros(0, dtype=np.int64)  # sorted
+        self._points: list[np.ndarray] = []  # float32 chunks in visiting order
 
     def add(self, points: np.ndarray) -> None:
         """Record (K, 3) world points [m]: those in voxels not visited before."""
         points = np.asarray(points, dtype=np.float64)
-        keys, first = np.unique(np.floor(points / self.voxel).astype(np.int64), axis=0, return_index=True)
-        order = np.argsort(first)
-        fresh = [i for i, key in zip(order, map(tuple, keys[order].tolist())) if key not in self._seen]
-        self._seen.update(map(tuple, keys[fresh].tolist()))
-        if fresh:
-            self._points.append(points[first[fresh]])
+        cells = np.floor(points / self.voxel).astype(np.int64) + (1 << (self._BITS - 1))
+        keys = (cells[:, 0] << (2 * self._BITS)) | (cells[:, 1] << self._BITS) | cells[:, 2]
+        keys, first = np.unique(keys, return_index=True)
+        at = np.searchsorted(self._keys, keys)
+        fresh = self._keys[np.minimum(at, len(self._keys) - 1)] != keys if len(self._keys) else np.ones(len(keys), bool)
+        if fresh.any():
+            self._keys = np.insert(self._keys, at[fresh], keys[fresh])
+            self._points.append(points[np.sort(first[fresh])].astype(np.float32))
+            if len(self._points) > 256:  # few large chunks, not one small array per step
+                self._points = [np.concatenate(self._points)]
 
     def __len__(self) -> int:
-        return len(self._seen)
+        return len(self._keys)
 
     def select(self, contacts: np.ndarray, limit: int = FREE_SPACE_MAX) -> np.ndarray:
         """(M, 3) float32: at most ``limit`` recorded points, those nearest to the ``contacts``
         (N, 3) (with no contacts, the first visited), in visiting order."""
-        points = np.concatenate(self._points) if self._points else np.zeros((0, 3))
+        points = np.concatenate(self._points) if self._points else np.zeros((0, 3), dtype=np.float32)
         if len(points) > limit:
             if len(contacts):
-                order = np.argsort(cKDTree(contacts).query(points)[0], kind="stable")
-                points = points[np.sort(order[:limit])]
+                tree = cKDTree(contacts)
+                nearest = np.concatenate([tree.query(points[i:i + 8192])[0] for i in range(0, len(points), 8192)])
+                points = points[np.sort(np.argsort(nearest, kind="stable")[:limit])]
             else:
                 points = points[:limit]
         return points.astype(np.float32)
@@ -112,6 +121,7 @@ def explore(
     config: TouchConfig | None = None,
     progress: bool = True,
     policy=None,
+    on_step: Callable[[int], None] | None = None,
 ) -> RunData:
     """Run ``steps`` actions on ``obj`` in one world and return its contacts.
 
@@ -122,6 +132,7 @@ def explore(
     holds where the hand's surface was after each move, open and with the fingers stopped
     (``free_space_points``): the hand's own kinematics, no knowledge of the object.
     ``policy``: the checkpoint of ``explorer="policy"`` (``train/train_explorer.py``).
+    ``on_step``: called with the step number after each step (progress, ``scripts/soak_explore.py``).
     """
     if not 1 <= steps <= MAX_STEPS:
         raise InputError(f"--steps must be between 1 and {MAX_STEPS:,}, got {steps}")
@@ -145,6 +156,8 @@ def explore(
                 terminations.append(step)
             wrists[step] = env.state.wrist.numpy()[0]
             free.add(_hand_points(env, wrists[step]))
+            if on_step is not None:
+                on_step(step)
         contacts = env.contacts(0)
         meta = {
             "version": __version__,

@@ -102,12 +102,15 @@ def _special(path: Path) -> bool:
 
 def _check_writable(name: str, path: Path) -> None:
     """InputError unless a file can be created in ``path``'s folder (tried, then removed: an
-    immutable folder or a read-only file system refuses even root), or ``path`` is a writable
-    special file."""
+    immutable folder or a read-only file system refuses even root) and an existing ``path`` is
+    writable, or ``path`` is a writable special file."""
     if _special(path):
         if not os.access(path, os.W_OK):
             raise InputError(f"{name} {path} is a special file that cannot be written; choose another output path")
         return
+    if path.exists() and not os.access(path, os.W_OK):
+        raise InputError(f"{name} {path} exists and cannot be replaced (read-only or immutable); "
+                         "remove it or choose another output path")
     try:
         fd, probe = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".probe")
     except OSError as e:

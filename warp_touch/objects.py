@@ -184,10 +184,10 @@ def _check_scale(scale: float) -> float:
 
 def check_extent(what: str, extent: float, scale: float) -> None:
     """InputError unless an object's largest ``extent`` [m] (after ``scale``) lies within
-    [MIN_EXTENT, MAX_EXTENT]; the message suggests the fix (``--scale 0.001`` only where that
-    would bring the object into range: a file in millimetres)."""
+    [MIN_EXTENT, MAX_EXTENT]; the message suggests the fix (``--scale 0.001`` only for an
+    unscaled object that it would bring into range: a file in millimetres)."""
     if extent > MAX_EXTENT:
-        if MIN_EXTENT <= extent * 1e-3 <= MAX_EXTENT:
+        if scale == 1.0 and MIN_EXTENT <= extent * 1e-3 <= MAX_EXTENT:
             fix = "which looks like millimetres: pass --scale 0.001"
         else:
             fix = f"larger than the {MAX_EXTENT:g} m the hand can explore: check --scale (the object must be in metres after scaling)"

@@ -61,18 +61,24 @@ class _Case:
     seconds: float
 
 
-def _ycb_root() -> Path:
+def _ycb_root(option: str | None = None) -> Path:
+    """The YCB folder: ``--ycb-dir`` (InputError when it is no folder), else ``$WARP_TOUCH_YCB``,
+    else ``DEFAULT_YCB``."""
+    if option is not None:
+        if not Path(option).is_dir():
+            raise InputError(f"--ycb-dir {option} is not a folder; pass the folder of the YCB development meshes")
+        return Path(option)
     return Path(os.environ.get(YCB_ENV, DEFAULT_YCB))
 
 
-def _objects(selection: str | None) -> list:
-    """(name, vertices, faces) of the benchmark objects, filtered by a comma-separated selection
-    (a full name, or a YCB id's number or its name part)."""
-    root = _ycb_root()
+def _objects(selection: str | None, root: Path) -> list:
+    """(name, vertices, faces) of the benchmark objects (the YCB meshes of ``root`` and the
+    primitives), filtered by a comma-separated selection (a full name, or a YCB id's number or
+    its name part)."""
     if root.is_dir():
         ycb = [load_mesh(path, name=name) for name, path in load_ycb_folder(root).items()]
     else:
-        print(f"warp-touch bench pose: no YCB folder at {root} (set {YCB_ENV}); primitives only", file=sys.stderr)
+        print(f"warp-touch bench pose: no YCB folder at {root} (pass --ycb-dir DIR); primitives only", file=sys.stderr)
         ycb = []
     objects = ycb + [load_object(name) for name in PRIMITIVES]
     if selection is None:
@@ -166,7 +172,8 @@ def run(args) -> int:
         raise InputError(f"--trials {args.trials}: pass at least 1")
     check_outputs({"--plot": args.plot}, pictures=["--plot"])
     o3d.utility.set_max_threads(1)
-    objects = _objects(args.objects)
+    root = _ycb_root(args.ycb_dir)
+    objects = _objects(args.objects, root)
     methods = _methods(args.device)
     cases: list[_Case] = []
     meshes = {}
@@ -201,9 +208,10 @@ def run(args) -> int:
     rows += _all_rows(rows, cases, methods, DENSITIES)
     if args.json:
         finite = [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items()} for r in rows]
-        print(json.dumps({"rows": finite}))
+        print(json.dumps({"rows": finite, "objects": [o.name for o in objects], "ycb_dir": str(root) if root.is_dir() else None}))
     else:
         print(summary_table(rows, COLUMNS))
+        print(f"measured: {', '.join(o.name for o in objects)}" + (f" (YCB meshes from {root})" if root.is_dir() else ""))
         print(f"(open3d threads: 1; methods: {', '.join(methods)}; distances in metres)")
     if args.plot:
         primary = "ours" if "ours" in methods else "multistart_icp"

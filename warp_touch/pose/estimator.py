@@ -190,6 +190,8 @@ def validate_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
         raise InputError("the contact cloud holds NaN or infinite values: remove those contacts")
     centred = points - points.mean(axis=0)
     sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[0] / np.sqrt(len(points)) < 1e-5:
+        raise InputError("all contact points are the same point: a pose needs contacts that span a surface patch")
     if sv[1] < 1e-4 * max(sv[0], 1e-12) or sv[1] / np.sqrt(len(points)) < 1e-5:
         raise InputError("all contact points lie on one line: a pose needs contacts that span a surface patch")
     length = np.linalg.norm(normals, axis=1)

@@ -24,11 +24,12 @@ import trimesh
 
 from warp_touch.errors import InputError
 
-FIT_TOLERANCE = 0.003
+FIT_TOLERANCE = 0.002
 """A contact fits when its distance to the posed model's surface is within this of the contact
-offset [m] (twice the simulated sensors' band, beyond the estimator's typical millimetre error)."""
-FIT_FLOOR = 0.8
-"""Smallest fraction of fitting contacts of an accepted estimate."""
+offset [m]: above the residuals of good estimates (simulated runs: 90 % of contacts within
+0.4 mm; the noisy synthetic clouds: median 0.6 mm), below the gaps of a wrong model."""
+FIT_FLOOR = 0.9
+"""Smallest fraction of fitting contacts of an accepted estimate (calibrated in ``docs/pose.md``)."""
 EXTENT_SLACK = 0.01
 """A cloud may be this much wider than the model's bounding-box diagonal [m] (contact offset, noise)."""
 
