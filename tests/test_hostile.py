@@ -226,13 +226,30 @@ def test_a_millimetre_mesh_still_gets_the_millimetre_advice(tmp_path, capsys):
     _one_line_error(capsys, "--scale 0.001")
 
 
-def test_a_run_without_a_contact_says_so(tmp_path, capsys):
+def test_a_run_without_a_contact_says_so(tmp_path, capsys, monkeypatch):
+    import warp_touch.explore as explore_module
+
+    real = explore_module.explore
+
+    def without_contacts(*args, **kwargs):  # a run that touched nothing (a huge object, a far start)
+        run = real(*args, **kwargs)
+        for key in ("points", "normals", "step", "finger", "region"):
+            setattr(run, key, getattr(run, key)[:0])
+        return run
+
+    monkeypatch.setattr(explore_module, "explore", without_contacts)
     out = tmp_path / "run.npz"
-    # one step from the start pose (5 cm from the object) cannot reach it
-    assert main(["explore", "--object", "box", "--steps", "1", "--out", str(out)]) == 0
+    assert main(["explore", "--object", "box", "--steps", "2", "--out", str(out)]) == 0
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warp-touch:")]
     assert len(err) == 1 and err[0].startswith("warp-touch: warning:") and "without a contact" in err[0], err
     assert len(io.read_run(out).points) == 0  # still a valid run file
+    # evaluate says which trials had no estimate instead of reporting AUC 0 as a result
+    monkeypatch.setattr("warp_touch.evaluate.explore", without_contacts)
+    assert main(["evaluate", "--object", "box", "--trials", "1", "--steps", "2", "--json"]) == 0
+    captured = capsys.readouterr()
+    warned = [line for line in captured.err.splitlines() if line.startswith("warp-touch: warning:")]
+    assert len(warned) == 1 and "no estimate" in warned[0] and "AUC 0" in warned[0], captured.err
+    assert json.loads(captured.out)["trials"][0]["add_s_m"] is None
 
 
 # 6. explore's two outputs are one unit
