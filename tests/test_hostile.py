@@ -187,6 +187,19 @@ def test_fit_verdict_counts_contacts_within_the_tolerance_of_the_offset():
     assert verdict.accepted == (expected >= FIT_FLOOR)
 
 
+def test_surface_distance_matches_trimesh():
+    import warp as wp
+
+    from warp_touch.pose.fit import surface_distance
+
+    cylinder = load_object("cylinder")
+    points = np.random.default_rng(2).uniform(-0.08, 0.08, size=(300, 3))
+    mesh = wp.Mesh(points=wp.array(cylinder.vertices.astype(np.float32), dtype=wp.vec3),
+                   indices=wp.array(cylinder.faces.reshape(-1), dtype=wp.int32))
+    _, expected, _ = trimesh.proximity.closest_point(cylinder.to_trimesh(), points)
+    np.testing.assert_allclose(surface_distance(mesh, points, 1.0), expected, atol=1e-6)
+
+
 def test_identical_points_are_not_called_a_line():
     box = load_object("box")
     with pytest.raises(InputError, match="same point"):

@@ -693,5 +693,5 @@ def estimate(
             "uncovered": float(best_terms[pose_loss.NUM_TERMS]),
         },
         surface=surface_method,
-        fit=fit_verdict(poses[0], contacts, vertices, faces, contact_offset),
+        fit=fit_verdict(poses[0], contacts, vertices, faces, contact_offset, mesh=model.mesh),
     )

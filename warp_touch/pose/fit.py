@@ -11,8 +11,8 @@ turn that into a verdict:
 - ``fit_verdict``: the fraction of contacts whose distance to the posed model's surface lies
   within ``FIT_TOLERANCE`` of the contact offset (the distance the sensors fire in front of the
   surface). Below ``FIT_FLOOR`` the estimate is refused: no pose of the model explains the
-  contacts. Distances are exact (closest points on the triangles, ``trimesh``), independent of
-  the estimator's grids.
+  contacts. Distances are exact (closest points on the triangles, a Warp mesh query),
+  independent of the estimator's grids.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
+import warp as wp
 
 from warp_touch.errors import InputError
 
@@ -85,14 +85,38 @@ def check_cloud_extent(points, vertices) -> None:
                      f"but contacts lie on the object; {fix}")
 
 
-def fit_verdict(pose, points, vertices, faces, contact_offset: float = 0.0) -> FitVerdict:
+@wp.kernel
+def _surface_distance_kernel(mesh: wp.uint64, points: wp.array(dtype=wp.vec3), max_dist: float,
+                             distance: wp.array(dtype=wp.float32)):
+    i = wp.tid()
+    q = wp.mesh_query_point_no_sign(mesh, points[i], max_dist)
+    distance[i] = max_dist
+    if q.result:
+        distance[i] = wp.length(points[i] - wp.mesh_eval_position(mesh, q.face, q.u, q.v))
+
+
+def surface_distance(mesh: wp.Mesh, points: np.ndarray, max_dist: float) -> np.ndarray:
+    """(N,) float64 unsigned distances [m] of object-frame ``points`` (N, 3) to the triangles of
+    ``mesh``, capped at ``max_dist`` [m] (exact closest-point queries on the mesh's BVH)."""
+    x = wp.array(np.asarray(points, dtype=np.float32), dtype=wp.vec3, device=mesh.device)
+    out = wp.empty(len(points), dtype=wp.float32, device=mesh.device)
+    wp.launch(_surface_distance_kernel, dim=len(points), inputs=[mesh.id, x, float(max_dist)], outputs=[out],
+              device=mesh.device)
+    return out.numpy().astype(np.float64)
+
+
+def fit_verdict(pose, points, vertices, faces, contact_offset: float = 0.0, mesh: wp.Mesh | None = None) -> FitVerdict:
     """The verdict on ``pose`` (4, 4) object-to-world for contacts ``points`` (N, 3) world [m]
     on the model ``vertices`` (V, 3) [m], ``faces`` (F, 3), whose sensors fire
-    ``contact_offset`` [m] in front of the surface (see the module docstring)."""
+    ``contact_offset`` [m] in front of the surface (see the module docstring). ``mesh``: the
+    model as a ``wp.Mesh`` when one is built already (the estimator's), else one is built on
+    Warp's default device."""
     pose = np.asarray(pose, dtype=np.float64)
     local = (np.asarray(points, dtype=np.float64) - pose[:3, 3]) @ pose[:3, :3]
-    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
-    _, distance, _ = trimesh.proximity.closest_point(mesh, local)
+    if mesh is None:
+        mesh = wp.Mesh(points=wp.array(np.asarray(vertices, dtype=np.float32), dtype=wp.vec3),
+                       indices=wp.array(np.asarray(faces, dtype=np.int32).reshape(-1), dtype=wp.int32))
+    distance = surface_distance(mesh, local, max_dist=1.0e6)
     residual = np.abs(distance - contact_offset)
     inliers = float(np.mean(residual <= FIT_TOLERANCE))
     median = float(np.median(residual))
