@@ -183,7 +183,7 @@ def test_fit_verdict_counts_contacts_within_the_tolerance_of_the_offset():
     verdict = fit_verdict(pose, points + pose[:3, 3], cube.vertices, cube.faces, offset)
     expected = np.mean(np.abs(heights - offset) <= FIT_TOLERANCE)
     assert verdict.inlier_fraction == pytest.approx(expected)
-    assert verdict.median_residual_m == pytest.approx(np.median(np.abs(heights - offset)), abs=1e-9)
+    assert verdict.median_residual_m == pytest.approx(np.median(np.abs(heights - offset)), abs=1e-7)  # float32 queries
     assert verdict.accepted == (expected >= FIT_FLOOR)
 
 
