@@ -67,7 +67,8 @@ def test_bench_rows_and_json(monkeypatch, capsys, tmp_path):
     # the baselines only (ours has its own tests); a cube, one trial per density
     monkeypatch.setattr(bench, "_methods", lambda device: {
         "multistart_icp": lambda c, v, f, seed: baselines.multistart_icp(c.points, c.normals, v, f, seed, starts=8).pose})
-    args = argparse.Namespace(trials=1, objects="cube", json=True, plot=str(tmp_path / "case.png"), seed=0, device=None)
+    args = argparse.Namespace(trials=1, objects="cube", json=True, plot=str(tmp_path / "case.png"), seed=0, device=None,
+                              ycb_dir=None)
     assert bench.run(args) == 0
     rows = json.loads(capsys.readouterr().out)["rows"]
     expected = [("cube", d) for d in bench.DENSITIES] + [("ALL", d) for d in bench.DENSITIES]
