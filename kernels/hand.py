@@ -5,14 +5,37 @@ Import as ``from warp_touch.kernels import hand``. The model arrays come from
 child frame is the joint frame (URDF convention). Transforms are Warp's (p, q) with the
 quaternion q = (x, y, z, w); units metres and radians.
 
-Finger f in 0..4 (thumb, index, middle, ring, little) is a 2-joint chain driven by one bend s:
+Finger f in 0..4 (thumb, index, middle, ring, pinky) is a 2-joint chain driven by one bend s:
 ``q_j1 = j1_offset[f] + j1_rate[f] * s`` and ``q_j2 = j2_offset[f] + j2_rate[f] * s``; link 1
-is at ``X_wrist * X_j1 * rot(axis_j1, q_j1)``, link 2 at ``X_link1 * X_j2 * rot(axis_j2, q_j2)``.
+is at ``X_wrist * X_j1 * rot(axis_j1, q_j1)``, link 2 at ``X_link1 * X_j2 * rot(axis_j2, q_j2)``
+(:class:`FingerChains`, one per hand).
 """
 
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
+
+
+@wp.struct
+class FingerChains:
+    """The five finger chains of one hand, every array (5,) indexed by finger (module docstring)."""
+
+    X_j1: wp.array(dtype=wp.transform)  # joint-1 frame in the wrist frame at q = 0
+    axis_j1: wp.array(dtype=wp.vec3)  # joint-1 unit axis in the joint-1 frame
+    X_j2: wp.array(dtype=wp.transform)  # joint-2 frame in the link-1 frame
+    axis_j2: wp.array(dtype=wp.vec3)  # joint-2 unit axis in the joint-2 frame
+    j1_offset: wp.array(dtype=float)  # q_j1 = j1_offset + j1_rate * s [rad]
+    j1_rate: wp.array(dtype=float)
+    j2_offset: wp.array(dtype=float)  # q_j2 = j2_offset + j2_rate * s [rad]
+    j2_rate: wp.array(dtype=float)
+
+
+def finger_chains(hand) -> FingerChains:
+    """The :class:`FingerChains` of a ``warp_touch.hand.HandModel`` (its arrays, not copies)."""
+    chains = FingerChains()
+    for name in FingerChains.vars:
+        setattr(chains, name, getattr(hand, f"finger_{name}"))
+    return chains
 
 
 @wp.func
@@ -45,21 +68,12 @@ def finger_link_transforms(
 
 
 @wp.func
-def finger_bend_transforms(
-    X_wrist: wp.transform,
-    X_j1: wp.transform,
-    axis1: wp.vec3,
-    X_j2: wp.transform,
-    axis2: wp.vec3,
-    j1_offset: float,
-    j1_rate: float,
-    j2_offset: float,
-    j2_rate: float,
-    s: float,
-):
-    """World transforms (X_world_link1, X_world_link2) of a finger at bend ``s`` [rad], with
-    q_j1 = j1_offset + j1_rate * s and q_j2 = j2_offset + j2_rate * s."""
-    return finger_link_transforms(X_wrist, X_j1, axis1, X_j2, axis2, j1_offset + j1_rate * s, j2_offset + j2_rate * s)
+def finger_bend_transforms(chains: FingerChains, X_wrist: wp.transform, f: int, s: float):
+    """World transforms (X_world_link1, X_world_link2) of finger ``f`` at bend ``s`` [rad]."""
+    return finger_link_transforms(
+        X_wrist, chains.X_j1[f], chains.axis_j1[f], chains.X_j2[f], chains.axis_j2[f],
+        chains.j1_offset[f] + chains.j1_rate[f] * s, chains.j2_offset[f] + chains.j2_rate[f] * s,
+    )
 
 
 @wp.func
@@ -73,28 +87,12 @@ def proxy_world(X_link: wp.transform, p: wp.vec3, n: wp.vec3):
 
 
 @wp.func
-def proxy_link_transform(
-    finger_X_j1: wp.array(dtype=wp.transform),
-    finger_axis_j1: wp.array(dtype=wp.vec3),
-    finger_X_j2: wp.array(dtype=wp.transform),
-    finger_axis_j2: wp.array(dtype=wp.vec3),
-    finger_j1_offset: wp.array(dtype=float),
-    finger_j1_rate: wp.array(dtype=float),
-    finger_j2_offset: wp.array(dtype=float),
-    finger_j2_rate: wp.array(dtype=float),
-    X_wrist: wp.transform,
-    finger: int,
-    link: int,
-    s: float,
-) -> wp.transform:
+def proxy_link_transform(chains: FingerChains, X_wrist: wp.transform, finger: int, link: int, s: float) -> wp.transform:
     """World transform of a proxy's link: the wrist for link 0 (palm), else finger ``finger``'s
-    link ``link`` (1 or 2) at bend ``s`` [rad]. The finger arrays have shape (5,)."""
+    link ``link`` (1 or 2) at bend ``s`` [rad]."""
     if link == 0:
         return X_wrist
-    X1, X2 = finger_bend_transforms(
-        X_wrist, finger_X_j1[finger], finger_axis_j1[finger], finger_X_j2[finger], finger_axis_j2[finger],
-        finger_j1_offset[finger], finger_j1_rate[finger], finger_j2_offset[finger], finger_j2_rate[finger], s,
-    )
+    X1, X2 = finger_bend_transforms(chains, X_wrist, finger, s)
     if link == 1:
         return X1
     return X2
@@ -103,14 +101,7 @@ def proxy_link_transform(
 @wp.kernel
 def _proxy_world_kernel(
     # model
-    finger_X_j1: wp.array(dtype=wp.transform),
-    finger_axis_j1: wp.array(dtype=wp.vec3),
-    finger_X_j2: wp.array(dtype=wp.transform),
-    finger_axis_j2: wp.array(dtype=wp.vec3),
-    finger_j1_offset: wp.array(dtype=float),
-    finger_j1_rate: wp.array(dtype=float),
-    finger_j2_offset: wp.array(dtype=float),
-    finger_j2_rate: wp.array(dtype=float),
+    chains: FingerChains,
     proxy_pos: wp.array(dtype=wp.vec3),
     proxy_normal: wp.array(dtype=wp.vec3),
     proxy_link: wp.array(dtype=wp.int32),
@@ -124,10 +115,9 @@ def _proxy_world_kernel(
 ):
     """World positions and normals of all proxies of all worlds; one thread per (world, proxy).
 
-    Model (one hand): ``finger_*`` (5,) as in :func:`proxy_link_transform`; ``proxy_pos`` (P,)
-    vec3 [m] and ``proxy_normal`` (P,) vec3 unit, both in the proxy's link frame;
-    ``proxy_link`` (P,) int32 (0 palm = wrist frame, 1 or 2 finger link); ``proxy_finger``
-    (P,) int32 (-1 for the palm).
+    Model (one hand): ``chains`` (:class:`FingerChains`); ``proxy_pos`` (P,) vec3 [m] and
+    ``proxy_normal`` (P,) vec3 unit, both in the proxy's link frame; ``proxy_link`` (P,) int32
+    (0 palm = wrist frame, 1 or 2 finger link); ``proxy_finger`` (P,) int32 (-1 for the palm).
     Data in: ``wrist_in`` (W,) transform, wrist to world, quaternion (x, y, z, w);
     ``bend_in`` (W, 5) float32, finger bends s [rad].
     Data out: ``pos_out`` (W, P) vec3 [m] and ``normal_out`` (W, P) vec3 unit, world frame.
@@ -137,20 +127,7 @@ def _proxy_world_kernel(
     s = float(0.0)
     if f >= 0:
         s = bend_in[w, f]
-    X = proxy_link_transform(
-        finger_X_j1,
-        finger_axis_j1,
-        finger_X_j2,
-        finger_axis_j2,
-        finger_j1_offset,
-        finger_j1_rate,
-        finger_j2_offset,
-        finger_j2_rate,
-        wrist_in[w],
-        f,
-        proxy_link[i],
-        s,
-    )
+    X = proxy_link_transform(chains, wrist_in[w], f, proxy_link[i], s)
     p, n = proxy_world(X, proxy_pos[i], proxy_normal[i])
     pos_out[w, i] = p
     normal_out[w, i] = n
@@ -169,22 +146,7 @@ def proxy_points_world(hand, wrist: wp.array, bend: wp.array, pos_out: wp.array,
     wp.launch(
         _proxy_world_kernel,
         dim=(wrist.shape[0], hand.proxy_pos.shape[0]),
-        inputs=[
-            hand.finger_X_j1,
-            hand.finger_axis_j1,
-            hand.finger_X_j2,
-            hand.finger_axis_j2,
-            hand.finger_j1_offset,
-            hand.finger_j1_rate,
-            hand.finger_j2_offset,
-            hand.finger_j2_rate,
-            hand.proxy_pos,
-            hand.proxy_normal,
-            hand.proxy_link,
-            hand.proxy_finger,
-            wrist,
-            bend,
-        ],
+        inputs=[finger_chains(hand), hand.proxy_pos, hand.proxy_normal, hand.proxy_link, hand.proxy_finger, wrist, bend],
         outputs=[pos_out, normal_out],
         device=wrist.device,
     )

@@ -6,7 +6,7 @@ one world, so nothing needs atomics.
 
 - ``ContactBuffer``, capacity C per world: ``point`` (W, C) vec3 world frame [m], ``normal``
   (W, C) vec3 unit (estimated outward normal of the object surface), ``step`` (W, C) int32,
-  ``finger`` (W, C) int32 (0 thumb .. 4 little), ``region`` (W, C) int32 (0 tip, 1 bottom,
+  ``finger`` (W, C) int32 (0 thumb .. 4 pinky), ``region`` (W, C) int32 (0 tip, 1 bottom,
   2 left, 3 right), ``count`` (W,) int32. Contacts past the capacity are dropped and counted in
   ``dropped`` (W,) int32.
 - ``VoxelMemory``, open addressing with linear probing, H slots per world (H a power of two):
@@ -14,7 +14,11 @@ one world, so nothing needs atomics.
   world's voxel origin), ``sum`` (W, H) vec3 (sum of contact points [m]), ``count`` (W, H) int32
   (contacts in the voxel), ``visits`` (W, H * 5) int32 (per-finger visits, finger-minor),
   ``slots`` (W, H) int32 (occupied slots in insertion order), ``used`` (W,) int32. The table
-  accepts new voxels up to 3/4 of H.
+  accepts new voxels up to 3/4 of H; contacts in a new voxel past that are left out of the
+  memory and counted in ``rejected`` (W,) int32 (their curiosity bonus is 0).
+
+Both counts restart with the world's episode (``contact_clear``, ``voxel_clear``);
+``contact_buffer`` and ``voxel_memory`` allocate the structs.
 """
 
 import warp as wp
@@ -26,23 +30,50 @@ _KEY_MASK = wp.constant(wp.int64((1 << 21) - 1))
 
 @wp.struct
 class ContactBuffer:
-    point: wp.array2d(dtype=wp.vec3)
-    normal: wp.array2d(dtype=wp.vec3)
-    step: wp.array2d(dtype=wp.int32)
-    finger: wp.array2d(dtype=wp.int32)
-    region: wp.array2d(dtype=wp.int32)
-    count: wp.array(dtype=wp.int32)
-    dropped: wp.array(dtype=wp.int32)
+    """The contacts of each world's episode (module docstring)."""
+
+    point: wp.array2d(dtype=wp.vec3)  # (W, C) world frame [m]
+    normal: wp.array2d(dtype=wp.vec3)  # (W, C) unit, estimated outward object normal
+    step: wp.array2d(dtype=wp.int32)  # (W, C) step of the episode
+    finger: wp.array2d(dtype=wp.int32)  # (W, C) 0 thumb .. 4 pinky
+    region: wp.array2d(dtype=wp.int32)  # (W, C) 0 tip, 1 bottom, 2 left, 3 right
+    count: wp.array(dtype=wp.int32)  # (W,) contacts kept
+    dropped: wp.array(dtype=wp.int32)  # (W,) contacts past the capacity C
 
 
 @wp.struct
 class VoxelMemory:
-    key: wp.array2d(dtype=wp.int64)
-    sum: wp.array2d(dtype=wp.vec3)
-    count: wp.array2d(dtype=wp.int32)
-    visits: wp.array2d(dtype=wp.int32)
-    slots: wp.array2d(dtype=wp.int32)
-    used: wp.array(dtype=wp.int32)
+    """Each world's voxel table of its episode's contacts (module docstring)."""
+
+    key: wp.array2d(dtype=wp.int64)  # (W, H) packed voxel coordinates, -1 empty
+    sum: wp.array2d(dtype=wp.vec3)  # (W, H) sum of the voxel's contact points [m]
+    count: wp.array2d(dtype=wp.int32)  # (W, H) contacts in the voxel
+    visits: wp.array2d(dtype=wp.int32)  # (W, H * 5) per-finger visits, finger-minor
+    slots: wp.array2d(dtype=wp.int32)  # (W, H) occupied slots in insertion order
+    used: wp.array(dtype=wp.int32)  # (W,) occupied slots
+    rejected: wp.array(dtype=wp.int32)  # (W,) contacts in a new voxel turned away by the full table
+
+
+def contact_buffer(num_worlds: int, capacity: int, device=None) -> ContactBuffer:
+    """An empty :class:`ContactBuffer` of ``capacity`` contacts per world."""
+    shape = (num_worlds, capacity)
+    buf = ContactBuffer()
+    buf.point, buf.normal = wp.zeros(shape, dtype=wp.vec3, device=device), wp.zeros(shape, dtype=wp.vec3, device=device)
+    buf.step, buf.finger, buf.region = (wp.zeros(shape, dtype=wp.int32, device=device) for _ in range(3))
+    buf.count, buf.dropped = wp.zeros(num_worlds, dtype=wp.int32, device=device), wp.zeros(num_worlds, dtype=wp.int32, device=device)
+    return buf
+
+
+def voxel_memory(num_worlds: int, capacity: int, device=None) -> VoxelMemory:
+    """An empty :class:`VoxelMemory` of ``capacity`` slots per world (a power of two)."""
+    shape = (num_worlds, capacity)
+    mem = VoxelMemory()
+    mem.key = wp.full(shape, -1, dtype=wp.int64, device=device)
+    mem.sum = wp.zeros(shape, dtype=wp.vec3, device=device)
+    mem.count, mem.slots = wp.zeros(shape, dtype=wp.int32, device=device), wp.zeros(shape, dtype=wp.int32, device=device)
+    mem.visits = wp.zeros((num_worlds, capacity * NUM_FINGERS), dtype=wp.int32, device=device)
+    mem.used, mem.rejected = wp.zeros(num_worlds, dtype=wp.int32, device=device), wp.zeros(num_worlds, dtype=wp.int32, device=device)
+    return mem
 
 
 @wp.func
@@ -82,7 +113,7 @@ def voxel_insert(w: int, mem: VoxelMemory, p: wp.vec3, finger: int, origin: wp.v
     """Add contact ``p`` of ``finger`` to world ``w``'s voxel table.
 
     Returns the finger's visit count of that voxel after this visit (1 on a first visit), or 0
-    when the table is full and the voxel is new.
+    when the table is full and the voxel is new (counted in ``mem.rejected``).
     """
     capacity = mem.key.shape[1]
     key = voxel_key(p, origin, voxel_size)
@@ -98,7 +129,7 @@ def voxel_insert(w: int, mem: VoxelMemory, p: wp.vec3, finger: int, origin: wp.v
         if k == wp.int64(-1):
             used = mem.used[w]
             if used * 4 >= capacity * 3:
-                return 0
+                break
             mem.key[w, h] = key
             mem.sum[w, h] = p
             mem.count[w, h] = 1
@@ -107,6 +138,7 @@ def voxel_insert(w: int, mem: VoxelMemory, p: wp.vec3, finger: int, origin: wp.v
             mem.used[w] = used + 1
             return 1
         h = (h + 1) & (capacity - 1)
+    mem.rejected[w] = mem.rejected[w] + 1
     return 0
 
 
@@ -121,6 +153,7 @@ def voxel_clear(w: int, mem: VoxelMemory):
         for f in range(NUM_FINGERS):
             mem.visits[w, h * NUM_FINGERS + f] = 0
     mem.used[w] = 0
+    mem.rejected[w] = 0
 
 
 @wp.func

@@ -80,3 +80,25 @@ def observe_kernel(
     memory_out[w, 1] = local_contact_memory(w, voxels_in, c, right, memory_radius)
     memory_out[w, 2] = local_contact_memory(w, voxels_in, c, up, memory_radius)
     memory_out[w, 3] = local_contact_memory(w, voxels_in, c, -up, memory_radius)
+
+
+def observe(model, state, world_start: int = 0, world_count: int | None = None) -> None:
+    """Launch :func:`observe_kernel` for the worlds [world_start, world_start + world_count) (all
+    by default), writing ``state.rotation``, ``state.boundary`` and ``state.memory``.
+
+    Args:
+        model: a ``warp_touch.env.TouchModel`` (its ``hand_data`` axes and palm centre,
+            ``planes``, and ``config.memory_radius`` and ``config.boundary_far``).
+        state: a ``warp_touch.env.TouchState`` after the touch step.
+    """
+    s = state
+    wp.launch(
+        observe_kernel,
+        dim=model.planes.shape[0] - world_start if world_count is None else world_count,
+        inputs=[
+            model.hand_data.axes, model.hand_data.palm_center, model.planes, model.config.memory_radius,
+            model.config.boundary_far, world_start, s.wrist, s.wrist_start, s.voxels,
+        ],
+        outputs=[s.rotation, s.boundary, s.memory],
+        device=model.planes.device,
+    )

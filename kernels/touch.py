@@ -11,9 +11,11 @@ Frames: the wrist is the hand's base link; ``HandData.axes`` are the action axes
 forward = palm normal; right-handed: right x up = forward) in the wrist frame. Transforms are Warp's (p, q) with q = (x, y, z, w).
 """
 
+import numpy as np
 import warp as wp
 
-from warp_touch.kernels.hand import finger_bend_transforms
+from warp_touch.errors import InputError
+from warp_touch.kernels.hand import FingerChains, finger_bend_transforms, finger_chains
 from warp_touch.kernels.memory import NUM_FINGERS, ContactBuffer, VoxelMemory, contact_append, contact_clear, voxel_clear, voxel_insert
 from warp_touch.kernels.observe import boundary_distance
 from warp_touch.kernels.sdf import ObjectSDFData, object_distance_bounds, object_distance_near, object_surface_within
@@ -68,14 +70,7 @@ class HandData:
     cluster_radius: wp.array(dtype=float)  # (K,) [m]
     cluster_reach: wp.array(dtype=float)  # (K,) max proxy_reach of the cluster [m/rad]
     finger_cluster_start: wp.array(dtype=wp.int32)  # (6,) finger f's clusters in [start[f], start[f + 1])
-    finger_X_j1: wp.array(dtype=wp.transform)  # (5,) joint-1 frame in the wrist frame
-    finger_axis_j1: wp.array(dtype=wp.vec3)  # (5,)
-    finger_X_j2: wp.array(dtype=wp.transform)  # (5,) joint-2 frame in the link-1 frame
-    finger_axis_j2: wp.array(dtype=wp.vec3)  # (5,)
-    finger_j1_offset: wp.array(dtype=float)  # (5,) q_j1 = offset + rate * s [rad]
-    finger_j1_rate: wp.array(dtype=float)
-    finger_j2_offset: wp.array(dtype=float)
-    finger_j2_rate: wp.array(dtype=float)
+    fingers: FingerChains  # the five finger chains (kernels/hand.py)
     finger_s_open: wp.array(dtype=float)  # (5,) bend with the finger open [rad]
     finger_s_threshold: wp.array(dtype=float)  # (5,) bend threshold [rad]
     front_extent: float  # farthest reach of the open hand in front of the palm centre (along forward) [m]
@@ -159,16 +154,8 @@ def _bisect_move(
 
 @wp.func
 def _sweep_wrist(
-    hand: HandData,
-    sdf: ObjectSDFData,
-    obj: int,
-    X_obj_inv: wp.transform,
-    X: wp.transform,
-    delta: wp.vec3,
-    axis: wp.vec3,
-    angle: float,
-    alpha_max: float,
-    params: TouchParams,
+    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X: wp.transform, delta: wp.vec3, axis: wp.vec3,
+    angle: float, alpha_max: float, params: TouchParams,
 ) -> float:
     """Largest fraction in [0, alpha_max] of the move after which the open hand is clear of the
     surface by ``move_margin`` (the start pose is taken as clear).
@@ -232,10 +219,7 @@ def _sweep_wrist(
 
 @wp.func
 def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
-    return finger_bend_transforms(
-        X_wrist, hand.finger_X_j1[f], hand.finger_axis_j1[f], hand.finger_X_j2[f], hand.finger_axis_j2[f],
-        hand.finger_j1_offset[f], hand.finger_j1_rate[f], hand.finger_j2_offset[f], hand.finger_j2_rate[f], s,
-    )
+    return finger_bend_transforms(hand.fingers, X_wrist, f, s)
 
 
 @wp.func
@@ -338,15 +322,8 @@ def _bracketed_contact(
 
 @wp.func
 def _bend_search(
-    hand: HandData,
-    sdf: ObjectSDFData,
-    obj: int,
-    X_obj_inv: wp.transform,
-    X_wrist: wp.transform,
-    f: int,
-    s_start: float,
-    exact: bool,
-    params: TouchParams,
+    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s_start: float,
+    exact: bool, params: TouchParams,
 ):
     """Bend finger f from ``s_start`` until it comes within ``contact_tol`` of the surface or
     reaches its threshold (distances near contact exact with ``exact``, else interpolated).
@@ -388,13 +365,7 @@ def _bend_search(
 
 @wp.func
 def _close_finger(
-    hand: HandData,
-    sdf: ObjectSDFData,
-    obj: int,
-    X_obj_inv: wp.transform,
-    X_wrist: wp.transform,
-    f: int,
-    params: TouchParams,
+    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, params: TouchParams,
 ):
     """Bend finger f from open until an FSR region fires or it reaches its threshold. Returns
     (bend s [rad], stop reason, firing proxies per region at s).
@@ -536,10 +507,10 @@ def touch_step_kernel(
     object_radius: wp.array(dtype=float),
     planes: wp.array2d(dtype=wp.vec4),
     voxel_origin: wp.array(dtype=wp.vec3),
+    fixed_pose: wp.array(dtype=wp.int32),
     # data in
     action_in: wp.array(dtype=wp.int32),
     reset_in: wp.array(dtype=wp.int32),
-    fixed_pose_in: wp.array(dtype=wp.int32),
     # data in / out (state)
     episode_io: wp.array(dtype=wp.int32),
     step_io: wp.array(dtype=wp.int32),
@@ -566,9 +537,9 @@ def touch_step_kernel(
 
     With ``reset_in[w] != 0`` the world starts a new episode instead of acting: a random object
     rotation about ``object_center[w]`` (stored in ``object_pose_io``; kept as given there when
-    ``fixed_pose_in[w] != 0``), a random wrist pose on the
-    explorer's side facing the object, cleared buffers, and the approach: the wrist moves forward
-    (palm normal) up to ``approach_distance`` until the hand meets the object. Otherwise action
+    ``fixed_pose[w] != 0``), a random wrist pose on the explorer's side facing the object,
+    cleared buffers, and the approach: the wrist moves forward (palm normal) up to
+    ``approach_distance`` until the hand meets the object. Otherwise action
     ``action_in[w]`` in [0, 12) moves the wrist: 0..5 translate by ``step_translate`` along
     +right, -right, +up, -up, +forward, -forward; 6..11 rotate by ``step_rotate`` about the same
     axes (through the palm centre), clipped to the largest safe fraction (object and workspace);
@@ -597,7 +568,7 @@ def touch_step_kernel(
         state = wp.rand_init(params.seed, w + episode * object_index.shape[0])
         q_obj = _random_quat(state)
         X_obj = wp.transform(object_center[w] - wp.quat_rotate(q_obj, object_centroid[obj]), q_obj)
-        if fixed_pose_in[w] != 0:
+        if fixed_pose[w] != 0:
             X_obj = object_pose_io[w]
         object_pose_io[w] = X_obj
         X_wrist = _start_wrist(hand, object_center[w], object_radius[w], state, params)
@@ -661,3 +632,145 @@ def touch_step_kernel(
     if not _inside(wp.transform_get_translation(X_wrist), w, planes):
         done = 1
     done_out[w] = done
+
+
+def _split_clusters(points: np.ndarray, max_size: int) -> list[np.ndarray]:
+    """Index sets of at most ``max_size`` points by recursive median splits along the widest axis."""
+    todo, done = [np.arange(len(points))], []
+    while todo:
+        idx = todo.pop()
+        if len(idx) <= max_size:
+            done.append(idx)
+            continue
+        p = points[idx]
+        axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
+        order = idx[np.argsort(p[:, axis], kind="stable")]
+        todo += [order[len(order) // 2:], order[: len(order) // 2]]
+    return done
+
+
+def _clustered(points: np.ndarray, groups: np.ndarray, max_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Order points into clusters of at most ``max_size`` that never mix groups (groups in
+    ascending order). Returns (order, cluster_start)."""
+    clusters = []
+    for g in np.unique(groups):
+        members = np.flatnonzero(groups == g)
+        clusters += [members[c] for c in _split_clusters(points[members], max_size)]
+    sizes = np.array([len(c) for c in clusters])
+    return np.concatenate(clusters), np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
+
+
+def _spheres(points: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding spheres (centre = mean, radius) of the clusters [start[k], start[k + 1])."""
+    centers, radii = [], []
+    for a, b in zip(start[:-1], start[1:]):
+        c = points[a:b].mean(axis=0)
+        centers.append(c)
+        radii.append(np.linalg.norm(points[a:b] - c, axis=1).max())
+    return np.array(centers), np.array(radii)
+
+
+def hand_data(hand, device=None, cluster_size: int = 16) -> HandData:
+    """Pack a ``warp_touch.hand.HandModel`` into :class:`HandData`: the sweep proxies (all,
+    wrist frame, open) and the bend proxies (the finger proxies, link frames), each ordered into
+    spatial clusters of at most ``cluster_size`` with bounding spheres, plus the derived motion
+    bounds. A second hand (the holder) is a second :class:`HandData`.
+
+    Raises ``InputError`` for a hand description the kernels cannot use (a link without collision
+    geometry, FSR regions off the fingers' second links)."""
+    finger_all = hand.proxy_finger.numpy()
+    link_all = hand.proxy_link.numpy()
+    open_all = hand.proxy_positions_open()  # (P, 3) wrist frame, fingers open
+    reach_all = np.maximum(hand.proxy_reach(), 1e-4)  # (P,) m/rad
+    group_all = np.where(finger_all < 0, 0, 1 + 2 * finger_all + link_all - 1)
+    if np.any(np.bincount(group_all, minlength=1 + 2 * NUM_FINGERS) == 0):
+        raise InputError("hand description: the palm and every finger link need collision geometry")
+    if np.any((hand.proxy_region.numpy() >= 0) & (link_all != 2)):
+        raise InputError("hand description: FSR regions must lie on the fingers' second links")
+
+    sweep_order, sweep_start = _clustered(open_all, group_all, cluster_size)
+    sweep_pos = open_all[sweep_order]
+    sweep_center, sweep_radius = _spheres(sweep_pos, sweep_start)
+
+    bend = np.flatnonzero(finger_all >= 0)
+    bend_size = cluster_size
+    while True:  # fit every finger's clusters into the bend search's fixed-size bounds
+        local_order, start = _clustered(hand.proxy_pos.numpy()[bend], group_all[bend], bend_size)
+        per_finger = np.bincount(finger_all[bend][local_order][start[:-1]], minlength=NUM_FINGERS)
+        if per_finger.max() <= MAX_FINGER_CLUSTERS:
+            break
+        bend_size *= 2
+    order = bend[local_order]
+    pos, link, finger, reach = hand.proxy_pos.numpy()[order], link_all[order], finger_all[order], reach_all[order]
+    center, radius = _spheres(pos, start)  # a rigid cluster's mean maps to its mean
+    cluster_finger = finger[start[:-1]]
+    palm_center = np.asarray(hand.palm_center, dtype=np.float64)
+
+    def arr(a, dtype):
+        return wp.array(a, dtype=dtype, device=device)
+
+    d = HandData()
+    d.sweep_pos = arr(sweep_pos, wp.vec3)
+    d.sweep_cluster_start = arr(sweep_start, wp.int32)
+    d.sweep_cluster_center = arr(sweep_center, wp.vec3)
+    d.sweep_cluster_radius = arr(sweep_radius, float)
+    d.proxy_pos = arr(pos, wp.vec3)
+    d.proxy_normal = arr(hand.proxy_normal.numpy()[order], wp.vec3)
+    d.proxy_region = arr(hand.proxy_region.numpy()[order], wp.int32)
+    d.proxy_reach = arr(reach, float)
+    d.cluster_start = arr(start, wp.int32)
+    d.cluster_link = arr(link[start[:-1]], wp.int32)
+    d.cluster_center = arr(center, wp.vec3)
+    d.cluster_radius = arr(radius, float)
+    d.cluster_reach = arr(np.array([reach[a:b].max() for a, b in zip(start[:-1], start[1:])]), float)
+    d.finger_cluster_start = arr(np.searchsorted(cluster_finger, np.arange(NUM_FINGERS + 1)), wp.int32)
+    d.fingers = finger_chains(hand)
+    d.finger_s_open = hand.finger_s_min
+    d.finger_s_threshold = hand.finger_s_threshold
+    d.front_extent = float(max(((open_all - palm_center) @ hand.axis_forward).max(), 0.0))
+    d.axes = arr(np.stack([hand.axis_right, hand.axis_up, hand.axis_forward]), wp.vec3)
+    d.palm_center = wp.vec3(*palm_center)
+    return d
+
+
+def touch_params(config, seed: int) -> TouchParams:
+    """:class:`TouchParams` from a ``warp_touch.env.TouchConfig``: every field of the config's
+    name, except those the kernel takes in another form (the start cone as its cosine, the
+    explorer side as a vec3, the exact-query switch as an int) and ``seed`` (31 bits kept)."""
+    derived = {
+        "exact_queries": int(config.exact_queries),
+        "start_cone_cos": float(np.cos(np.radians(config.start_cone_deg))),
+        "explorer_side": wp.vec3(*config.explorer_side),
+        "seed": int(seed) & 0x7FFFFFFF,
+    }
+    params = TouchParams()
+    for name in TouchParams.vars:
+        setattr(params, name, derived[name] if name in derived else getattr(config, name))
+    return params
+
+
+def touch_step(model, state, reset: wp.array, action: wp.array, world_start: int = 0, world_count: int | None = None) -> None:
+    """Launch :func:`touch_step_kernel` for the worlds [world_start, world_start + world_count)
+    (all worlds by default); one CPU launch runs on one thread, so disjoint world ranges may be
+    launched from threads at once.
+
+    Args:
+        model: a ``warp_touch.env.TouchModel`` (its ``hand_data``, ``sdf``, ``params``, the
+            per-object and per-world placement arrays, ``planes``, ``voxel_origin``,
+            ``fixed_pose``).
+        state: a ``warp_touch.env.TouchState``, updated in place.
+        reset: (W,) int32, nonzero: the world starts a new episode instead of acting.
+        action: (W,) int32, the action of each world (``touch_step_kernel``).
+    """
+    s = state
+    wp.launch(
+        touch_step_kernel,
+        dim=model.object_index.shape[0] - world_start if world_count is None else world_count,
+        inputs=[
+            model.hand_data, model.sdf.data, model.params, world_start, model.object_index, model.object_centroid,
+            model.object_center, model.object_radius, model.planes, model.voxel_origin, model.fixed_pose, action, reset,
+            s.episode, s.step, s.no_contact, s.object_pose, s.wrist, s.wrist_start, s.contacts, s.voxels,
+        ],
+        outputs=[s.move_fraction, s.last_action, s.finger_bend, s.finger_stop, s.touch, s.visits, s.done],
+        device=model.object_index.device,
+    )

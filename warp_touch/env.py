@@ -35,15 +35,9 @@ from warp_touch.objects import ObjectMesh
 from warp_touch.sdf import ObjectSDF
 from warp_touch.transforms import matrix_to_transform, transform_to_matrix
 
-NUM_FINGERS = 5
-NUM_REGIONS = 4
-NUM_ACTIONS = 12
-ACTION_NAMES = (
-    "+right", "-right", "+up", "-up", "+forward", "-forward",
-    "rot+right", "rot-right", "rot+up", "rot-up", "rot+forward", "rot-forward",
-)
-FINGER_NAMES = ("thumb", "index", "middle", "ring", "little")
-REGION_NAMES = ("tip", "bottom", "left", "right")
+NUM_FINGERS = touch_kernels.NUM_FINGERS
+NUM_REGIONS = touch_kernels.NUM_REGIONS
+NUM_ACTIONS = touch_kernels.NUM_ACTIONS
 
 
 @dataclass
@@ -73,7 +67,7 @@ class TouchConfig:
     cluster_refine: float = 0.002
     """Proxy clusters whose bounding sphere comes within this of the contact band are resolved
     into their proxies in the bend search [m]: smaller is cheaper per iteration, larger takes
-    longer safe steps (2 mm measured fastest here)."""
+    longer safe steps."""
     probe_travel: float = 0.006
     """Where the bend search's safe steps are short, it probes ahead by a step in which no proxy
     travels more than this beyond its own safe distance [m], and locates a contact the probe
@@ -83,11 +77,8 @@ class TouchConfig:
     (False), which ``train/train_explorer.py`` uses. With the grid alone the finger bend search
     takes the grid's trilinear interpolation for the proxies' distances and checks each firing
     proxy with an exact query at the stop, and the wrist moves keep the grid's lower bound
-    of every proxy's distance at least ``move_margin``. Measured in ``docs/sim.md``: the grid
-    alone runs 1.33 to 1.43 times the steps per second; its contacts lie 1.25 to 1.60 mm from
-    the surface (5th percentile to largest) against 1.50 to 1.60 mm, and after a clipped move the
-    open hand is 1.23 to 1.31 mm (median) and up to 2.0 mm (95th percentile) from the surface
-    against 1.00 to 1.01 mm, never nearer than ``move_margin``."""
+    of every proxy's distance at least ``move_margin``. ``docs/sim.md`` measures both modes'
+    speed and contact fidelity."""
     max_iterations: int = 64
     """Conservative-advancement iterations per sweep (a finger still short of contact then
     stops with reason ``STOP_ITERATIONS``)."""
@@ -141,6 +132,7 @@ class TouchModel:
     object_radius: wp.array  # (W,) float32 [m]
     planes: wp.array  # (W, 6) vec4 (n, h), inside: n . x + h >= 0
     voxel_origin: wp.array  # (W,) vec3, world [m]
+    fixed_pose: wp.array  # (W,) int32, 1: the object keeps the pose in TouchState.object_pose at resets
     objects: list[ObjectMesh]
     config: TouchConfig
 
@@ -171,108 +163,6 @@ class TouchState:
     boundary: wp.array  # (W, 6) float32, B [m]
     memory: wp.array  # (W, 4) float32, M [m]
     done: wp.array  # (W,) int32
-
-
-def _split_clusters(points: np.ndarray, max_size: int) -> list[np.ndarray]:
-    """Index sets of at most ``max_size`` points by recursive median splits along the widest axis."""
-    todo, done = [np.arange(len(points))], []
-    while todo:
-        idx = todo.pop()
-        if len(idx) <= max_size:
-            done.append(idx)
-            continue
-        p = points[idx]
-        axis = int(np.argmax(p.max(axis=0) - p.min(axis=0)))
-        order = idx[np.argsort(p[:, axis], kind="stable")]
-        todo += [order[len(order) // 2:], order[: len(order) // 2]]
-    return done
-
-
-def _clustered(points: np.ndarray, groups: np.ndarray, max_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Order points into clusters of at most ``max_size`` that never mix groups (groups in
-    ascending order). Returns (order, cluster_start)."""
-    clusters = []
-    for g in np.unique(groups):
-        members = np.flatnonzero(groups == g)
-        clusters += [members[c] for c in _split_clusters(points[members], max_size)]
-    sizes = np.array([len(c) for c in clusters])
-    return np.concatenate(clusters), np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
-
-
-def _spheres(points: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bounding spheres (centre = mean, radius) of the clusters [start[k], start[k + 1])."""
-    centers, radii = [], []
-    for a, b in zip(start[:-1], start[1:]):
-        c = points[a:b].mean(axis=0)
-        centers.append(c)
-        radii.append(np.linalg.norm(points[a:b] - c, axis=1).max())
-    return np.array(centers), np.array(radii)
-
-
-def _hand_data(hand: HandModel, device, cluster_size: int = 16) -> touch_kernels.HandData:
-    """Pack the hand model into the kernels' struct: the sweep proxies (all, wrist frame, open)
-    and the bend proxies (the finger proxies, link frames), each ordered into spatial clusters
-    of at most ``cluster_size`` with bounding spheres, plus the derived motion bounds."""
-    finger_all = hand.proxy_finger.numpy()
-    link_all = hand.proxy_link.numpy()
-    open_all = hand.proxy_positions_open()  # (P, 3) wrist frame, fingers open
-    reach_all = np.maximum(hand.proxy_reach(), 1e-4)  # (P,) m/rad
-    group_all = np.where(finger_all < 0, 0, 1 + 2 * finger_all + link_all - 1)
-    if np.any(np.bincount(group_all, minlength=1 + 2 * NUM_FINGERS) == 0):
-        raise InputError("hand description: the palm and every finger link need collision geometry")
-    if np.any((hand.proxy_region.numpy() >= 0) & (link_all != 2)):
-        raise InputError("hand description: FSR regions must lie on the fingers' second links")
-
-    sweep_order, sweep_start = _clustered(open_all, group_all, cluster_size)
-    sweep_pos = open_all[sweep_order]
-    sweep_center, sweep_radius = _spheres(sweep_pos, sweep_start)
-
-    bend = np.flatnonzero(finger_all >= 0)
-    bend_size = cluster_size
-    while True:  # fit every finger's clusters into the bend search's fixed-size bounds
-        local_order, start = _clustered(hand.proxy_pos.numpy()[bend], group_all[bend], bend_size)
-        per_finger = np.bincount(finger_all[bend][local_order][start[:-1]], minlength=NUM_FINGERS)
-        if per_finger.max() <= touch_kernels.MAX_FINGER_CLUSTERS:
-            break
-        bend_size *= 2
-    order = bend[local_order]
-    pos, link, finger, reach = hand.proxy_pos.numpy()[order], link_all[order], finger_all[order], reach_all[order]
-    center, radius = _spheres(pos, start)  # a rigid cluster's mean maps to its mean
-    cluster_finger = finger[start[:-1]]
-    palm_center = np.asarray(hand.palm_center, dtype=np.float64)
-
-    def arr(a, dtype):
-        return wp.array(a, dtype=dtype, device=device)
-
-    d = touch_kernels.HandData()
-    d.sweep_pos = arr(sweep_pos, wp.vec3)
-    d.sweep_cluster_start = arr(sweep_start, wp.int32)
-    d.sweep_cluster_center = arr(sweep_center, wp.vec3)
-    d.sweep_cluster_radius = arr(sweep_radius, float)
-    d.proxy_pos = arr(pos, wp.vec3)
-    d.proxy_normal = arr(hand.proxy_normal.numpy()[order], wp.vec3)
-    d.proxy_region = arr(hand.proxy_region.numpy()[order], wp.int32)
-    d.proxy_reach = arr(reach, float)
-    d.cluster_start = arr(start, wp.int32)
-    d.cluster_link = arr(link[start[:-1]], wp.int32)
-    d.cluster_center = arr(center, wp.vec3)
-    d.cluster_radius = arr(radius, float)
-    d.cluster_reach = arr(np.array([reach[a:b].max() for a, b in zip(start[:-1], start[1:])]), float)
-    d.finger_cluster_start = arr(np.searchsorted(cluster_finger, np.arange(NUM_FINGERS + 1)), wp.int32)
-    d.finger_X_j1 = hand.finger_X_j1
-    d.finger_axis_j1 = hand.finger_axis_j1
-    d.finger_X_j2 = hand.finger_X_j2
-    d.finger_axis_j2 = hand.finger_axis_j2
-    d.finger_j1_offset = hand.finger_j1_offset
-    d.finger_j1_rate = hand.finger_j1_rate
-    d.finger_j2_offset = hand.finger_j2_offset
-    d.finger_j2_rate = hand.finger_j2_rate
-    d.finger_s_open = hand.finger_s_min
-    d.finger_s_threshold = hand.finger_s_threshold
-    d.front_extent = float(max(((open_all - palm_center) @ hand.axis_forward).max(), 0.0))
-    d.axes = arr(np.stack([hand.axis_right, hand.axis_up, hand.axis_forward]), wp.vec3)
-    d.palm_center = wp.vec3(*palm_center)
-    return d
 
 
 def workspace_planes(center: np.ndarray, radius: np.ndarray, config: TouchConfig) -> np.ndarray:
@@ -348,39 +238,19 @@ class TouchEnv:
         center = np.zeros((num_worlds, 3))
         radius = radii_o[object_index]
 
-        params = touch_kernels.TouchParams()
-        params.step_translate = cfg.step_translate
-        params.step_rotate = cfg.step_rotate
-        params.contact_tol = cfg.contact_tol
-        params.move_margin = cfg.move_margin
-        params.sweep_resolution = cfg.sweep_resolution
-        params.converge_tol = cfg.converge_tol
-        params.probe_travel = cfg.probe_travel
-        params.cluster_refine = cfg.cluster_refine
-        params.max_iterations = cfg.max_iterations
-        params.exact_queries = int(cfg.exact_queries)
-        params.voxel_size = cfg.voxel_size
-        params.max_rotation = cfg.max_rotation
-        params.max_steps = cfg.max_steps
-        params.no_contact_limit = cfg.no_contact_limit
-        params.approach_distance = cfg.approach_distance
-        params.start_clearance = cfg.start_clearance
-        params.start_cone_cos = float(np.cos(np.radians(cfg.start_cone_deg)))
-        params.explorer_side = wp.vec3(*cfg.explorer_side)
-        params.seed = int(seed) & 0x7FFFFFFF
-
         dev = self.device
         self.model = TouchModel(
             hand=hand,
-            hand_data=_hand_data(hand, dev),
+            hand_data=touch_kernels.hand_data(hand, dev),
             sdf=ObjectSDF.build(objects, device=dev, band=cfg.exact_band),
-            params=params,
+            params=touch_kernels.touch_params(cfg, seed),
             object_index=wp.array(object_index, dtype=wp.int32, device=dev),
             object_centroid=wp.array(centroids, dtype=wp.vec3, device=dev),
             object_center=wp.zeros(num_worlds, dtype=wp.vec3, device=dev),
             object_radius=wp.array(radius, dtype=float, device=dev),
             planes=wp.zeros((num_worlds, 6), dtype=wp.vec4, device=dev),
             voxel_origin=wp.zeros(num_worlds, dtype=wp.vec3, device=dev),
+            fixed_pose=wp.zeros(num_worlds, dtype=wp.int32, device=dev),
             objects=list(objects),
             config=cfg,
         )
@@ -389,7 +259,6 @@ class TouchEnv:
         self._place_workspaces(center)
         self._reset = wp.ones(num_worlds, dtype=wp.int32, device=dev)
         self._actions = wp.zeros(num_worlds, dtype=wp.int32, device=dev)
-        self._fixed_pose = wp.zeros(num_worlds, dtype=wp.int32, device=dev)
         # compile (or load) the kernels once here, not concurrently in the shard threads
         wp.load_module(touch_kernels, device=dev)
         wp.load_module(observe_kernels, device=dev)
@@ -404,21 +273,12 @@ class TouchEnv:
         def z(shape, dtype):
             return wp.zeros(shape, dtype=dtype, device=dev)
 
-        contacts = memory_kernels.ContactBuffer()
-        contacts.point, contacts.normal = z((W, C), wp.vec3), z((W, C), wp.vec3)
-        contacts.step, contacts.finger, contacts.region = z((W, C), wp.int32), z((W, C), wp.int32), z((W, C), wp.int32)
-        contacts.count, contacts.dropped = z(W, wp.int32), z(W, wp.int32)
-        voxels = memory_kernels.VoxelMemory()
-        voxels.key = wp.full((W, H), -1, dtype=wp.int64, device=dev)
-        voxels.sum, voxels.count = z((W, H), wp.vec3), z((W, H), wp.int32)
-        voxels.visits, voxels.slots, voxels.used = z((W, H * NUM_FINGERS), wp.int32), z((W, H), wp.int32), z(W, wp.int32)
-
         return TouchState(
             episode=z(W, wp.int32), step=z(W, wp.int32), no_contact=z(W, wp.int32),
             object_pose=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
             wrist=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
             wrist_start=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
-            contacts=contacts, voxels=voxels,
+            contacts=memory_kernels.contact_buffer(W, C, dev), voxels=memory_kernels.voxel_memory(W, H, dev),
             move_fraction=z(W, float), last_action=z(W, wp.int32), finger_bend=z((W, NUM_FINGERS), float),
             finger_stop=z((W, NUM_FINGERS), wp.int32), touch=z((W, NUM_FINGERS * NUM_REGIONS), float),
             visits=z((W, NUM_FINGERS), wp.int32), rotation=z((W, 3), float), boundary=z((W, 6), float),
@@ -432,29 +292,8 @@ class TouchEnv:
         return [(int(a), int(b - a)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
     def _launch_shard(self, start: int, count: int, reset: wp.array, actions: wp.array) -> None:
-        m, s = self.model, self.state
-        wp.launch(
-            touch_kernels.touch_step_kernel,
-            dim=count,
-            inputs=[
-                m.hand_data, m.sdf.data, m.params, start, m.object_index, m.object_centroid, m.object_center,
-                m.object_radius, m.planes, m.voxel_origin, actions, reset, self._fixed_pose,
-                s.episode, s.step, s.no_contact, s.object_pose, s.wrist, s.wrist_start,
-                s.contacts, s.voxels,
-            ],
-            outputs=[s.move_fraction, s.last_action, s.finger_bend, s.finger_stop, s.touch, s.visits, s.done],
-            device=self.device,
-        )
-        wp.launch(
-            observe_kernels.observe_kernel,
-            dim=count,
-            inputs=[
-                m.hand_data.axes, m.hand_data.palm_center, m.planes, self.config.memory_radius, self.config.boundary_far, start,
-                s.wrist, s.wrist_start, s.voxels,
-            ],
-            outputs=[s.rotation, s.boundary, s.memory],
-            device=self.device,
-        )
+        touch_kernels.touch_step(self.model, self.state, reset, actions, start, count)
+        observe_kernels.observe(self.model, self.state, start, count)
 
     def _run(self, reset: wp.array, actions: wp.array) -> None:
         if self._pool is None:
@@ -543,6 +382,14 @@ class TouchEnv:
             "region": c.region.numpy()[world, :n].astype(np.int8),
         }
 
+    def dropped(self) -> dict[str, np.ndarray]:
+        """What each world's episode so far could not keep, (W,) int32 counts: "contacts", the
+        contacts past the contact buffer's capacity (``contact_capacity``; not in
+        :meth:`contacts`), and "voxel_visits", the finger touches in a new voxel after the voxel
+        table filled (``voxel_capacity``; left out of M, their curiosity bonus 0)."""
+        return {"contacts": self.state.contacts.dropped.numpy().copy(),
+                "voxel_visits": self.state.voxels.rejected.numpy().copy()}
+
     def _place_workspaces(self, center: np.ndarray) -> None:
         """Centre each world's object placement, workspace planes and voxel grid on ``center`` (W, 3)."""
         m, cfg = self.model, self.config
@@ -556,7 +403,7 @@ class TouchEnv:
         object-to-world matrices (rotation orthonormal), or None to go back to random poses. The
         workspace (start poses, planes, memory grid) follows the object's centroid."""
         if poses is None:
-            self._fixed_pose.zero_()
+            self.model.fixed_pose.zero_()
             self._place_workspaces(np.zeros((self.num_worlds, 3)))
             return
         poses = np.asarray(poses, dtype=np.float64)
@@ -566,7 +413,7 @@ class TouchEnv:
         if np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max() > 1e-4:
             raise InputError("object pose rotations must be orthonormal")
         self.state.object_pose.assign(matrix_to_transform(poses))
-        self._fixed_pose.fill_(1)
+        self.model.fixed_pose.fill_(1)
         centroids = self.model.object_centroid.numpy()[self.model.object_index.numpy()]
         self._place_workspaces(np.einsum("wij,wj->wi", poses[:, :3, :3], centroids) + poses[:, :3, 3])
 

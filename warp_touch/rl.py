@@ -241,9 +241,7 @@ class PolicyExplorer:
 
     Sampling is the default because the policy has no memory: where its most likely move is
     blocked by the object, the state does not change and the greedy policy repeats the move
-    for the rest of the episode (measured on the primitives, 64 worlds, 200 steps: the greedy
-    policies of ``docs/train.md`` earned -0.8 per step of short-memory penalty, the sampled
-    ones explore)."""
+    for the rest of the episode (``docs/train.md``)."""
 
     def __init__(self, env: TouchEnv, checkpoint, seed: int = 0, greedy: bool = False):
         self.env = env
