@@ -22,6 +22,7 @@ import numpy as np
 from warp_touch.cli import OneLineParser, int_at_least
 from warp_touch.errors import InputError
 from warp_touch.io import atomic_write
+from warp_touch.observations import check_terms
 from warp_touch.rewards import RewardConfig
 
 DEFAULT_OBJECTS = "box,cube,flat_box,cylinder,disc,sphere"
@@ -98,11 +99,8 @@ def main(argv=None) -> int:
 
     if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2 or args.demo_steps < 0:
         raise InputError("--worlds and --iterations must be at least 1, --steps-per-env at least 2, --demo-steps at least 0")
-    try:
-        reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta,
-                              gamma=args.gamma)
-    except ValueError as e:
-        raise InputError(str(e)) from None
+    reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta, gamma=args.gamma)
+    check_terms(args.obs)
     objects = training_objects(args.objects, args.random_primitives, args.seed, args.generated_shapes)
     out = Path(args.out)
     if out.exists() and not out.is_dir():

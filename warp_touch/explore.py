@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +52,16 @@ def free_space_points(hand_points: list[np.ndarray], contacts: np.ndarray, voxel
     return points.astype(np.float32)
 
 
+def warn_dropped(dropped: dict[str, int], config: TouchConfig) -> None:
+    """One warning line on stderr for each nonzero count of ``TouchEnv.dropped`` of a run."""
+    if dropped["contacts"]:
+        print(f"warning: {dropped['contacts']} contacts past the contact buffer's capacity of {config.contact_capacity} "
+              "are not in the run: explore fewer --steps", file=sys.stderr)
+    if dropped["voxel_visits"]:
+        print(f"warning: the voxel memory of {config.voxel_capacity} slots filled up and {dropped['voxel_visits']} touches "
+              "are not in it (the local contact memory M a policy sees): explore fewer --steps", file=sys.stderr)
+
+
 def explore(
     obj: ObjectMesh,
     explorer: str = "grid",
@@ -68,7 +79,9 @@ def explore(
     ``object_pose``: (4, 4) object-to-world, or None for a random rotation about the workspace
     centre (seeded). The env's termination conditions (orientation limit, contact lost for more
     than ``no_contact_limit`` steps), which reset episodes in training, do not stop the run: the
-    steps at which they held are listed in ``meta["terminations"]``. The run's ``free_space``
+    steps at which they held are listed in ``meta["terminations"]``; what the contact buffer or
+    the voxel memory could not keep is counted in ``meta["dropped"]`` (``TouchEnv.dropped``)
+    and warned about on stderr. The run's ``free_space``
     holds where the hand's surface was after each move, open and with the fingers stopped
     (``free_space_points``): the hand's own kinematics, no knowledge of the object.
     ``policy``: the checkpoint of ``explorer="policy"`` (``train/train_explorer.py``).
@@ -92,6 +105,8 @@ def explore(
             wrists.append(env.state.wrist.numpy()[0].copy())
             hand_points.append(_hand_points(env, wrists[-1]))
         contacts = env.contacts(0)
+        dropped = {k: int(v[0]) for k, v in env.dropped().items()}
+        warn_dropped(dropped, config)
         meta = {
             "version": __version__,
             "seed": seed,
@@ -100,6 +115,7 @@ def explore(
             "object": obj.name,
             "steps": len(wrists) - 1,
             "terminations": terminations,
+            "dropped": dropped,
             "config": dataclasses.asdict(config),
         }
         return RunData(

@@ -49,9 +49,11 @@ class GridExplorer:
         env: the environment.
         align_threshold: mean bend difference between the two sides of the hand that triggers a
             turn about the up axis [rad].
+        max_retries: tries of a blocked sweep move (backing off one step before each) before
+            the next row starts.
     """
 
-    def __init__(self, env: TouchEnv, align_threshold: float = 0.35, max_retries: int = 2, seed: int = 0):
+    def __init__(self, env: TouchEnv, align_threshold: float = 0.35, max_retries: int = 2):
         self.env = env
         self.align_threshold = align_threshold
         self.max_retries = max_retries
@@ -62,7 +64,7 @@ class GridExplorer:
         self.retry = np.full(W, -1)  # the sweep move to repeat after backing off, -1 none
         self.retries = np.zeros(W, dtype=np.int64)
         self.turned = np.zeros(W, dtype=bool)  # a row already ended since contact was lost
-        # which of index..little lie on the +right side of the hand (wrist frame)
+        # which of index..pinky lie on the +right side of the hand (wrist frame)
         hand = env.model.hand
         open_pos = hand.proxy_positions_open()
         finger = hand.proxy_finger.numpy()
@@ -137,4 +139,6 @@ def make_explorer(name: str, env: TouchEnv, seed: int = 0, policy=None):
         from warp_touch.rl import PolicyExplorer  # rsl-rl and torch models load only for a policy
 
         return PolicyExplorer(env, policy, seed=seed)
+    if name == "grid":
+        return GridExplorer(env)  # deterministic, nothing to seed
     return EXPLORERS[name](env, seed=seed)

@@ -16,7 +16,7 @@ the palm, so right x up = forward).
 FSR regions (the paper's tip, bottom, left, right) per finger come from the 6 FSR frames of its
 link 2: each FSR's outward normal is its frame's +z; tip = the normal most along the fingertip's
 long axis, bottom = the pad sensor, the other four are sides, "right" facing up x pad normal
-(for index..little at rest: wrist -x = ``axis_right``), "left" the opposite side. Every link-2
+(for index..pinky at rest: wrist -x = ``axis_right``), "left" the opposite side. Every link-2
 proxy gets the region of the FSR area it lies in (``_partition``); the nail side and the
 proximal end face of link 2 get -1, as do link 1 and the palm (no FSRs there).
 
@@ -52,12 +52,9 @@ from warp_touch.cache import CACHE_ENV, cache_root, read_npz, write_npz_atomic
 from warp_touch.errors import InputError
 from warp_touch.kernels import hand as hand_kernels
 
-FINGER_NAMES = ("thumb", "index", "middle", "ring", "little")
-"""Finger order f = 0..4, the paper's order of F = (q1..q5)."""
 URDF_FINGERS = ("thumb", "index", "middle", "ring", "pinky")
-"""Link/joint name prefixes of the fingers in the URDFs, in FINGER_NAMES order."""
-REGION_NAMES = ("tip", "bottom", "left", "right")
-"""FSR regions per finger, the paper's touch-state order; proxy_region -1 means no FSR."""
+"""Link/joint name prefixes of the fingers in the URDFs, in finger order f = 0..4 (the paper's
+order of F = (q1..q5))."""
 NUM_FSR = 30
 
 FINGER_DIRECTION = (0.0, 0.0, 1.0)
@@ -111,9 +108,9 @@ class NewtonHand:
 class HandModel:
     """Static hand arrays (device) for the touch kernels; see the module docstring for frames.
 
-    Finger f (0..4 = thumb, index, middle, ring, little) is a 2-joint chain driven by one bend
+    Finger f (0..4 = thumb, index, middle, ring, pinky) is a 2-joint chain driven by one bend
     s [rad]: q_j1 = finger_j1_offset[f] + finger_j1_rate[f] * s, q_j2 = finger_j2_offset[f] +
-    finger_j2_rate[f] * s. Index..little: j1 = s, j2 = mimic * s. Thumb: j1 is the rotator held
+    finger_j2_rate[f] * s. Index..pinky: j1 = s, j2 = mimic * s. Thumb: j1 is the rotator held
     at ``thumb_rotator`` (default its lower limit, -1.74 rad: the thumb opposing the fingers),
     j2 the flexor = s. Link 1 is at X_wrist * finger_X_j1 * rot(finger_axis_j1, q_j1), link 2
     at X_link1 * finger_X_j2 * rot(finger_axis_j2, q_j2) (``warp_touch.kernels.hand``).

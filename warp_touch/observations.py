@@ -13,10 +13,11 @@ import torch
 import warp as wp
 
 from warp_touch.env import NUM_ACTIONS, TouchEnv
+from warp_touch.errors import InputError
 
 
 def finger_angles(env: TouchEnv) -> torch.Tensor:
-    """F (W, 5) [rad]: finger bends at the stop (thumb, index, middle, ring, little)."""
+    """F (W, 5) [rad]: finger bends at the stop (thumb, index, middle, ring, pinky)."""
     return wp.to_torch(env.state.finger_bend)
 
 
@@ -55,12 +56,16 @@ TERMS = {
     "M": local_contact_memory,
     "A": last_action,
 }
-DIMS = {"B": 6, "F": 5, "T": 20, "R": 3, "M": 4, "A": NUM_ACTIONS}
+
+
+def check_terms(terms: str) -> str:
+    """``terms`` when it is a state representation (letters of ``TERMS``), else ``InputError``."""
+    if not isinstance(terms, str) or not terms or set(terms) - set(TERMS):
+        raise InputError(f"observation terms {terms!r}: use letters of {''.join(TERMS)} (e.g. BFTRM, FTRM, BFTR, BFTRMA)")
+    return terms
 
 
 def observe(env: TouchEnv, terms: str = "BFTRM") -> torch.Tensor:
-    """The concatenated observation (W, sum of term dims), terms in the order given."""
-    unknown = set(terms) - set(TERMS)
-    if unknown or not terms:
-        raise ValueError(f"observation terms {terms!r}: use letters of {''.join(TERMS)}")
-    return torch.cat([TERMS[t](env) for t in terms], dim=1)
+    """The concatenated observation (W, D), terms in the order given; D, the sum of the terms'
+    widths, follows from the env's state buffers (38 for BFTRM)."""
+    return torch.cat([TERMS[t](env) for t in check_terms(terms)], dim=1)

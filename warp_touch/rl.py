@@ -4,7 +4,8 @@ policy loader.
 
 - :class:`ExplorerVecEnv`: rsl-rl's ``VecEnv`` contract. Observations are one group,
   ``"policy"``, the concatenated state terms (``warp_touch.observations``, e.g. "BFTRM"); the
-  reward is ``warp_touch.rewards.RewardManager``'s, its terms logged under ``/reward/``.
+  reward is ``warp_touch.rewards.RewardManager``'s, its terms logged under ``/reward/``, and
+  what the worlds' buffers could not keep under ``/dropped/`` (:func:`dropped_log`).
   Worlds that end an episode are reset within the same step, so the returned observation of a
   done world is the first of its next episode (rsl-rl's convention); ``time_outs`` marks the
   episodes that ended at the horizon.
@@ -33,7 +34,7 @@ from torch.distributions import Categorical
 
 from warp_touch.env import NUM_ACTIONS, TouchEnv
 from warp_touch.errors import InputError
-from warp_touch.observations import DIMS, observe
+from warp_touch.observations import check_terms, observe
 from warp_touch.rewards import RewardConfig, RewardManager
 
 OBS_GROUP = "policy"
@@ -119,8 +120,7 @@ class ExplorerVecEnv(VecEnv):
     def __init__(self, env: TouchEnv, obs_terms: str = "BFTRM", reward: RewardConfig | None = None, seed: int = 0,
                  pose_config=None):
         self.env = env
-        self.obs_terms = obs_terms
-        observe(env, obs_terms)  # validates the letters
+        self.obs_terms = check_terms(obs_terms)
         self.rewards = RewardManager(env, reward, seed=seed, pose_config=pose_config)
         self.num_envs = env.num_worlds
         self.num_actions = NUM_ACTIONS
@@ -142,11 +142,20 @@ class ExplorerVecEnv(VecEnv):
         wrist_before = wp.to_torch(self.env.state.wrist).clone()
         done = wp.to_torch(self.env.step(index.to(torch.int32), auto_reset=False)).clone().bool()
         reward, log = self.rewards.compute(wrist_before, index)
+        log.update(dropped_log(self.env))
         time_outs = done & (wp.to_torch(self.env.state.step) >= self.max_episode_length)
         self.env.reset_worlds(done)
         self.rewards.forget(done)
         self.step_log.append({"reward": float(reward.mean()), **log})
         return self.get_observations(), reward, done.long(), {"time_outs": time_outs, "log": log}
+
+
+def dropped_log(env: TouchEnv) -> dict[str, float]:
+    """{"/dropped/contacts": ..., "/dropped/voxel_visits": ...}: the mean per world of what the
+    episodes so far could not keep (``TouchEnv.dropped``; nonzero means the contact buffer or
+    the voxel table is too small for the episode length, and the curiosity bonus of the
+    visits turned away was 0)."""
+    return {f"/dropped/{k}": float(v.mean()) for k, v in env.dropped().items()}
 
 
 def collect_demonstrations(vec: ExplorerVecEnv, explorer, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -223,9 +232,11 @@ def load_policy(path, device=None):
     if info is None or "actor_state_dict" not in saved:
         raise InputError(f"{path} is not an explorer checkpoint of train/train_explorer.py (no warp_touch settings or actor)")
     state = saved["actor_state_dict"]
+    if not isinstance(state, dict) or "mlp.0.weight" not in state:
+        raise InputError(f"{path} is not an explorer checkpoint of train/train_explorer.py (its actor has no MLP)")
     obs_terms, actor_cfg = info["obs_terms"], dict(info["actor"])
     actor_cfg.pop("class_name")
-    dim = sum(DIMS[t] for t in obs_terms)
+    dim = state["mlp.0.weight"].shape[1]  # the observation width the actor was trained on
     obs = TensorDict({OBS_GROUP: torch.zeros(1, dim)}, batch_size=[1])
     actor = MLPModel(obs, {"actor": [OBS_GROUP]}, "actor", NUM_ACTIONS, **actor_cfg)
     actor.load_state_dict(state)
@@ -247,6 +258,10 @@ class PolicyExplorer:
         self.env = env
         self.greedy = greedy
         self.actor, self.obs_terms = load_policy(checkpoint, env.device)
+        width, trained = observe(env, self.obs_terms).shape[1], self.actor.mlp[0].in_features
+        if width != trained:
+            raise InputError(f"{checkpoint}: its actor takes {trained} observations, the env's {self.obs_terms} terms give "
+                             f"{width}: use a checkpoint trained with this hand and state terms")
         self.generator = torch.Generator(device=wp.device_to_torch(env.device)).manual_seed(seed)
 
     def reset(self, mask) -> None:

@@ -253,8 +253,3 @@ class ObjectSDF:
         index, pts = self._inputs(object_index, points)
         distance, grad = sdf_kernels.query_distance_grad(self.data, index, pts)
         return distance.numpy(), grad.numpy()
-
-
-def query_distance(sdf: ObjectSDF, object_index, points) -> np.ndarray:
-    """Signed distances (N,) float32 of points (N, 3) to objects ``object_index`` (N,); see ``ObjectSDF``."""
-    return sdf.query_distance(object_index, points)
