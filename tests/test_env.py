@@ -1,6 +1,7 @@
 """The touch env against independent references: a NumPy bisection on the hand's kinematics for
-a finger closing onto a plane, Open3D's exact signed distance (not ours) for penetration and
-contact accuracy over random steps, determinism, and bad input."""
+a finger closing onto a plane or a rod (contact, blocked and iteration stops), Open3D's exact
+signed distance (not ours) for penetration and contact accuracy over random steps, the
+terminations and the full buffers' counts replayed in NumPy, determinism, and bad input."""
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from conftest import CONCAVE_MESHES, concave_mesh
 from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.explorers import GridExplorer, RandomExplorer
+from warp_touch.kernels import touch as touch_kernels
 from warp_touch.objects import make_primitive
 
 
@@ -43,30 +45,117 @@ def test_finger_stops_where_numpy_bisection_predicts(device, exact):
     bend = env.state.finger_bend.numpy()[0]
     stop = env.state.finger_stop.numpy()[0]
 
-    s_min, s_max = hand.finger_s_min.numpy(), hand.finger_s_threshold.numpy()
-    finger = hand.proxy_finger.numpy()
+    s_max = hand.finger_s_threshold.numpy()
     checked = 0
     for f in range(5):
-        def gap(s):
-            bends = s_min.copy()
-            bends[f] = s
-            pts, _ = hand.proxy_points_world(pose[None, :3], pose[None, 3:], bends[None])
-            return pts[0][finger == f][:, 2].min() - top - cfg.contact_tol
-
-        grid = np.linspace(s_min[f], s_max[f], 400)
-        gaps = np.array([gap(s) for s in grid])
-        if (gaps > 0).all():  # this finger cannot reach the plane: it must stop at its threshold
+        hit = _numpy_contact_bend(hand, pose, f, lambda p: p[:, 2] - top, cfg.contact_tol)
+        if hit is None:  # this finger cannot reach the plane: it must stop at its threshold
             assert bend[f] == pytest.approx(s_max[f], abs=1e-6)
             continue
-        k = int(np.argmax(gaps <= 0))
-        assert k > 0
-        lo, hi = grid[k - 1], grid[k]
-        for _ in range(40):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if gap(mid) > 0 else (lo, mid)
-        assert abs(bend[f] - lo) < np.radians(0.5), (f, bend[f], lo, stop[f])
+        assert abs(bend[f] - hit[0]) < np.radians(0.5), (f, bend[f], hit[0], stop[f])
         checked += 1
     assert checked >= 3
+
+
+def _numpy_contact_bend(hand, pose, f: int, distance, contact_tol: float):
+    """(bend, world proxy points there) where finger f, bending from open with the wrist at
+    ``pose`` (7,) and the other fingers open, first brings a proxy within ``contact_tol`` of the
+    surface, by a 400-sample scan and 40 bisections on the hand's kinematics; ``distance``
+    maps (N, 3) world points to their distances [m]. None when it reaches its threshold first."""
+    s_min, s_max = hand.finger_s_min.numpy(), hand.finger_s_threshold.numpy()
+    finger = hand.proxy_finger.numpy()
+
+    def points(s):
+        bends = s_min.copy()
+        bends[f] = s
+        return hand.proxy_points_world(pose[None, :3], pose[None, 3:], bends[None])[0][0]
+
+    def gap(s):
+        return distance(points(s)[finger == f]).min() - contact_tol
+
+    grid = np.linspace(s_min[f], s_max[f], 400)
+    gaps = np.array([gap(s) for s in grid])
+    if (gaps > 0).all():
+        return None
+    k = int(np.argmax(gaps <= 0))
+    assert k > 0
+    lo, hi = grid[k - 1], grid[k]
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if gap(mid) > 0 else (lo, mid)
+    return lo, points(lo)
+
+
+def _box_distance(points, center, half):
+    """Signed distance [m] of (N, 3) points to the axis-aligned box (centre, half extents)."""
+    q = np.abs(points - center) - half
+    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+
+def _rod_under_the_fingers(device, config):
+    """A 20 cm rod (12 mm deep, 10 mm high) across the palm-down hand's first finger links, 4 mm
+    below their lowest point and clear of the palm's front face; the env and its wrist pose."""
+    half = np.array([0.1, 0.006, 0.005])
+    center = np.array([0.0, 0.014, -0.019])
+    env = TouchEnv([make_primitive("cuboid", tuple(2 * half))], 1, config=config, device=device)
+    pose_obj = np.eye(4)
+    pose_obj[:3, 3] = center
+    env.set_object_poses(pose_obj[None])
+    env.reset()
+    pose = _palm_down_pose(env.model.hand, 0.0)
+    return env, pose, center, half
+
+
+def test_finger_stopped_by_a_link_without_sensors_is_blocked(device):
+    """Each finger closing onto a rod under its first links stops where a NumPy bisection on the
+    hand's kinematics puts its first contact; it stops blocked, with no touch state and no
+    contact recorded, exactly where no FSR proxy lies within the contact band there (the
+    analytic box distance), else at a contact."""
+    cfg = TouchConfig()
+    env, pose, center, half = _rod_under_the_fingers(device, cfg)
+    hand = env.model.hand
+    before = len(env.contacts(0)["finger"])  # those of the reset's approach
+    env.touch_at(pose[None])
+    bend, stop = env.state.finger_bend.numpy()[0], env.state.finger_stop.numpy()[0]
+    touch = env.state.touch.numpy()[0].reshape(5, 4)
+    fingers = env.contacts(0)["finger"][before:]
+    finger, region = hand.proxy_finger.numpy(), hand.proxy_region.numpy()
+    band = cfg.contact_tol + cfg.converge_tol
+    blocked = 0
+    for f in range(5):
+        hit = _numpy_contact_bend(hand, pose, f, lambda p: _box_distance(p, center, half), cfg.contact_tol)
+        if hit is None:
+            assert stop[f] == touch_kernels.STOP_THRESHOLD
+            continue
+        s_hit, pts = hit
+        assert abs(bend[f] - s_hit) < np.radians(0.5), (f, bend[f], s_hit)
+        sensing = _box_distance(pts[(finger == f) & (region >= 0)], center, half)
+        if sensing.min() > band + 2e-4:
+            assert stop[f] == touch_kernels.STOP_BLOCKED, f
+            assert not touch[f].any() and f not in fingers
+            blocked += 1
+        elif sensing.min() < band - 2e-4:
+            assert stop[f] == touch_kernels.STOP_CONTACT, f
+    assert blocked >= 3
+    env.close()
+
+
+def test_iteration_limit_stops_fingers_short_of_contact(device):
+    """With one bend iteration every finger stops with reason iterations, never past the bend of
+    its first contact (NumPy bisection) and without a touch or a contact."""
+    env, pose, center, half = _rod_under_the_fingers(device, TouchConfig(max_iterations=1))
+    hand = env.model.hand
+    before = len(env.contacts(0)["points"])
+    env.touch_at(pose[None])
+    bend, stop = env.state.finger_bend.numpy()[0], env.state.finger_stop.numpy()[0]
+    np.testing.assert_array_equal(stop, touch_kernels.STOP_ITERATIONS)
+    assert not env.state.touch.numpy().any() and len(env.contacts(0)["points"]) == before
+    s_max = hand.finger_s_threshold.numpy()
+    for f in range(5):
+        hit = _numpy_contact_bend(hand, pose, f, lambda p: _box_distance(p, center, half), env.config.contact_tol)
+        assert bend[f] <= (s_max[f] if hit is None else hit[0]) + 1e-6
+    assert (bend > hand.finger_s_min.numpy()).any()
+    env.close()
 
 
 @pytest.mark.parametrize("exact", [True, False])
@@ -186,6 +275,97 @@ def test_random_steps_never_penetrate_and_contacts_lie_on_the_surface(device, na
     assert pen <= 0.001
     assert closest_open >= cfg.move_margin - 2e-5
     assert contact <= cfg.contact_tol + cfg.converge_tol + 2e-5
+
+
+@pytest.mark.parametrize("condition", ["rotation", "workspace", "no_contact", "max_steps"])
+def test_termination_matches_numpy(device, condition):
+    """With one termination condition in reach and the others out of it, ``done`` after each of
+    30 random steps (16 worlds, no resets) is that condition evaluated in NumPy on the state:
+    the wrist turned more than ``max_rotation`` from its start (scipy's rotation angle), the
+    wrist outside a workspace plane, more than ``no_contact_limit`` consecutive steps without a
+    touch (counted from the touch states), the step count at ``max_steps``. Both outcomes occur."""
+    settings = {"max_rotation": 100.0, "workspace_margin": 1.0, "no_contact_limit": 1000, "max_steps": 1000}
+    settings.update({"rotation": {"max_rotation": 0.25}, "workspace": {"workspace_margin": 0.0},
+                     "no_contact": {"no_contact_limit": 2}, "max_steps": {"max_steps": 12}}[condition])
+    env = TouchEnv([make_primitive("cuboid", (0.08, 0.12, 0.16))], 16, config=TouchConfig(**settings), seed=3, device=device)
+    env.reset()
+    agent = RandomExplorer(env, seed=4)
+    cfg = env.config
+    planes = env.model.planes.numpy()
+    no_touch = np.where(env.state.touch.numpy().any(axis=1), 0, 1)  # the reset's touch counts
+    outcomes = []
+    for step in range(1, 31):
+        done = env.step(agent.act(), auto_reset=False).numpy().astype(bool)
+        wrist, start = env.state.wrist.numpy(), env.state.wrist_start.numpy()
+        no_touch = np.where(env.state.touch.numpy().any(axis=1), 0, no_touch + 1)
+        if condition == "rotation":
+            angle = (Rotation.from_quat(start[:, 3:]).inv() * Rotation.from_quat(wrist[:, 3:])).magnitude()
+            expected, clear = angle > cfg.max_rotation, np.abs(angle - cfg.max_rotation) > 1e-4
+        elif condition == "workspace":
+            inside = np.einsum("wpi,wi->wp", planes[:, :, :3], wrist[:, :3]) + planes[:, :, 3]
+            expected, clear = inside.min(axis=1) < 0.0, np.abs(inside).min(axis=1) > 1e-5
+        elif condition == "no_contact":
+            expected, clear = no_touch > cfg.no_contact_limit, np.ones(16, dtype=bool)
+        else:
+            expected, clear = np.full(16, step >= cfg.max_steps), np.ones(16, dtype=bool)
+        np.testing.assert_array_equal(done[clear], expected[clear])
+        outcomes += list(expected[clear])
+    assert any(outcomes) and not all(outcomes)
+    env.close()
+
+
+def test_full_buffers_count_what_they_drop(device):
+    """Contact buffers of 8 and voxel tables of 8 slots (6 voxels) filled by 20 random steps in
+    16 worlds: each world keeps the first 8 contacts of the same run with room for all, counts the
+    rest as dropped, and counts as turned away exactly the touches whose voxel (the finger's first
+    contact of the step, NumPy voxel keys) is new once 6 voxels are in use; a reset clears both."""
+    obj = make_primitive("cuboid", (0.08, 0.12, 0.16))
+
+    def run(capacity):
+        env = TouchEnv([obj], 16, config=TouchConfig(contact_capacity=capacity, voxel_capacity=capacity), seed=2, device=device)
+        env.reset()
+        agent = RandomExplorer(env, seed=2)
+        for _ in range(20):
+            env.step(agent.act(), auto_reset=False)
+        out = [env.contacts(w) for w in range(16)], env.dropped(), env.model.voxel_origin.numpy()
+        env.reset()  # a new episode starts both counts anew
+        assert not any(v.any() for v in env.dropped().values())
+        env.close()
+        return out
+
+    full, dropped, origin = run(8)
+    every, none_dropped, _ = run(4096)
+    np.testing.assert_array_equal(none_dropped["contacts"], 0)
+    np.testing.assert_array_equal(none_dropped["voxel_visits"], 0)
+    size = TouchConfig().voxel_size
+    for w in range(16):
+        n = len(every[w]["points"])
+        np.testing.assert_array_equal(full[w]["points"], every[w]["points"][:8])
+        assert dropped["contacts"][w] == max(n - 8, 0)
+        voxels, rejected, seen = set(), 0, set()
+        for p, step, finger in zip(every[w]["points"], every[w]["step"], every[w]["finger"]):
+            if (step, finger) in seen:
+                continue
+            seen.add((step, finger))
+            key = tuple(np.floor((p - origin[w]) / np.float32(size)).astype(int))
+            if key not in voxels and len(voxels) * 4 >= 8 * 3:
+                rejected += 1
+            else:
+                voxels.add(key)
+        assert dropped["voxel_visits"][w] == rejected, w
+    assert (dropped["contacts"] > 0).sum() >= 12 and (dropped["voxel_visits"] > 0).sum() >= 4
+
+
+def test_explore_warns_about_what_it_dropped(capsys):
+    """``explore`` with buffers too small for its steps warns on stderr and records the counts."""
+    from warp_touch.explore import explore
+
+    run = explore(make_primitive("cuboid", (0.08, 0.12, 0.16)), "grid", 30, config=TouchConfig(contact_capacity=16, voxel_capacity=8),
+                  progress=False)
+    err = capsys.readouterr().err
+    assert len(run.points) == 16 and run.meta["dropped"]["contacts"] > 0 and run.meta["dropped"]["voxel_visits"] > 0
+    assert f"warning: {run.meta['dropped']['contacts']} contacts past the contact buffer's capacity of 16" in err
+    assert f"{run.meta['dropped']['voxel_visits']} touches are not in it" in err
 
 
 def test_same_seed_same_run(device):

@@ -27,6 +27,21 @@ def _insert_kernel(
         visits_out[w, i] = memory.voxel_insert(w, voxels, points[w, i], fingers[w, i], origin[w], voxel_size)
 
 
+def _insert(points, fingers, origin, size, capacity, device):
+    """Insert (W, N) points of (W, N) fingers into fresh voxel tables of ``capacity`` slots, in
+    order; returns the tables and the (W, N) visit counts voxel_insert returned."""
+    W, n = fingers.shape
+    voxels = memory.voxel_memory(W, capacity, device)
+    visits = wp.zeros((W, n), dtype=wp.int32, device=device)
+    wp.launch(
+        _insert_kernel, W,
+        [wp.array(points, dtype=wp.vec3, device=device), wp.array(fingers, dtype=wp.int32, device=device),
+         wp.array(origin, dtype=wp.vec3, device=device), size, voxels, visits],
+        device=device,
+    )
+    return voxels, visits
+
+
 def _numpy_voxels(points, size, origin):
     cells = {}
     for p in points:
@@ -59,20 +74,7 @@ def test_voxel_memory_and_observations_match_numpy(device):
     pts = rng.normal(0.0, 0.03, (W, n_points, 3)).round(2) + rng.uniform(-0.004, 0.004, (W, n_points, 3))
     fingers = rng.integers(0, 5, (W, n_points))
     origin = np.full((W, 3), -0.5)
-    voxels = memory.VoxelMemory()
-    voxels.key = wp.full((W, H), -1, dtype=wp.int64, device=device)
-    voxels.sum = wp.zeros((W, H), dtype=wp.vec3, device=device)
-    voxels.count = wp.zeros((W, H), dtype=wp.int32, device=device)
-    voxels.visits = wp.zeros((W, H * 5), dtype=wp.int32, device=device)
-    voxels.slots = wp.zeros((W, H), dtype=wp.int32, device=device)
-    voxels.used = wp.zeros(W, dtype=wp.int32, device=device)
-    visits = wp.zeros((W, n_points), dtype=wp.int32, device=device)
-    wp.launch(
-        _insert_kernel, W,
-        [wp.array(pts, dtype=wp.vec3, device=device), wp.array(fingers, dtype=wp.int32, device=device),
-         wp.array(origin, dtype=wp.vec3, device=device), size, voxels, visits],
-        device=device,
-    )
+    voxels, visits = _insert(pts, fingers, origin, size, H, device)
 
     center = np.zeros((W, 3))
     radius = np.full(W, 0.05)
@@ -116,6 +118,31 @@ def test_voxel_memory_and_observations_match_numpy(device):
         np.testing.assert_allclose(bnd_np[w], expected_b, atol=1e-5)
         rel = Rotation.from_quat(start_q[w]).inv() * Rotation.from_quat(wrist_q[w])
         np.testing.assert_allclose(rot_np[w], AXES @ rel.as_rotvec(), atol=1e-4)
+
+
+def test_full_voxel_table_turns_new_voxels_away_and_counts_them(device):
+    """A table of 16 slots takes 12 voxels: later contacts in a known voxel still count their
+    visits, those in a new voxel return 0 and are counted in ``rejected`` (NumPy replay)."""
+    rng = np.random.default_rng(5)
+    size, capacity, n_points = 0.01, 16, 60
+    pts = rng.integers(-4, 4, (W, n_points, 3)) * size + 0.5 * size  # voxel centres, 512 voxels
+    fingers = rng.integers(0, 5, (W, n_points))
+    origin = np.zeros((W, 3))
+    voxels, visits = _insert(pts, fingers, origin, size, capacity, device)
+    visits_np, rejected = visits.numpy(), voxels.rejected.numpy()
+    for w in range(W):
+        counts, turned_away = {}, 0
+        for i in range(n_points):
+            key = tuple(np.floor(pts[w, i] / size).astype(int))
+            if key not in counts and len(counts) * 4 >= capacity * 3:
+                turned_away += 1
+                assert visits_np[w, i] == 0
+                continue
+            per_finger = counts.setdefault(key, np.zeros(5, dtype=int))
+            per_finger[fingers[w, i]] += 1
+            assert visits_np[w, i] == per_finger[fingers[w, i]]
+        assert voxels.used.numpy()[w] == len(counts) == 12
+        assert rejected[w] == turned_away > 0
 
 
 def test_workspace_planes_bound_the_explorers_half():

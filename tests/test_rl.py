@@ -92,8 +92,10 @@ def test_rewards_match_a_numpy_reference(device, terms):
 
 def test_reward_config_rejects_unknown_variants():
     for bad in ["", "MB", "TX", "tmb"]:
-        with pytest.raises(ValueError):
+        with pytest.raises(InputError, match="reward terms"):
             RewardConfig(terms=bad)
+    with pytest.raises(InputError, match="history and pose_every"):
+        RewardConfig(history=0)
 
 
 def test_pose_feedback_is_paid_every_c_steps():
@@ -144,6 +146,38 @@ def test_vecenv_resets_done_worlds_within_the_step(device):
     assert (env.state.episode.numpy() == episodes + 1).all()
     assert obs["policy"].shape == (4, 38) and torch.isfinite(obs["policy"]).all()
     np.testing.assert_allclose(obs["policy"].cpu().numpy()[:, 6:11], env.state.finger_bend.numpy())
+    env.close()
+
+
+def test_vecenv_logs_what_the_buffers_dropped(device):
+    """``extras["log"]`` holds the mean per world of the contacts dropped so far this episode:
+    with room for 8 contacts, what the touch states fired beyond 8 (counted from them), and 0
+    with the default buffers; the voxel visits turned away are logged beside them."""
+    settings = dict(no_contact_limit=1000, max_rotation=100.0, workspace_margin=1.0)
+    small = TouchEnv([load_object("box")], 4, seed=0, device=device,
+                     config=TouchConfig(contact_capacity=8, voxel_capacity=8, **settings))
+    roomy = TouchEnv([load_object("box")], 4, seed=0, device=device, config=TouchConfig(**settings))
+    vecs = [ExplorerVecEnv(e, "BFTRM", RewardConfig(terms="TB")) for e in (small, roomy)]
+    fired = small.state.touch.numpy().sum(axis=1)  # the reset's touch
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        action = torch.as_tensor(rng.integers(0, 12, 4))
+        logs = [vec.step(action)[3]["log"] for vec in vecs]
+        fired = fired + small.state.touch.numpy().sum(axis=1)
+        assert logs[0]["/dropped/contacts"] == pytest.approx(np.maximum(fired - 8, 0).mean())
+        assert logs[1]["/dropped/contacts"] == 0.0 and logs[1]["/dropped/voxel_visits"] == 0.0
+    assert logs[0]["/dropped/contacts"] > 0 and logs[0]["/dropped/voxel_visits"] >= 0
+    for e in (small, roomy):
+        e.close()
+
+
+def test_observe_rejects_unknown_terms(device):
+    env = TouchEnv([load_object("box")], 2, seed=0, device=device)
+    for bad in ["", "BFX", "bftrm"]:
+        with pytest.raises(InputError, match="observation terms"):
+            observe(env, bad)
+        with pytest.raises(InputError, match="observation terms"):
+            ExplorerVecEnv(env, bad)
     env.close()
 
 
@@ -217,6 +251,7 @@ def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
                        "--rewards", "TMB", "--objects", "box,cylinder", "--demo-steps", "8"]) == 0
     curve = json.loads((out / "curve.json").read_text())
     assert len(curve["reward"]) == 3 and {"/reward/touch", "/reward/curiosity", "/reward/short_memory"} <= set(curve)
+    assert {"/dropped/contacts", "/dropped/voxel_visits"} <= set(curve)
     assert (out / "curve.png").stat().st_size > 0
     ckpt = out / "explorer.pt"
     # the policy explorer acts deterministically: two runs are identical
@@ -237,6 +272,12 @@ def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
         probs = torch.softmax(greedy.actor.mlp(greedy.actor.obs_normalizer(obs["policy"])), dim=1)
     assert torch.equal(greedy.act().long(), probs.argmax(dim=1))
     assert torch.equal(greedy.actor(obs).argmax(dim=1), probs.argmax(dim=1))  # rsl-rl's own deterministic output
+    # a checkpoint whose state terms do not give its actor's width fails as bad input
+    saved = torch.load(ckpt, weights_only=True)
+    saved["infos"]["warp_touch"]["obs_terms"] = "BFTR"
+    torch.save(saved, tmp_path / "narrow.pt")
+    with pytest.raises(InputError, match="takes 38 observations, the env's BFTR terms give 34"):
+        PolicyExplorer(env, tmp_path / "narrow.pt")
     sampled = PolicyExplorer(env, ckpt, seed=5)
     expected = torch.multinomial(probs, 1, generator=torch.Generator().manual_seed(5))[:, 0]
     assert torch.equal(sampled.act().long(), expected)
@@ -283,6 +324,8 @@ def test_train_script_rejects_bad_variants(tmp_path):
         train.main(["--out", str(tmp_path / "x"), "--rewards", "TXB"])
     with pytest.raises(InputError, match="--worlds"):
         train.main(["--out", str(tmp_path / "x"), "--worlds", "0"])
+    with pytest.raises(InputError, match="observation terms 'XYZ'"):
+        train.main(["--out", str(tmp_path / "x"), "--obs", "XYZ"])
     (tmp_path / "file").write_text("")
     with pytest.raises(InputError, match="is a file"):
         train.main(["--out", str(tmp_path / "file"), "--iterations", "1"])
