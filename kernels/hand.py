@@ -101,17 +101,12 @@ def proxy_link_transform(chains: FingerChains, X_wrist: wp.transform, finger: in
 @wp.kernel
 def _proxy_world_kernel(
     # model
-    chains: FingerChains,
-    proxy_pos: wp.array(dtype=wp.vec3),
-    proxy_normal: wp.array(dtype=wp.vec3),
-    proxy_link: wp.array(dtype=wp.int32),
-    proxy_finger: wp.array(dtype=wp.int32),
+    chains: FingerChains, proxy_pos: wp.array(dtype=wp.vec3), proxy_normal: wp.array(dtype=wp.vec3),
+    proxy_link: wp.array(dtype=wp.int32), proxy_finger: wp.array(dtype=wp.int32),
     # data in
-    wrist_in: wp.array(dtype=wp.transform),
-    bend_in: wp.array2d(dtype=float),
+    wrist_in: wp.array(dtype=wp.transform), bend_in: wp.array2d(dtype=float),
     # data out
-    pos_out: wp.array2d(dtype=wp.vec3),
-    normal_out: wp.array2d(dtype=wp.vec3),
+    pos_out: wp.array2d(dtype=wp.vec3), normal_out: wp.array2d(dtype=wp.vec3),
 ):
     """World positions and normals of all proxies of all worlds; one thread per (world, proxy).
 

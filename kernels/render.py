@@ -38,12 +38,9 @@ def _project(to_cam: wp.transform, point: wp.vec3, normal: wp.vec3, intrinsics: 
 @wp.kernel
 def _render_depth_kernel(
     # model
-    points_in: wp.array(dtype=wp.vec3),
-    normals_in: wp.array(dtype=wp.vec3),
-    intrinsics: wp.vec4,
+    points_in: wp.array(dtype=wp.vec3), normals_in: wp.array(dtype=wp.vec3), intrinsics: wp.vec4,
     # data in
-    poses_in: wp.array(dtype=wp.transform),
-    views_in: wp.array(dtype=wp.transform),
+    poses_in: wp.array(dtype=wp.transform), views_in: wp.array(dtype=wp.transform),
     # data out
     depth_out: wp.array4d(dtype=float),
 ):
@@ -68,13 +65,9 @@ def _render_depth_kernel(
 @wp.kernel
 def _depth_owner_kernel(
     # model
-    points_in: wp.array(dtype=wp.vec3),
-    normals_in: wp.array(dtype=wp.vec3),
-    intrinsics: wp.vec4,
+    points_in: wp.array(dtype=wp.vec3), normals_in: wp.array(dtype=wp.vec3), intrinsics: wp.vec4,
     # data in
-    poses_in: wp.array(dtype=wp.transform),
-    views_in: wp.array(dtype=wp.transform),
-    depth_in: wp.array4d(dtype=float),
+    poses_in: wp.array(dtype=wp.transform), views_in: wp.array(dtype=wp.transform), depth_in: wp.array4d(dtype=float),
     # data out
     owner_out: wp.array4d(dtype=wp.int32),
 ):
