@@ -327,11 +327,10 @@ def _checkpoint(path, obs_terms="BFTRM", hidden=(32, 32), saved_hidden=None):
     from tensordict import TensorDict
     from rsl_rl.models import MLPModel
 
-    from warp_touch.observations import DIMS
     from warp_touch.rl import train_config
 
     cfg = {k: v for k, v in train_config(hidden_dims=hidden)["actor"].items() if k != "class_name"}
-    dim = sum(DIMS.get(t, 1) for t in obs_terms)
+    dim = 38  # BFTRM's width, whatever terms the checkpoint claims
     actor = MLPModel(TensorDict({"policy": torch.zeros(1, dim)}, batch_size=[1]), {"actor": ["policy"]}, "actor", 12, **cfg)
     info = {"obs_terms": obs_terms, "actor": train_config(hidden_dims=saved_hidden or hidden)["actor"]}
     torch.save({"actor_state_dict": actor.state_dict(), "infos": {"warp_touch": info}}, path)

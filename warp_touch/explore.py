@@ -110,6 +110,17 @@ def check_object_pose(pose) -> np.ndarray:
     return pose
 
 
+def warn_dropped(dropped: dict[str, int], config: TouchConfig) -> None:
+    """One warning (a line on stderr from the command line) for each nonzero count of
+    ``TouchEnv.dropped`` of a run."""
+    if dropped["contacts"]:
+        warnings.warn(f"{dropped['contacts']} contacts past the contact buffer's capacity of {config.contact_capacity} "
+                      "are not in the run: explore fewer --steps")
+    if dropped["voxel_visits"]:
+        warnings.warn(f"the voxel memory of {config.voxel_capacity} slots filled up and {dropped['voxel_visits']} touches "
+                      "are not in it (the local contact memory M a policy sees): explore fewer --steps")
+
+
 def explore(
     obj: ObjectMesh,
     explorer: str = "grid",
@@ -128,7 +139,9 @@ def explore(
     ``object_pose``: (4, 4) object-to-world, or None for a random rotation about the workspace
     centre (seeded). The env's termination conditions (orientation limit, contact lost for more
     than ``no_contact_limit`` steps), which reset episodes in training, do not stop the run: the
-    steps at which they held are listed in ``meta["terminations"]``. The run's ``free_space``
+    steps at which they held are listed in ``meta["terminations"]``; what the contact buffer or
+    the voxel memory could not keep is counted in ``meta["dropped"]`` (``TouchEnv.dropped``)
+    and warned about on stderr. The run's ``free_space``
     holds where the hand's surface was after each move, open and with the fingers stopped
     (``free_space_points``): the hand's own kinematics, no knowledge of the object.
     ``policy``: the checkpoint of ``explorer="policy"`` (``train/train_explorer.py``).
@@ -159,6 +172,8 @@ def explore(
             if on_step is not None:
                 on_step(step)
         contacts = env.contacts(0)
+        dropped = {k: int(v[0]) for k, v in env.dropped().items()}
+        warn_dropped(dropped, config)
         meta = {
             "version": __version__,
             "seed": seed,
@@ -167,6 +182,7 @@ def explore(
             "object": obj.name,
             "steps": steps,
             "terminations": terminations,
+            "dropped": dropped,
             "config": dataclasses.asdict(config),
         }
         return RunData(
