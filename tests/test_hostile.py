@@ -416,6 +416,43 @@ def test_bench_sim_says_what_it_measured(capsys, monkeypatch):
     assert "--ycb-dir" in captured.err
 
 
+def test_bench_sim_bounds_its_worlds_before_any_work(capsys, monkeypatch):
+    from warp_touch import bench_sim
+
+    monkeypatch.setattr(bench_sim, "TouchEnv", lambda *a, **k: pytest.fail("an env was built"))
+    assert main(["bench", "sim", "--worlds", f"1,{bench_sim.MAX_WORLDS + 1}"]) == 2
+    _one_line_error(capsys, f"{bench_sim.MAX_WORLDS:,}")
+
+
+def test_bench_sim_refuses_worlds_whose_state_does_not_fit(capsys, monkeypatch):
+    from warp_touch import bench_sim
+    from warp_touch.env import TouchEnv
+
+    one, four = (TouchEnv([load_object("box")], n, seed=0) for n in (1, 4))
+    per_world = bench_sim._state_bytes(one)
+    assert bench_sim._state_bytes(four) == 4 * per_world  # the state grows by whole worlds: the estimate is exact for it
+    one.close(), four.close()
+    monkeypatch.setattr(bench_sim, "available_memory", lambda device: int(3.5 * per_world))
+    assert bench_sim.check_memory(3) == 3 * per_world
+    monkeypatch.setattr(bench_sim, "bench_one", lambda *a, **k: pytest.fail("a configuration ran"))
+    assert main(["bench", "sim", "--worlds", "1,4", "--steps", "1"]) == 2
+    _one_line_error(capsys, "--worlds 4 needs")
+
+
+def test_available_memory_reads_meminfo_or_sysconf(monkeypatch):
+    from warp_touch import bench_sim
+
+    free_pages = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    assert 0.9 * free_pages <= bench_sim.available_memory("cpu") <= total  # MemAvailable counts free and reclaimable pages
+
+    def no_proc(*args, **kwargs):
+        raise OSError("no /proc")
+
+    monkeypatch.setattr(bench_sim, "open", no_proc, raising=False)
+    assert bench_sim.available_memory("cpu") == pytest.approx(free_pages, rel=0.1)
+
+
 # 12. smaller: one line for a warning and an error, the flag's name, repeated objects
 
 

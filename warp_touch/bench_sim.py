@@ -34,6 +34,8 @@ from warp_touch.explorers import RandomExplorer
 from warp_touch.objects import DEMO_OBJECT, ObjectMesh, load_mesh, load_object
 
 YCB_MESH = "003_cracker_box.obj"
+MAX_WORLDS = 65_536
+"""Most worlds ``bench sim`` runs in one configuration."""
 
 
 def _ycb_dev_dir() -> Path | None:
@@ -57,11 +59,47 @@ def _subdivided(mesh: ObjectMesh, triangles: int) -> ObjectMesh:
     return ObjectMesh(f"{mesh.name}_{len(tm.faces)}", tm.vertices, tm.faces, mesh.source, watertight=mesh.watertight)
 
 
-def _state_mb(env: TouchEnv) -> float:
+def _state_bytes(env: TouchEnv) -> int:
+    """Bytes of the env's state arrays (all worlds)."""
     s = env.state
     arrays = [a for a in vars(s).values() if isinstance(a, wp.array)]
     arrays += [a for struct in (s.contacts, s.voxels) for a in vars(struct).values() if isinstance(a, wp.array)]
-    return sum(a.capacity for a in arrays) / 2**20
+    return sum(a.capacity for a in arrays)
+
+
+def _state_mb(env: TouchEnv) -> float:
+    return _state_bytes(env) / 2**20
+
+
+def available_memory(device) -> int:
+    """Bytes free for new arrays on ``device``: a CUDA device's free memory, else the host's
+    ``MemAvailable`` from /proc/meminfo (free physical pages from ``os.sysconf`` where there is none)."""
+    device = wp.get_device(device)
+    if device.is_cuda:
+        return int(device.free_memory)
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def check_memory(worlds: int, device=None) -> int:
+    """Refuse (InputError) ``worlds`` worlds whose state would not fit in the memory available;
+    return the estimate in bytes: the state of a one-world env, measured, times ``worlds``."""
+    env = TouchEnv([load_object(DEMO_OBJECT)], 1, device=device)
+    try:
+        per_world = _state_bytes(env)
+    finally:
+        env.close()
+    need, free = per_world * worlds, available_memory(device)
+    if need > free:
+        raise InputError(f"--worlds {worlds:,} needs about {need / 2**30:.1f} GiB of state ({per_world / 2**20:.2f} MiB a world) "
+                         f"but {free / 2**30:.1f} GiB is available: pass fewer worlds")
+    return need
 
 
 def bench_one(obj: ObjectMesh, worlds: int, steps: int, device=None, seed: int = 0, exact: bool = True) -> dict:
@@ -97,9 +135,12 @@ def run(args) -> int:
         raise InputError(f"--worlds {args.worlds!r} must be comma-separated integers") from None
     if not worlds or min(worlds) < 1 or args.steps < 1:
         raise InputError("--worlds must be positive integers and --steps at least 1")
-    objects = [load_object(DEMO_OBJECT)]
+    if max(worlds) > MAX_WORLDS:
+        raise InputError(f"--worlds {max(worlds):,} is more than the {MAX_WORLDS:,} worlds bench sim runs: pass fewer worlds")
     if args.ycb_dir is not None and not (Path(args.ycb_dir) / YCB_MESH).is_file():
         raise InputError(f"--ycb-dir {args.ycb_dir} holds no {YCB_MESH}; pass the folder of the YCB development meshes")
+    check_memory(max(worlds), args.device)
+    objects = [load_object(DEMO_OBJECT)]
     ycb = Path(args.ycb_dir) if args.ycb_dir is not None else _ycb_dev_dir()
     if ycb is None:
         print(f"bench sim: no {YCB_MESH} found (pass --ycb-dir DIR); only the primitive is measured", file=sys.stderr)
