@@ -473,3 +473,44 @@ def test_the_contact_offset_error_names_the_flag(tmp_path, capsys):
 def test_a_repeated_object_is_refused(capsys):
     assert main(["evaluate", "--object", "box", "--object", "cube", "--object", "box", "--trials", "1"]) == 2
     _one_line_error(capsys, "given twice")
+
+
+# 12. API misuse raises the project's InputError (a ValueError, so callers catching ValueError keep working)
+
+
+def test_api_misuse_raises_input_error():
+    from warp_touch.env import TouchEnv
+    from warp_touch.metrics import add_s, transform_points
+    from warp_touch.observations import observe
+    from warp_touch.rewards import RewardConfig
+    from warp_touch.sdf import ObjectSDF
+    from warp_touch.transforms import parse_pose
+
+    assert issubclass(InputError, ValueError)
+    box = load_object("box")
+    for worlds in (0, 2.5, "2", True):
+        with pytest.raises(InputError, match="num_worlds"):
+            TouchEnv([box], worlds)
+    env = TouchEnv([box], 2, seed=0)
+    try:
+        env.reset()
+        assert env.contacts(np.int64(1))["points"].shape[1:] == (3,)  # the last world, as a NumPy integer, is valid
+        for world in (2, -1, 1.0, None):
+            with pytest.raises(InputError, match=r"\[0, 2\)"):
+                env.contacts(world)
+        with pytest.raises(InputError, match="observation terms"):
+            observe(env, "BQ")
+    finally:
+        env.close()
+    with pytest.raises(InputError, match="7 numbers"):
+        parse_pose("1 2 3")
+    with pytest.raises(InputError, match="reward terms"):
+        RewardConfig(terms="MB")
+    with pytest.raises(InputError, match="at least one mesh"):
+        ObjectSDF.build([])
+    points = np.zeros((5, 3))
+    for pose, pts in ((np.eye(3), points), (np.eye(4), points[:, :2]), (np.eye(4)[:3], points)):
+        with pytest.raises(InputError, match="4x4 pose"):
+            transform_points(pose, pts)
+    with pytest.raises(InputError, match="4x4 pose"):
+        add_s(np.eye(4), np.eye(3), points)

@@ -323,8 +323,8 @@ class TouchEnv:
         hand: HandModel | None = None,
         object_index=None,
     ):
-        if num_worlds < 1:
-            raise InputError(f"num_worlds must be at least 1, got {num_worlds}")
+        if not isinstance(num_worlds, (int, np.integer)) or isinstance(num_worlds, bool) or num_worlds < 1:
+            raise InputError(f"num_worlds must be an integer of at least 1, got {num_worlds!r}")
         if not objects:
             raise InputError("no objects given: pass at least one object mesh")
         self.device = wp.get_device(device)
@@ -533,6 +533,8 @@ class TouchEnv:
 
     def contacts(self, world: int) -> dict[str, np.ndarray]:
         """The contacts of world ``world`` so far this episode (NumPy copies)."""
+        if not isinstance(world, (int, np.integer)) or isinstance(world, bool) or not 0 <= world < self.num_worlds:
+            raise InputError(f"world {world!r} is not a world index: pass an integer in [0, {self.num_worlds})")
         c = self.state.contacts
         n = int(c.count.numpy()[world])
         return {

@@ -74,8 +74,10 @@ def sample_model_points(vertices, faces, n: int = MODEL_POINTS, seed: int = 0) -
 
 def transform_points(pose, points) -> np.ndarray:
     """Apply a 4x4 pose to (N, 3) points; returns (N, 3) float64."""
-    pose = np.asarray(pose, dtype=np.float64)
-    return np.asarray(points, dtype=np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    pose, points = np.asarray(pose, dtype=np.float64), np.asarray(points, dtype=np.float64)
+    if pose.shape != (4, 4) or points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"pose {pose.shape} and points {points.shape}: pass a 4x4 pose and (N, 3) points")
+    return points @ pose[:3, :3].T + pose[:3, 3]
 
 
 def add(pose_est, pose_gt, model_points) -> float:

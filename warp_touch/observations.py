@@ -13,6 +13,7 @@ import torch
 import warp as wp
 
 from warp_touch.env import NUM_ACTIONS, TouchEnv
+from warp_touch.errors import InputError
 
 
 def finger_angles(env: TouchEnv) -> torch.Tensor:
@@ -62,5 +63,5 @@ def observe(env: TouchEnv, terms: str = "BFTRM") -> torch.Tensor:
     """The concatenated observation (W, sum of term dims), terms in the order given."""
     unknown = set(terms) - set(TERMS)
     if unknown or not terms:
-        raise ValueError(f"observation terms {terms!r}: use letters of {''.join(TERMS)}")
+        raise InputError(f"observation terms {terms!r}: use letters of {''.join(TERMS)}")
     return torch.cat([TERMS[t](env) for t in terms], dim=1)

@@ -59,9 +59,9 @@ class RewardConfig:
 
     def __post_init__(self):
         if not self.terms or "T" not in self.terms or set(self.terms) - set(TERMS):
-            raise ValueError(f"reward terms {self.terms!r}: use T and any of M, B, P (e.g. TMBP, TMB, TB, TM)")
+            raise InputError(f"reward terms {self.terms!r}: use T and any of M, B, P (e.g. TMBP, TMB, TB, TM)")
         if self.history < 1 or self.pose_every < 1:
-            raise ValueError("history and pose_every must be at least 1")
+            raise InputError("history and pose_every must be at least 1")
 
 
 def touch(env: TouchEnv) -> torch.Tensor:

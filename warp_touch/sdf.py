@@ -28,6 +28,7 @@ import warp as wp
 from warp_touch.cache import CACHE_ENV, READ_ERRORS, cache_root, write_npz_atomic
 from warp_touch.kernels import sdf as sdf_kernels
 from warp_touch.objects import ObjectMesh
+from warp_touch.errors import InputError
 
 DEFAULT_SPACING = 0.002
 DEFAULT_PADDING = 0.03
@@ -181,7 +182,7 @@ class ObjectSDF:
         sizes = [g.values.size for g in grids]
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         if sum(sizes) >= 2**31:
-            raise ValueError(f"{sum(sizes)} grid nodes in all: more than int32 offsets hold; use a coarser spacing")
+            raise InputError(f"{sum(sizes)} grid nodes in all: more than int32 offsets hold; use a coarser spacing")
         d = self.device
         self.mesh_id = wp.array([m.id for m in wp_meshes], dtype=wp.uint64, device=d)
         self.grid = wp.array(np.concatenate([g.values.reshape(-1) for g in grids]), dtype=wp.float32, device=d)
@@ -216,9 +217,9 @@ class ObjectSDF:
     ) -> ObjectSDF:
         """Bake (or read cached) grids for ``meshes`` and pack them; ``band`` in metres."""
         if not meshes:
-            raise ValueError("ObjectSDF.build needs at least one mesh")
+            raise InputError("ObjectSDF.build needs at least one mesh")
         if not 0.0 <= band < padding:
-            raise ValueError(f"band ({band} m) must be in [0, padding = {padding} m)")
+            raise InputError(f"band ({band} m) must be in [0, padding = {padding} m)")
         wp_meshes = [make_wp_mesh(m, device) for m in meshes]
         grids = [bake_grid(m, spacing, padding, device, cache, wm) for m, wm in zip(meshes, wp_meshes)]
         return cls(meshes, wp_meshes, grids, band, device)
@@ -236,7 +237,7 @@ class ObjectSDF:
         points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
         index = np.broadcast_to(np.asarray(object_index, dtype=np.int32), (points.shape[0],))
         if index.size and (index.min() < 0 or index.max() >= self.num_objects):
-            raise ValueError(f"object indices must lie in [0, {self.num_objects})")
+            raise InputError(f"object indices must lie in [0, {self.num_objects})")
         return (
             wp.array(np.ascontiguousarray(index), dtype=wp.int32, device=self.device),
             wp.array(points, dtype=wp.vec3, device=self.device),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from warp_touch.errors import InputError
 
 
 def transform_to_matrix(x) -> np.ndarray:
@@ -33,13 +34,13 @@ def parse_pose(text: str) -> np.ndarray:
     try:
         values = np.array([float(v) for v in text.replace(",", " ").split()])
     except ValueError:
-        raise ValueError(f'pose "{text}" is not 7 numbers "x y z qx qy qz qw"') from None
+        raise InputError(f'pose "{text}" is not 7 numbers "x y z qx qy qz qw"') from None
     if values.shape != (7,):
-        raise ValueError(f'pose "{text}" must have 7 numbers "x y z qx qy qz qw", got {values.size}')
+        raise InputError(f'pose "{text}" must have 7 numbers "x y z qx qy qz qw", got {values.size}')
     if not np.isfinite(values).all():
-        raise ValueError(f'pose "{text}" holds NaN or infinite values')
+        raise InputError(f'pose "{text}" holds NaN or infinite values')
     norm = np.linalg.norm(values[3:])
     if norm < 1e-6:
-        raise ValueError(f'pose "{text}": the quaternion (qx qy qz qw) is zero')
+        raise InputError(f'pose "{text}": the quaternion (qx qy qz qw) is zero')
     values[3:] /= norm
     return transform_to_matrix(values)
