@@ -484,6 +484,7 @@ def test_api_misuse_raises_input_error():
     from warp_touch.observations import observe
     from warp_touch.rewards import RewardConfig
     from warp_touch.sdf import ObjectSDF
+    from warp_touch.shapes import random_shape
     from warp_touch.transforms import parse_pose
 
     assert issubclass(InputError, ValueError)
@@ -514,3 +515,46 @@ def test_api_misuse_raises_input_error():
             transform_points(pose, pts)
     with pytest.raises(InputError, match="4x4 pose"):
         add_s(np.eye(4), np.eye(3), points)
+    with pytest.raises(InputError, match="default_rng"):
+        random_shape(3)
+
+
+# 10. a large cloud is downsampled, with a warning
+
+
+def test_downsample_cloud_keeps_input_contacts_with_their_normals():
+    from warp_touch.pose.fit import downsample_cloud
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.05, 0.05, (3000, 3))
+    normals = rng.normal(size=(3000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    with pytest.warns(UserWarning, match=r"3,000 contacts were voxel-downsampled .* to (\d+) \(at most 500\)") as record:
+        kept, kept_normals = downsample_cloud(points, normals, max_points=500, seed=1)
+    assert 0 < len(kept) <= 500 and f"to {len(kept):,} " in str(record[0].message)
+    rows = {tuple(p): i for i, p in enumerate(points)}
+    index = np.array([rows[tuple(p)] for p in kept])  # every kept point is an input contact ...
+    assert np.array_equal(kept_normals, normals[index]) and np.all(np.diff(index) > 0)  # ... with its normal, in order
+    with pytest.warns(UserWarning):
+        again = downsample_cloud(points, normals, max_points=500, seed=1)[0]
+    assert np.array_equal(again, kept)  # seeded: the same cloud
+    same = downsample_cloud(points, normals, max_points=3000)
+    assert same[0] is points and same[1] is normals
+
+
+def test_a_200k_point_cloud_is_downsampled_and_still_fits():
+    from scipy.spatial.transform import Rotation
+
+    from warp_touch.metrics import add_s, sample_model_points, sample_surface, transform_points
+    from warp_touch.pose.fit import MAX_CLOUD_POINTS
+    from warp_touch.shapes import random_shape
+
+    shape = random_shape(np.random.default_rng(2), "deformed")  # no symmetry: ADD-S has no sampling floor
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()
+    pose[:3, 3] = [0.1, -0.05, 0.3]
+    points, normals = sample_surface(transform_points(pose, shape.vertices), shape.faces, 200_000, seed=3)
+    with pytest.warns(UserWarning, match=f"200,000 contacts were voxel-downsampled .* \\(at most {MAX_CLOUD_POINTS:,}\\)"):
+        result = estimate(points, normals, shape.vertices, shape.faces, seed=0)
+    assert result.fit.accepted
+    assert add_s(result.pose, pose, sample_model_points(shape.vertices, shape.faces)) < 0.002

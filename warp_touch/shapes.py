@@ -127,6 +127,8 @@ def random_shape(rng: np.random.Generator, family: str | None = None) -> ObjectM
     one connected watertight solid, every extent in ``PRIMITIVE_EXTENT_RANGE`` (a draw that is
     larger is scaled down; one that falls apart or is smaller is drawn again, from the same
     generator, so a seed always gives the same shape). Named ``FAMILY_HASH``."""
+    if not isinstance(rng, np.random.Generator):
+        raise InputError(f"random_shape needs a np.random.Generator, got {type(rng).__name__}: pass np.random.default_rng(seed)")
     if family is None:
         family = SHAPE_FAMILIES[int(rng.integers(len(SHAPE_FAMILIES)))]
     if family not in SHAPE_FAMILIES:

@@ -44,7 +44,7 @@ from scipy.spatial.transform import Rotation
 from warp_touch.errors import InputError
 from warp_touch.io import check_contact_offset
 from warp_touch.kernels import pose_loss, render
-from warp_touch.pose.fit import FitVerdict, check_cloud_extent, fit_verdict
+from warp_touch.pose.fit import FitVerdict, check_cloud_extent, downsample_cloud, fit_verdict
 from warp_touch.pose.reconstruct import reconstruct_surface
 
 MIN_POINTS = 8
@@ -658,6 +658,7 @@ def estimate(
     config = config or PoseConfig()
     device = wp.get_device(device)
     points, normals = validate_cloud(points, normals)
+    points, normals = downsample_cloud(points, normals, seed=seed)
     contact_offset = check_contact_offset(contact_offset)
     model = prepare_model(vertices, faces, config, device)
     check_cloud_extent(points, vertices)

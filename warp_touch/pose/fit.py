@@ -17,6 +17,7 @@ turn that into a verdict:
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +31,9 @@ offset [m]: above the residuals of good estimates (simulated runs: 90 % of conta
 0.4 mm; the noisy synthetic clouds: median 0.6 mm), below the gaps of a wrong model."""
 FIT_FLOOR = 0.9
 """Smallest fraction of fitting contacts of an accepted estimate (calibrated in ``docs/pose.md``)."""
+MAX_CLOUD_POINTS = 20_000
+"""Most contacts ``estimate`` fits; a larger cloud is voxel-downsampled to at most this many
+(``downsample_cloud``), with a warning (docs/hostile.md)."""
 EXTENT_SLACK = 0.01
 """A cloud may be this much wider than the model's bounding-box diagonal [m] (contact offset, noise)."""
 
@@ -63,6 +67,36 @@ def cloud_width(points: np.ndarray) -> float:
     axes, face and body diagonals), within 1 - cos(27 degrees) of the true diameter."""
     proj = np.asarray(points, dtype=np.float64) @ _DIRECTIONS.T
     return float((proj.max(axis=0) - proj.min(axis=0)).max())
+
+
+def downsample_cloud(points: np.ndarray, normals: np.ndarray, max_points: int = MAX_CLOUD_POINTS,
+                     seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``max_points`` of the contacts, one per occupied cell of a cubic voxel grid.
+
+    The cell grows by 1.25 from a quarter of width / sqrt(max_points) (the cloud's width) until at most ``max_points``
+    cells are occupied; each cell keeps one of its contacts (the first of a permutation seeded
+    by ``seed``) with that contact's own normal, so the normals stay unit and consistent.
+    points, normals: (N, 3) float64, metres; returns the kept (M, 3) points and normals in
+    their original order, M <= ``max_points``, with a warning saying how many were kept when
+    any were dropped; a cloud of at most ``max_points`` comes back unchanged.
+    """
+    n = len(points)
+    if n <= max_points:
+        return points, normals
+    lo = points.min(axis=0)
+    cell = max(cloud_width(points), 1e-9) / 4.0 / np.sqrt(max_points)
+    order = np.random.default_rng(seed).permutation(n)
+    while True:
+        keys = np.floor((points[order] - lo) / cell).astype(np.int64)
+        dims = keys.max(axis=0) + 1
+        _, first = np.unique((keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2], return_index=True)
+        if len(first) <= max_points:
+            break
+        cell *= 1.25
+    kept = np.sort(order[first])
+    warnings.warn(f"the cloud's {n:,} contacts were voxel-downsampled ({cell * 1000:.3g} mm cells) to {len(kept):,} "
+                  f"(at most {max_points:,}) for the estimate", stacklevel=3)
+    return points[kept], normals[kept]
 
 
 def check_cloud_extent(points, vertices) -> None:
