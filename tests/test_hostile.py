@@ -415,6 +415,43 @@ def test_bench_sim_says_what_it_measured(capsys, monkeypatch):
     assert "--ycb-dir" in captured.err
 
 
+def test_bench_sim_bounds_its_worlds_before_any_work(capsys, monkeypatch):
+    from warp_touch import bench_sim
+
+    monkeypatch.setattr(bench_sim, "TouchEnv", lambda *a, **k: pytest.fail("an env was built"))
+    assert main(["bench", "sim", "--worlds", f"1,{bench_sim.MAX_WORLDS + 1}"]) == 2
+    _one_line_error(capsys, f"{bench_sim.MAX_WORLDS:,}")
+
+
+def test_bench_sim_refuses_worlds_whose_state_does_not_fit(capsys, monkeypatch):
+    from warp_touch import bench_sim
+    from warp_touch.env import TouchEnv
+
+    one, four = (TouchEnv([load_object("box")], n, seed=0) for n in (1, 4))
+    per_world = bench_sim._state_bytes(one)
+    assert bench_sim._state_bytes(four) == 4 * per_world  # the state grows by whole worlds: the estimate is exact for it
+    one.close(), four.close()
+    monkeypatch.setattr(bench_sim, "available_memory", lambda device: int(3.5 * per_world))
+    assert bench_sim.check_memory(3) == 3 * per_world
+    monkeypatch.setattr(bench_sim, "bench_one", lambda *a, **k: pytest.fail("a configuration ran"))
+    assert main(["bench", "sim", "--worlds", "1,4", "--steps", "1"]) == 2
+    _one_line_error(capsys, "--worlds 4 needs")
+
+
+def test_available_memory_reads_meminfo_or_sysconf(monkeypatch):
+    from warp_touch import bench_sim
+
+    free_pages = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    assert 0.9 * free_pages <= bench_sim.available_memory("cpu") <= total  # MemAvailable counts free and reclaimable pages
+
+    def no_proc(*args, **kwargs):
+        raise OSError("no /proc")
+
+    monkeypatch.setattr(bench_sim, "open", no_proc, raising=False)
+    assert bench_sim.available_memory("cpu") == pytest.approx(free_pages, rel=0.1)
+
+
 # 12. smaller: one line for a warning and an error, the flag's name, repeated objects
 
 
@@ -435,3 +472,88 @@ def test_the_contact_offset_error_names_the_flag(tmp_path, capsys):
 def test_a_repeated_object_is_refused(capsys):
     assert main(["evaluate", "--object", "box", "--object", "cube", "--object", "box", "--trials", "1"]) == 2
     _one_line_error(capsys, "given twice")
+
+
+# 12. API misuse raises the project's InputError (a ValueError, so callers catching ValueError keep working)
+
+
+def test_api_misuse_raises_input_error():
+    from warp_touch.env import TouchEnv
+    from warp_touch.metrics import add_s, transform_points
+    from warp_touch.observations import observe
+    from warp_touch.rewards import RewardConfig
+    from warp_touch.sdf import ObjectSDF
+    from warp_touch.shapes import random_shape
+    from warp_touch.transforms import parse_pose
+
+    assert issubclass(InputError, ValueError)
+    box = load_object("box")
+    for worlds in (0, 2.5, "2", True):
+        with pytest.raises(InputError, match="num_worlds"):
+            TouchEnv([box], worlds)
+    env = TouchEnv([box], 2, seed=0)
+    try:
+        env.reset()
+        assert env.contacts(np.int64(1))["points"].shape[1:] == (3,)  # the last world, as a NumPy integer, is valid
+        for world in (2, -1, 1.0, None):
+            with pytest.raises(InputError, match=r"\[0, 2\)"):
+                env.contacts(world)
+        with pytest.raises(InputError, match="observation terms"):
+            observe(env, "BQ")
+    finally:
+        env.close()
+    with pytest.raises(InputError, match="7 numbers"):
+        parse_pose("1 2 3")
+    with pytest.raises(InputError, match="reward terms"):
+        RewardConfig(terms="MB")
+    with pytest.raises(InputError, match="at least one mesh"):
+        ObjectSDF.build([])
+    points = np.zeros((5, 3))
+    for pose, pts in ((np.eye(3), points), (np.eye(4), points[:, :2]), (np.eye(4)[:3], points)):
+        with pytest.raises(InputError, match="4x4 pose"):
+            transform_points(pose, pts)
+    with pytest.raises(InputError, match="4x4 pose"):
+        add_s(np.eye(4), np.eye(3), points)
+    with pytest.raises(InputError, match="default_rng"):
+        random_shape(3)
+
+
+# 10. a large cloud is downsampled, with a warning
+
+
+def test_downsample_cloud_keeps_input_contacts_with_their_normals():
+    from warp_touch.pose.fit import downsample_cloud
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.05, 0.05, (3000, 3))
+    normals = rng.normal(size=(3000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    with pytest.warns(UserWarning, match=r"3,000 contacts were voxel-downsampled .* to (\d+) \(at most 500\)") as record:
+        kept, kept_normals = downsample_cloud(points, normals, max_points=500, seed=1)
+    assert 0 < len(kept) <= 500 and f"to {len(kept):,} " in str(record[0].message)
+    rows = {tuple(p): i for i, p in enumerate(points)}
+    index = np.array([rows[tuple(p)] for p in kept])  # every kept point is an input contact ...
+    assert np.array_equal(kept_normals, normals[index]) and np.all(np.diff(index) > 0)  # ... with its normal, in order
+    with pytest.warns(UserWarning):
+        again = downsample_cloud(points, normals, max_points=500, seed=1)[0]
+    assert np.array_equal(again, kept)  # seeded: the same cloud
+    same = downsample_cloud(points, normals, max_points=3000)
+    assert same[0] is points and same[1] is normals
+
+
+def test_a_200k_point_cloud_is_downsampled_and_still_fits():
+    from scipy.spatial.transform import Rotation
+
+    from warp_touch.metrics import add_s, sample_model_points, sample_surface, transform_points
+    from warp_touch.pose.fit import MAX_CLOUD_POINTS
+    from warp_touch.shapes import random_shape
+
+    shape = random_shape(np.random.default_rng(2), "deformed")  # no symmetry: ADD-S has no sampling floor
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()
+    pose[:3, 3] = [0.1, -0.05, 0.3]
+    points, normals = sample_surface(transform_points(pose, shape.vertices), shape.faces, 200_000, seed=3)
+    with pytest.warns(UserWarning, match=f"200,000 contacts were voxel-downsampled .* \\(at most {MAX_CLOUD_POINTS:,}\\)"):
+        result = estimate(points, normals, shape.vertices, shape.faces, seed=0)
+    assert result.fit.accepted
+    assert add_s(result.pose, pose, sample_model_points(shape.vertices, shape.faces)) < 0.002
