@@ -32,11 +32,11 @@ MAX_STEPS = 1_000_000
 """Most steps of one run (its wrist poses take 28 bytes a step; the free-space record is bounded)."""
 
 
-def _hand_points(env: TouchEnv, wrist: np.ndarray) -> np.ndarray:
-    """(2P, 3) world positions of the hand's proxies in world 0 at wrist pose ``wrist`` (7,),
-    with the fingers open and at their stops of the last step."""
-    bends = np.stack([env.model.hand.finger_s_min.numpy(), env.state.finger_bend.numpy()[0]])
-    points, _ = env.model.hand.proxy_points_world(np.tile(wrist[:3], (2, 1)), np.tile(wrist[3:], (2, 1)), bends)
+def hand_surface_points(hand: HandModel, wrist: np.ndarray, bend: np.ndarray) -> np.ndarray:
+    """(2P, 3) world positions of the hand's proxies at wrist pose ``wrist`` (7,), x y z qx qy
+    qz qw, with the fingers open and at the bends ``bend`` (5,) [rad] (their stops of a step)."""
+    bends = np.stack([hand.finger_s_min.numpy(), np.asarray(bend, dtype=np.float32)])
+    points, _ = hand.proxy_points_world(np.tile(wrist[:3], (2, 1)), np.tile(wrist[3:], (2, 1)), bends)
     return points.reshape(-1, 3)
 
 
@@ -160,15 +160,18 @@ def explore(
         env.reset()
         agent = make_explorer(explorer, env, seed=seed, policy=policy)
         wrists = np.empty((steps + 1, 7), dtype=np.float32)
+        bends = np.empty((steps + 1, 5), dtype=np.float32)
         wrists[0] = env.state.wrist.numpy()[0]
+        bends[0] = env.state.finger_bend.numpy()[0]
         free = FreeSpaceRecord()
-        free.add(_hand_points(env, wrists[0]))
+        free.add(hand_surface_points(env.model.hand, wrists[0], bends[0]))
         terminations = []
         for step in tqdm(range(1, steps + 1), desc=f"explore {obj.name}", unit="step", disable=not progress):
             if env.step(agent.act(), auto_reset=False).numpy()[0]:
                 terminations.append(step)
             wrists[step] = env.state.wrist.numpy()[0]
-            free.add(_hand_points(env, wrists[step]))
+            bends[step] = env.state.finger_bend.numpy()[0]
+            free.add(hand_surface_points(env.model.hand, wrists[step], bends[step]))
             if on_step is not None:
                 on_step(step)
         contacts = env.contacts(0)
@@ -198,6 +201,7 @@ def explore(
             free_space=free.select(contacts["points"]),
             contact_offset=config.contact_offset,
             meta=meta,
+            finger_bends=bends,
         )
     finally:
         env.close()

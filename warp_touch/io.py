@@ -10,7 +10,10 @@ The ``.npz`` exploration run (every key, dtype, shape and unit: docs/formats.md)
   ``free_space`` (M, 3) float32 (world points known to lie outside the object; an extension
   used by synthetic clouds), ``contact_offset`` () float32 (how far, in metres, the object's
   surface lies in front of each contact along its normal: the touch sensor's sensing distance;
-  0 when absent; an extension written by ``warp-touch explore``)
+  0 when absent; an extension written by ``warp-touch explore``), ``finger_bends`` (S, 5)
+  float32 (the explorer's finger bends s [rad] per step, beside ``wrist_poses``: the fingers'
+  stops after each step's closing, open at step 0; ``HandModel.finger_joints`` turns them into
+  joint angles; a replay needs them to pose the fingers)
 - ``meta`` str, JSON (version, seed, explorer, object, config)
 
 Every write goes to a temporary file in the target's folder and is renamed over the target only
@@ -58,6 +61,8 @@ class RunData:
         contact_offset: distance [m] from each contact, along its normal, to the object's
             surface it sensed (the simulated FSRs fire ``contact_tol`` in front of the surface).
         meta: JSON-serialisable dict.
+        finger_bends: (S, 5) float32 finger bends s [rad] per step (rows of ``wrist_poses``),
+            thumb .. little, or None (files written before it was recorded).
     """
 
     points: np.ndarray
@@ -72,6 +77,7 @@ class RunData:
     free_space: np.ndarray | None = None
     contact_offset: float = 0.0
     meta: dict = field(default_factory=dict)
+    finger_bends: np.ndarray | None = None
 
 
 @dataclass
@@ -276,8 +282,10 @@ def _validated(run: RunData) -> RunData:
         raise InputError(f"'mesh' must be a path string, not {type(run.mesh).__name__}")
     if not isinstance(run.meta, dict):
         raise InputError(f"'meta' must be a dict (stored as JSON), not {type(run.meta).__name__}")
+    bends = None if run.finger_bends is None else _array("finger_bends", run.finger_bends, np.float32, (len(wrist), 5))
     return RunData(points, normals, step, finger, region, wrist, origin, pose,
-                   None if run.mesh is None else str(run.mesh), free, check_contact_offset(run.contact_offset), dict(run.meta))
+                   None if run.mesh is None else str(run.mesh), free, check_contact_offset(run.contact_offset), dict(run.meta),
+                   finger_bends=bends)
 
 
 def write_run(path, run: RunData) -> Path:
@@ -294,7 +302,7 @@ def run_writer(run: RunData) -> Callable[[Path], None]:
     except TypeError as e:
         raise InputError(f"'meta' is not JSON-serialisable ({e}); store only plain numbers, strings, lists and dicts") from None
     arrays = {k: getattr(run, k) for k in REQUIRED_RUN_KEYS}
-    for k in ("viewpoint_origin", "object_pose", "free_space"):
+    for k in ("viewpoint_origin", "object_pose", "free_space", "finger_bends"):
         if getattr(run, k) is not None:
             arrays[k] = getattr(run, k)
     if run.mesh is not None:
@@ -367,7 +375,8 @@ def read_run(path) -> RunData:
     run = RunData(**{k: data[k] for k in REQUIRED_RUN_KEYS},
                   viewpoint_origin=data.get("viewpoint_origin"), object_pose=data.get("object_pose"),
                   mesh=_string(data, "mesh"), free_space=data.get("free_space"),
-                  contact_offset=data.get("contact_offset", 0.0), meta=_meta(data, path))
+                  contact_offset=data.get("contact_offset", 0.0), meta=_meta(data, path),
+                  finger_bends=data.get("finger_bends"))
     return _validated(run)
 
 

@@ -1,0 +1,84 @@
+"""The hand's links as triangle meshes and their world poses over a run, for pictures and recordings.
+
+The meshes are the links' collision geometry in the hand's URDF (the built-in description's
+boxes, or the meshes of a URDF passed to ``HandModel.build``), in each link's frame; the poses
+come from the touch kernels' kinematics (``kernels.hand``) at the run's wrist poses and finger
+bends. Units metres; poses x y z qx qy qz qw (Warp's quaternion order).
+"""
+
+from __future__ import annotations
+
+import newton
+import numpy as np
+import trimesh
+import warp as wp
+
+from warp_touch.errors import InputError
+from warp_touch.hand import URDF_FINGERS, HandModel, _collision_shapes, _label
+from warp_touch.kernels import hand as hand_kernels
+from warp_touch.metrics import transform_points
+from warp_touch.transforms import transform_to_matrix
+
+LINK_NAMES = ("base",) + tuple(f"{name}_L{k}" for name in URDF_FINGERS for k in (1, 2))
+"""The 11 links drawn: the palm (the wrist frame) and each finger's two links, thumb first."""
+
+
+def _shape_mesh(shape) -> trimesh.Trimesh:
+    """One collision shape ``(GeoType, scale, rotation, translation, source)`` as a triangle mesh
+    in its body's frame (Newton's conventions: half extents; capsule and cylinder along z)."""
+    geo, scale, rot, t, source = shape
+    if geo == newton.GeoType.BOX:
+        mesh = trimesh.creation.box(extents=2.0 * scale)
+    elif geo == newton.GeoType.SPHERE:
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=scale[0])
+    elif geo == newton.GeoType.CYLINDER:
+        mesh = trimesh.creation.cylinder(radius=scale[0], height=2.0 * scale[1], sections=16)
+    elif geo == newton.GeoType.CAPSULE:
+        mesh = trimesh.creation.capsule(height=2.0 * scale[1], radius=scale[0], count=(8, 8))
+    elif geo == newton.GeoType.MESH:
+        mesh = trimesh.Trimesh(np.asarray(source.vertices) * scale, np.asarray(source.indices).reshape(-1, 3), process=False)
+    else:
+        raise InputError(f"hand collision shape type {geo} cannot be drawn: use boxes, spheres, cylinders, capsules or meshes")
+    transform = np.eye(4)
+    transform[:3, :3], transform[:3, 3] = rot, t
+    return mesh.apply_transform(transform)
+
+
+def link_meshes(hand: HandModel) -> dict[str, trimesh.Trimesh]:
+    """{link name: its collision geometry as one triangle mesh in the link's frame [m]} for the
+    ``LINK_NAMES`` links of ``hand``'s URDF."""
+    builder = newton.ModelBuilder()
+    builder.add_urdf(str(hand.urdf_path), floating=False)
+    names = [_label(name) for name in builder.body_label]
+    shapes = _collision_shapes(builder)
+    meshes = {}
+    for body, body_shapes in shapes.items():
+        if names[body] in LINK_NAMES:
+            meshes[names[body]] = trimesh.util.concatenate([_shape_mesh(s) for s in body_shapes])
+    missing = [name for name in LINK_NAMES if name not in meshes]
+    if missing:
+        raise InputError(f"hand URDF {hand.urdf_path} has no collision geometry on {', '.join(missing)}; "
+                         "pass an Ability Hand URDF with collision shapes on every link")
+    return meshes
+
+
+def link_poses(hand: HandModel, wrist_poses: np.ndarray, finger_bends: np.ndarray) -> dict[str, np.ndarray]:
+    """{link name: (S, 7) float64 world poses x y z qx qy qz qw} of the ``LINK_NAMES`` links at
+    S wrist poses (S, 7) (x y z qx qy qz qw) and finger bends (S, 5) [rad], from the touch
+    kernels' kinematics (``kernels.hand.link_transforms_world``)."""
+    wrist_poses = np.asarray(wrist_poses, dtype=np.float32).reshape(-1, 7)
+    finger_bends = np.asarray(finger_bends, dtype=np.float32).reshape(-1, 5)
+    if len(wrist_poses) != len(finger_bends):
+        raise InputError(f"{len(wrist_poses)} wrist poses but {len(finger_bends)} finger bends: pass one of each per step")
+    wrist_poses = wrist_poses.copy()
+    wrist_poses[:, 3:] /= np.linalg.norm(wrist_poses[:, 3:], axis=1, keepdims=True)
+    links = wp.empty((len(wrist_poses), len(LINK_NAMES)), dtype=wp.transform, device=hand.device)
+    hand_kernels.link_transforms_world(hand, wp.array(wrist_poses, dtype=wp.transform, device=hand.device),
+                                       wp.array(finger_bends, dtype=float, device=hand.device), links)
+    links = links.numpy().astype(np.float64)
+    return {name: links[:, k] for k, name in enumerate(LINK_NAMES)}
+
+
+def posed_link_vertices(meshes: dict[str, trimesh.Trimesh], poses: dict[str, np.ndarray], step: int) -> dict[str, np.ndarray]:
+    """{link name: (V, 3) world vertices [m] of its mesh at row ``step`` of ``poses``}."""
+    return {name: transform_points(transform_to_matrix(poses[name][step]), mesh.vertices) for name, mesh in meshes.items()}
