@@ -74,8 +74,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hand-urdf", metavar="PATH", help="load an Ability Hand URDF instead of the built-in description")
     p.add_argument("--out", required=True, metavar="RUN.npz")
     p.add_argument("--plot", metavar="RUN.png")
+    p.add_argument("--rrd", metavar="RUN.rrd", help="also write a Rerun recording of the run (needs the viewer extra)")
     _add_device_arg(p)
     p.set_defaults(target="warp_touch.explore:run")
+
+    p = sub.add_parser("view", help="write a Rerun recording of a run file (hand, contacts, poses over steps)")
+    p.add_argument("run", metavar="RUN", help="run file (.npz) written by `warp-touch explore`")
+    p.add_argument("--mesh", metavar="PATH", help="the object's model mesh (default: the run file's mesh)")
+    p.add_argument("--scale", type=float, default=1.0, help="multiply mesh coordinates by S")
+    p.add_argument("--estimate", metavar="POSE.json", help="draw the model at this pose (from `estimate-pose --out`)")
+    p.add_argument("--estimate-every", type=int_at_least(0), default=0, metavar="K",
+                   help="re-estimate the pose every K steps and record pose, score and ADD-S (0: one estimate of the whole run)")
+    p.add_argument("--seed", type=int_at_least(0), default=0)
+    p.add_argument("--out", metavar="RUN.rrd", help="recording to write (default: RUN with the suffix .rrd)")
+    p.add_argument("--spawn", action="store_true", help="open the recording in the Rerun viewer")
+    _add_device_arg(p)
+    p.set_defaults(target="warp_touch.viewer:run")
 
     p = sub.add_parser("estimate-pose", help="estimate an object's pose from a saved contact cloud")
     p.add_argument("run", metavar="RUN", help="run file (.npz) or point cloud with normals (.ply)")
@@ -100,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--rrd", metavar="RUNS.rrd", help="also write a Rerun recording of every trial (needs the viewer extra)")
     _add_device_arg(p)
     p.set_defaults(target="warp_touch.evaluate:run")
 

@@ -62,9 +62,15 @@ def check_distinct(objects: list[ObjectMesh]) -> None:
 
 
 def run(args) -> int:
+    if args.rrd:
+        from warp_touch.viewer import check_rrd_output, import_rerun
+
+        import_rerun()
+        check_rrd_output(args.rrd, "--rrd", inputs=args.mesh or [])
     objects = objects_from_args(args)
     check_distinct(objects)
     rows = []
+    recordings = []
     for obj in objects:
         for trial in range(args.trials):
             seed = args.seed + trial
@@ -75,6 +81,8 @@ def run(args) -> int:
             if row["error"] is not None:
                 warnings.warn(f"{obj.name} trial {trial}: no estimate ({row['error']}); it scores AUC 0 in the mean",
                               stacklevel=1)
+            if args.rrd:
+                recordings.append((run_data, obj, row, f"{obj.name}_trial{trial}"))
             print(f"{obj.name} trial {trial}: {row['contacts']} contacts, IoU {row['iou']:.3f}, "
                   f"ADD-S {row['add_s_m'] if row['add_s_m'] is None else round(row['add_s_m'], 4)}", file=sys.stderr)
     keys = ["iou", "voxel_iou", "add_s_m", "auc_add_s", "add_m", "contacts"]
@@ -88,6 +96,12 @@ def run(args) -> int:
         # a trial without an estimate scores AUC 0 in the mean
         mean["auc_add_s"] = float(np.mean([r["auc_add_s"] or 0.0 for r in sel]))
         summary.append(mean)
+    if args.rrd:
+        from warp_touch.viewer import write_recordings
+
+        write_recordings(args.rrd, [(run_data, obj, None if row["pose"] is None else np.array(row["pose"]), name)
+                                    for run_data, obj, row, name in recordings], device=args.device)
+        print(f"recording of {len(recordings)} trials -> {args.rrd}", file=sys.stderr)
     if args.json:
         print(json.dumps({"trials": rows, "summary": summary}))
     else:

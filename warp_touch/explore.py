@@ -220,8 +220,14 @@ def run(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise InputError(f"--out {out} must end in .npz")
-    check_outputs({"--out": out, "--out (its .ply cloud)": out.with_suffix(".ply"), "--plot": args.plot},
-                  inputs=[args.mesh, args.policy, args.hand_urdf], pictures=["--plot"])
+    inputs = [args.mesh, args.policy, args.hand_urdf]
+    check_outputs({"--out": out, "--out (its .ply cloud)": out.with_suffix(".ply"), "--plot": args.plot, "--rrd": args.rrd},
+                  inputs=inputs, pictures=["--plot"])
+    if args.rrd:
+        from warp_touch.viewer import check_rrd_output, import_rerun
+
+        import_rerun()
+        check_rrd_output(args.rrd, "--rrd", inputs)
     pose = None
     if args.object_pose != "random":
         try:
@@ -239,26 +245,54 @@ def run(args) -> int:
     atomic_write_all({out: run_writer(run_data), out.with_suffix(".ply"): ply_writer(run_data.points, run_data.normals)})
     print(f"explored {obj.name}: {run_data.meta['steps']} steps, {len(run_data.points)} contacts -> {out} and {out.with_suffix('.ply')}")
     if args.plot:
-        plot_run(run_data, obj, args.plot)
+        plot_run(run_data, obj, args.plot, hand=hand)
         print(f"picture -> {args.plot}")
+    if args.rrd:
+        from warp_touch.viewer import write_recording
+
+        write_recording(args.rrd, run_data, obj, hand=hand, seed=args.seed, device=args.device, name=out.stem)
+        print(f"recording -> {args.rrd}")
     return 0
 
 
-def plot_run(run_data: RunData, obj: ObjectMesh, path) -> None:
-    """Picture of a run: the object at its pose, contacts coloured by step, the wrist path;
-    three views."""
+HAND_POSES_SHOWN = 4
+"""The run picture draws the hand at this many steps, spread over the run (the last one opaque)."""
+
+
+def plot_run(run_data: RunData, obj: ObjectMesh, path, hand: HandModel | None = None) -> None:
+    """Picture of a run, three views: the object at its pose, contacts coloured by step, the
+    wrist path and the hand's links (``hand_links``) at the last step and, faded, at
+    ``HAND_POSES_SHOWN - 1`` earlier steps (the palm only for run files without finger bends).
+    ``hand``: the explorer's hand (None: ``hand_for_run``)."""
+    from warp_touch.hand_links import hand_for_run, link_meshes, link_poses, posed_link_vertices
     from warp_touch.metrics import sample_surface
-    from warp_touch.plotting import VIEWS, figure_3d, save_figure, scatter_3d, set_equal_3d
+    from warp_touch.plotting import VIEWS, figure_3d, mesh_3d, save_figure, scatter_3d, set_equal_3d
 
     pose = run_data.object_pose if run_data.object_pose is not None else np.eye(4)
     verts = obj.vertices @ pose[:3, :3].T + pose[:3, 3]
     surface = sample_surface(verts, obj.faces, 3000, seed=0)[0]
     wrist = run_data.wrist_poses[:, :3]
-    fig, axes = figure_3d(len(VIEWS), title=f"{obj.name}: {len(run_data.points)} contacts, {len(wrist) - 1} steps")
+    hand = hand or hand_for_run(run_data)
+    meshes = link_meshes(hand)
+    shown = np.unique(np.linspace(0, len(wrist) - 1, HAND_POSES_SHOWN).round().astype(int))
+    if run_data.finger_bends is not None:
+        poses = link_poses(hand, run_data.wrist_poses[shown], run_data.finger_bends[shown])
+    else:
+        meshes = {"base": meshes["base"]}
+        poses = {"base": run_data.wrist_poses[shown].astype(np.float64)}
+    posed = [posed_link_vertices(meshes, poses, k) for k in range(len(shown))]
+    title = f"{obj.name}: {len(run_data.points)} contacts, {len(wrist) - 1} steps, hand at steps {', '.join(map(str, shown))}"
+    fig, axes = figure_3d(len(VIEWS), title=title)
     for ax, view in zip(axes, VIEWS):
-        scatter_3d(ax, surface, size=0.5, color="0.75", alpha=0.4)
+        ax.computed_zorder = False  # drawn in order: the hand first, the object and the contacts over it
+        for k, links in enumerate(posed):
+            last = k == len(posed) - 1
+            for name, link_verts in links.items():
+                mesh_3d(ax, link_verts, meshes[name].faces, facecolor="burlywood", alpha=0.35 if last else 0.07,
+                        edgecolor="0.45" if last else "none", linewidth=0.15)
+        scatter_3d(ax, surface, size=0.5, color="0.6", alpha=0.4)
         if len(run_data.points):
             ax.scatter(*run_data.points.T, c=run_data.step, cmap="viridis", s=6, depthshade=False)
         ax.plot(*wrist.T, color="tab:red", linewidth=1.0)
-        set_equal_3d(ax, np.concatenate([surface, wrist]), view)
+        set_equal_3d(ax, np.concatenate([surface, wrist, *posed[-1].values()]), view)
     save_figure(fig, path)

@@ -23,6 +23,15 @@ LINK_NAMES = ("base",) + tuple(f"{name}_L{k}" for name in URDF_FINGERS for k in 
 """The 11 links drawn: the palm (the wrist frame) and each finger's two links, thumb first."""
 
 
+def hand_for_run(run, device=None) -> HandModel:
+    """The explorer's hand of a ``RunData``: the built-in right hand with the thumb rotator the
+    run's ``meta["config"]`` records (the ``TouchConfig`` default when it records none)."""
+    from warp_touch.env import TouchConfig
+
+    rotator = run.meta.get("config", {}).get("thumb_rotator", TouchConfig.thumb_rotator)
+    return HandModel.build("right", device=device, thumb_rotator=rotator)
+
+
 def _shape_mesh(shape) -> trimesh.Trimesh:
     """One collision shape ``(GeoType, scale, rotation, translation, source)`` as a triangle mesh
     in its body's frame (Newton's conventions: half extents; capsule and cylinder along z)."""

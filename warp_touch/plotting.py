@@ -33,6 +33,14 @@ def scatter_3d(ax, points, size: float = 2.0, **kwargs) -> None:
     ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=size, depthshade=False, **kwargs)
 
 
+def mesh_3d(ax, vertices, faces, **kwargs) -> None:
+    """Draw a triangle mesh, vertices (V, 3) [m] and faces (F, 3), on a 3-D axis; kwargs go to
+    ``Poly3DCollection`` (facecolor, edgecolor, alpha, ...)."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    ax.add_collection3d(Poly3DCollection(np.asarray(vertices, dtype=np.float64)[np.asarray(faces)], **kwargs))
+
+
 def set_equal_3d(ax, points, view: tuple[float, float] | None = None) -> None:
     """Equal axis scales around (N, 3) points, metre labels, optional (elevation, azimuth) view."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
