@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -32,7 +33,7 @@ import numpy as np
 
 from warp_touch.errors import InputError
 from warp_touch.explore import free_space_points, hand_surface_points
-from warp_touch.hand import FINGER_NAMES, REGION_NAMES, HandModel
+from warp_touch.hand import REGION_NAMES, HandModel
 from warp_touch.hand_links import LINK_NAMES, hand_for_run, link_meshes, link_poses
 from warp_touch.io import RunData, _array, _check_pose, atomic_write, check_outputs, read_run
 from warp_touch.objects import ObjectMesh, load_mesh, load_object
@@ -61,14 +62,19 @@ def import_rerun():
 
 
 def check_rrd_output(path, option: str = "--out", inputs=()) -> Path:
-    """``path`` as a recording to write: InputError unless it ends in ``.rrd`` and passes
-    ``io.check_outputs`` (its folder exists, it is no folder and none of the ``inputs``)."""
+    """``path`` as a recording to write: InputError unless it ends in ``.rrd``, passes
+    ``io.check_outputs`` (its folder exists, it is no folder and none of the ``inputs``) and its
+    folder takes a file (a temporary one, removed at once)."""
     path = Path(path)
     if path.suffix != ".rrd":
         raise InputError(f"{option} {path} must end in .rrd (a Rerun recording); choose a .rrd path")
     check_outputs({option: path}, inputs=inputs)
-    if not os.access(path.parent, os.W_OK):
-        raise InputError(f"{option} {path}: folder {path.parent} is not writable; choose another output path")
+    try:
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as e:
+        raise InputError(f"{option} {path}: folder {path.parent} is not writable ({e.strerror or e}); "
+                         "choose another output path") from None
     return path
 
 
@@ -257,8 +263,6 @@ def write_recording(path, run: RunData, obj: ObjectMesh | None = None, hand: Han
 def write_recordings(path, runs: list[tuple], hand: HandModel | None = None, device=None) -> None:
     """Write several runs as one .rrd holding one recording each (``evaluate --rrd``): ``runs``
     is a list of (RunData, ObjectMesh, estimated (4, 4) pose or None, recording name)."""
-    import tempfile
-
     with tempfile.TemporaryDirectory(prefix=".rrd-parts-", dir=Path(path).parent) as folder:
         parts = []
         for run, obj, pose, name in runs:
@@ -319,12 +323,12 @@ def run(args) -> int:
     """``warp-touch view RUN.npz [--mesh PATH] [--scale S] [--estimate POSE.json] [--estimate-every K]
     [--out RUN.rrd] [--spawn]``."""
     import_rerun()
+    if args.estimate and args.estimate_every:
+        raise InputError("--estimate and --estimate-every exclude each other: pass a pose file or re-estimate, not both")
     run_path = Path(args.run)
     out = check_rrd_output(args.out or run_path.with_suffix(".rrd"), inputs=[args.run, args.mesh, args.estimate])
     run_data = read_run(run_path)
     estimate_pose = read_pose_file(args.estimate) if args.estimate else None
-    if args.estimate and args.estimate_every:
-        raise InputError("--estimate and --estimate-every exclude each other: pass a pose file or re-estimate, not both")
     obj = run_object(run_data, args.mesh, args.scale)
     summary = write_recording(out, run_data, obj, estimate_pose=estimate_pose, estimate_every=args.estimate_every,
                               seed=args.seed, device=args.device, name=run_path.stem)
