@@ -211,15 +211,18 @@ def _log_recording(rec, rr, run: RunData, obj, hand, links_mesh, estimate_pose, 
     rec.log("world/wrist_path", rr.LineStrips3D([run.wrist_poses[:, :3]], colors=[200, 30, 30], radii=0.0005), static=True)
 
 
-def _blueprint(rr, with_series: bool):
+def _blueprint(series: list[str]):
+    """The 3-D scene, showing everything logged up to the time cursor (so the contacts
+    accumulate; transforms are taken at the cursor), above one plot per ``series`` entity."""
     import rerun.blueprint as rrb
 
     upto_cursor = rrb.VisibleTimeRange(TIMELINE, start=rrb.TimeRangeBoundary.infinite(),
                                        end=rrb.TimeRangeBoundary.cursor_relative())
     scene = rrb.Spatial3DView(origin="world", name="exploration", time_ranges=upto_cursor)
-    if not with_series:
-        return rrb.Blueprint(scene, collapse_panels=False)
-    return rrb.Blueprint(rrb.Horizontal(scene, rrb.TimeSeriesView(origin="estimate", name="estimate"), column_shares=[3, 1]))
+    if not series:
+        return rrb.Blueprint(scene)
+    plots = rrb.Horizontal(*(rrb.TimeSeriesView(origin=path, name=path) for path in series))
+    return rrb.Blueprint(rrb.Vertical(scene, plots, row_shares=[3, 1]))
 
 
 def write_recording(path, run: RunData, obj: ObjectMesh | None = None, hand: HandModel | None = None,
@@ -251,7 +254,10 @@ def write_recording(path, run: RunData, obj: ObjectMesh | None = None, hand: Han
             estimate_pose = rows[0]["pose"]
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=name)
     stream = rec.binary_stream()
-    rec.send_blueprint(_blueprint(rr, with_series=estimate_pose is None and bool(rows)))
+    series = []
+    if estimate_pose is None and rows:
+        series = ["estimate/score"] + (["estimate/add_s_m"] if run.object_pose is not None else []) + ["estimate/contacts"]
+    rec.send_blueprint(_blueprint(series))
     _log_recording(rec, rr, run, obj, hand, link_meshes(hand), estimate_pose, rows)
     data = stream.read(flush=True)
     rec.disconnect()
