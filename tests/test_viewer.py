@@ -182,13 +182,18 @@ def test_evaluate_rrd_holds_one_recording_per_trial(tmp_path, capsys):
 
 
 def test_viewer_env_turns_rerun_analytics_off(tmp_path, monkeypatch):
+    """Under the environment of the rerun processes the project starts, Rerun reports analytics
+    off, and running its command line records no usage event anywhere under that environment."""
     monkeypatch.setenv("WARP_TOUCH_CACHE", str(tmp_path))
     env = viewer_env()
     code = "import rerun_bindings; print(rerun_bindings.analytics_allowed())"
     allowed = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert allowed.stdout.strip() == "False"
-    config = json.loads((tmp_path / "rerun" / "rerun" / "analytics.json").read_text())
-    assert config["analytics_enabled"] is False
+    details = subprocess.run([_rerun_cli(), "analytics", "details"], env=env, capture_output=True, text=True)
+    assert details.returncode == 0
+    subprocess.run([_rerun_cli(), "--version"], env=env, capture_output=True, check=True)
+    written = [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file()]
+    assert written == ["rerun/config/rerun/analytics.json"]
 
 
 def test_links_hold_the_proxies_and_match_newton(hand):

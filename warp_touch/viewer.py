@@ -35,7 +35,7 @@ from warp_touch.errors import InputError
 from warp_touch.explore import free_space_points, hand_surface_points
 from warp_touch.hand import REGION_NAMES, HandModel
 from warp_touch.hand_links import LINK_NAMES, hand_for_run, link_meshes, link_poses
-from warp_touch.io import RunData, _array, _check_pose, atomic_write, check_outputs, read_run
+from warp_touch.io import RunData, _array, _check_pose, atomic_write, atomic_write_text, check_outputs, read_run
 from warp_touch.objects import ObjectMesh, load_mesh, load_object
 from warp_touch.transforms import matrix_to_transform
 
@@ -167,8 +167,7 @@ def _log_mesh(rec, rr, path: str, vertices, faces, color) -> None:
 
 
 def _log_recording(rec, rr, run: RunData, obj, hand, links_mesh, estimate_pose, estimate_rows) -> None:
-    steps = np.arange(len(run.wrist_poses))
-    time = [rr.TimeColumn(TIMELINE, sequence=steps)]
+    per_step = [rr.TimeColumn(TIMELINE, sequence=np.arange(len(run.wrist_poses)))]
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     if obj is not None and run.object_pose is not None:
         _log_mesh(rec, rr, "world/object", obj.vertices, obj.faces, [170, 170, 170, 255])
@@ -188,15 +187,14 @@ def _log_recording(rec, rr, run: RunData, obj, hand, links_mesh, estimate_pose, 
             if run.object_pose is not None:
                 rr.send_columns("estimate/add_s_m", indexes=at,
                                 columns=rr.Scalars.columns(scalars=[r["add_s_m"] for r in estimate_rows]), recording=rec)
-    if links_mesh:
-        if run.finger_bends is not None:
-            poses = link_poses(hand, run.wrist_poses, run.finger_bends)
-        else:
-            poses = {"base": run.wrist_poses.astype(np.float64)}
-        for name, pose in poses.items():
-            _log_mesh(rec, rr, f"world/hand/{name}", links_mesh[name].vertices, links_mesh[name].faces, [222, 184, 135, 255])
-            rr.send_columns(f"world/hand/{name}", indexes=time, columns=_pose_columns(rr, pose), recording=rec)
-    finger_color = np.concatenate([FINGER_COLORS, UNKNOWN_COLOR[None]])
+    if run.finger_bends is not None:
+        poses = link_poses(hand, run.wrist_poses, run.finger_bends)
+    else:
+        poses = {"base": run.wrist_poses.astype(np.float64)}
+    for name, pose in poses.items():
+        _log_mesh(rec, rr, f"world/hand/{name}", links_mesh[name].vertices, links_mesh[name].faces, [222, 184, 135, 255])
+        rr.send_columns(f"world/hand/{name}", indexes=per_step, columns=_pose_columns(rr, pose), recording=rec)
+    finger_color = np.concatenate([FINGER_COLORS, UNKNOWN_COLOR[None]])  # finger -1 (unknown) takes the last row
     regions = {k: name for k, name in enumerate(REGION_NAMES)}
     for region in np.unique(run.region):
         name = regions.get(int(region), "none")
@@ -306,17 +304,22 @@ def merge_recordings(parts: list[Path], path) -> None:
 
 
 def viewer_env() -> dict:
-    """The environment of a Rerun viewer the project spawns: this process's, with the viewer's
-    configuration folder moved to ``$WARP_TOUCH_CACHE/rerun`` (default
-    ``~/.cache/warp_touch/rerun``), where ``rerun analytics disable`` has switched its anonymous
-    usage analytics off; the user's own Rerun configuration is left as it is."""
-    config = Path(os.environ.get(CACHE_ENV) or "~/.cache/warp_touch").expanduser() / "rerun"
-    env = dict(os.environ, XDG_CONFIG_HOME=str(config))
-    if not (config / "rerun" / "analytics.json").is_file():
-        config.mkdir(parents=True, exist_ok=True)
-        subprocess.run([_rerun_cli(), "analytics", "disable"], env=env, check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return env
+    """The environment of a ``rerun`` process the project starts (a viewer, ``rerun rrd merge``):
+    this process's, with Rerun's configuration and data folders (``XDG_CONFIG_HOME``,
+    ``XDG_DATA_HOME``) moved under ``$WARP_TOUCH_CACHE/rerun`` (default
+    ``~/.cache/warp_touch/rerun``), where the analytics configuration (the file ``rerun analytics
+    disable`` writes, with an all-zero id) has Rerun's anonymous usage analytics off. It is
+    written before any ``rerun`` runs there, so none records an event; the user's own Rerun
+    configuration is left as it is."""
+    root = Path(os.environ.get(CACHE_ENV) or "~/.cache/warp_touch").expanduser() / "rerun"
+    config, data = root / "config", root / "data"
+    settings = config / "rerun" / "analytics.json"
+    if not settings.is_file():
+        settings.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(settings, json.dumps({
+            "analytics_enabled": False, "analytics_id": "0" * 32, "metadata": {},
+            "config_file_path": str(settings), "data_dir_path": str(data / "rerun" / "analytics")}))
+    return dict(os.environ, XDG_CONFIG_HOME=str(config), XDG_DATA_HOME=str(data))
 
 
 def spawn_viewer(path) -> subprocess.Popen:
