@@ -141,6 +141,14 @@ def test_view_bad_out_exits_2_and_writes_nothing(explored, tmp_path, capsys, nam
     assert list(tmp_path.iterdir()) == []
 
 
+def test_explore_bad_rrd_exits_2_before_exploring(tmp_path, capsys):
+    out = tmp_path / "run.npz"
+    assert main(["explore", "--object", "box", "--steps", "2", "--out", str(out), "--rrd", str(tmp_path / "run.rerun")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--rrd" in err[0] and "must end in .rrd" in err[0]
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_view_unwritable_out_exits_2(explored, capsys):
     folder, _ = explored
     assert main(["view", str(folder / "run.npz"), "--out", "/proc/warp_touch_view.rrd"]) == 2

@@ -344,5 +344,6 @@ def run(args) -> int:
     print(f"recorded {summary['steps']} steps, {summary['contacts']} contacts, {summary['links']} hand links, "
           f"{summary['estimates']} estimates -> {out}")
     if args.spawn:
-        spawn_viewer(out)
+        viewer = spawn_viewer(out)
+        print(f"opened {out} in the Rerun viewer (process {viewer.pid}; it needs a display)")
     return 0
