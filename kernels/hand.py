@@ -150,26 +150,18 @@ def proxy_points_world(hand, wrist: wp.array, bend: wp.array, pos_out: wp.array,
 @wp.kernel
 def _link_world_kernel(
     # model
-    finger_X_j1: wp.array(dtype=wp.transform),
-    finger_axis_j1: wp.array(dtype=wp.vec3),
-    finger_X_j2: wp.array(dtype=wp.transform),
-    finger_axis_j2: wp.array(dtype=wp.vec3),
-    finger_j1_offset: wp.array(dtype=float),
-    finger_j1_rate: wp.array(dtype=float),
-    finger_j2_offset: wp.array(dtype=float),
-    finger_j2_rate: wp.array(dtype=float),
+    chains: FingerChains,
     # data in
-    wrist_in: wp.array(dtype=wp.transform),
-    bend_in: wp.array2d(dtype=float),
+    wrist_in: wp.array(dtype=wp.transform), bend_in: wp.array2d(dtype=float),
     # data out
     link_out: wp.array2d(dtype=wp.transform),
 ):
     """World transforms of the hand's 11 links in all worlds; one thread per (world, link).
 
-    Model: ``finger_*`` (5,) as in :func:`proxy_link_transform`. Data in: ``wrist_in`` (W,)
-    transform, wrist to world, quaternion (x, y, z, w); ``bend_in`` (W, 5) float32 finger bends
-    s [rad]. Data out: ``link_out`` (W, 11) transform, link to world: column 0 the palm (the
-    wrist), column 1 + 2 f finger f's link 1 and 2 + 2 f its link 2.
+    Model: ``chains``, the hand's :class:`FingerChains`. Data in: ``wrist_in`` (W,) transform,
+    wrist to world, quaternion (x, y, z, w); ``bend_in`` (W, 5) float32 finger bends s [rad].
+    Data out: ``link_out`` (W, 11) transform, link to world: column 0 the palm (the wrist),
+    column 1 + 2 f finger f's link 1 and 2 + 2 f its link 2.
     """
     w, k = wp.tid()
     f = int(-1)
@@ -179,47 +171,18 @@ def _link_world_kernel(
         f = (k - 1) // 2
         link = 1 + (k - 1) % 2
         s = bend_in[w, f]
-    link_out[w, k] = proxy_link_transform(
-        finger_X_j1,
-        finger_axis_j1,
-        finger_X_j2,
-        finger_axis_j2,
-        finger_j1_offset,
-        finger_j1_rate,
-        finger_j2_offset,
-        finger_j2_rate,
-        wrist_in[w],
-        f,
-        link,
-        s,
-    )
+    link_out[w, k] = proxy_link_transform(chains, wrist_in[w], f, link, s)
 
 
 def link_transforms_world(hand, wrist: wp.array, bend: wp.array, link_out: wp.array) -> None:
     """Launch :func:`_link_world_kernel` for W worlds.
 
     Args:
-        hand: a ``warp_touch.hand.HandModel`` (its finger arrays are the kernel's model).
+        hand: a ``warp_touch.hand.HandModel`` (its finger chains are the kernel's model).
         wrist: (W,) wp.transform, wrist to world, quaternion (x, y, z, w).
         bend: (W, 5) float32 finger bends s [rad].
         link_out: (W, 11) wp.transform, written: the palm's and the fingers' link-to-world
             transforms (palm, thumb link 1, thumb link 2, index link 1, ..., little link 2).
     """
-    wp.launch(
-        _link_world_kernel,
-        dim=(wrist.shape[0], 11),
-        inputs=[
-            hand.finger_X_j1,
-            hand.finger_axis_j1,
-            hand.finger_X_j2,
-            hand.finger_axis_j2,
-            hand.finger_j1_offset,
-            hand.finger_j1_rate,
-            hand.finger_j2_offset,
-            hand.finger_j2_rate,
-            wrist,
-            bend,
-        ],
-        outputs=[link_out],
-        device=wrist.device,
-    )
+    wp.launch(_link_world_kernel, dim=(wrist.shape[0], 11), inputs=[finger_chains(hand), wrist, bend],
+              outputs=[link_out], device=wrist.device)

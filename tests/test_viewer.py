@@ -18,12 +18,12 @@ from rerun.chunk import RrdReader  # noqa: E402
 
 from warp_touch import metrics  # noqa: E402
 from warp_touch.cli import main  # noqa: E402
-from warp_touch.hand import REGION_NAMES, HandModel  # noqa: E402
+from warp_touch.hand import HandModel  # noqa: E402
 from warp_touch.hand_links import LINK_NAMES, hand_for_run, link_meshes, link_poses, posed_link_vertices  # noqa: E402
 from warp_touch.io import RunData, read_run, write_run  # noqa: E402
 from warp_touch.objects import load_object  # noqa: E402
 from warp_touch.transforms import transform_to_matrix  # noqa: E402
-from warp_touch.viewer import _rerun_cli, free_space_until, viewer_env  # noqa: E402
+from warp_touch.viewer import REGION_NAMES, _rerun_cli, free_space_until, viewer_env  # noqa: E402
 
 STEPS = 12
 EVERY = 4
@@ -120,10 +120,9 @@ def test_old_run_file_warns_and_records_the_wrist(explored, tmp_path, capsys):
     pose = tmp_path / "pose.json"
     pose.write_text(json.dumps({"pose": run.object_pose.tolist()}))
     out = tmp_path / "old.rrd"
-    with pytest.warns(UserWarning) as caught:
-        assert main(["view", str(old), "--out", str(out), "--estimate", str(pose)]) == 0
-    messages = [str(w.message) for w in caught]
-    assert len(messages) == 1 and "finger_bends" in messages[0] and "wrist" in messages[0]
+    assert main(["view", str(old), "--out", str(out), "--estimate", str(pose)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warp-touch: warning:") and "finger_bends" in err[0] and "wrist" in err[0]
     (rows,) = read_recordings(out).values()
     hand_paths = {p for p in rows if p.startswith("/world/hand/")}
     assert hand_paths == {"/world/hand/base"}

@@ -8,7 +8,6 @@ bends. Units metres; poses x y z qx qy qz qw (Warp's quaternion order).
 
 from __future__ import annotations
 
-import newton
 import numpy as np
 import trimesh
 import warp as wp
@@ -33,18 +32,18 @@ def hand_for_run(run, device=None) -> HandModel:
 
 
 def _shape_mesh(shape) -> trimesh.Trimesh:
-    """One collision shape ``(GeoType, scale, rotation, translation, source)`` as a triangle mesh
+    """One collision shape ``(type name, scale, rotation, translation, source)`` as a triangle mesh
     in its body's frame (Newton's conventions: half extents; capsule and cylinder along z)."""
     geo, scale, rot, t, source = shape
-    if geo == newton.GeoType.BOX:
+    if geo == "box":
         mesh = trimesh.creation.box(extents=2.0 * scale)
-    elif geo == newton.GeoType.SPHERE:
+    elif geo == "sphere":
         mesh = trimesh.creation.icosphere(subdivisions=2, radius=scale[0])
-    elif geo == newton.GeoType.CYLINDER:
+    elif geo == "cylinder":
         mesh = trimesh.creation.cylinder(radius=scale[0], height=2.0 * scale[1], sections=16)
-    elif geo == newton.GeoType.CAPSULE:
+    elif geo == "capsule":
         mesh = trimesh.creation.capsule(height=2.0 * scale[1], radius=scale[0], count=(8, 8))
-    elif geo == newton.GeoType.MESH:
+    elif geo == "mesh":
         mesh = trimesh.Trimesh(np.asarray(source.vertices) * scale, np.asarray(source.indices).reshape(-1, 3), process=False)
     else:
         raise InputError(f"hand collision shape type {geo} cannot be drawn: use boxes, spheres, cylinders, capsules or meshes")
@@ -56,6 +55,8 @@ def _shape_mesh(shape) -> trimesh.Trimesh:
 def link_meshes(hand: HandModel) -> dict[str, trimesh.Trimesh]:
     """{link name: its collision geometry as one triangle mesh in the link's frame [m]} for the
     ``LINK_NAMES`` links of ``hand``'s URDF."""
+    import newton
+
     builder = newton.ModelBuilder()
     builder.add_urdf(str(hand.urdf_path), floating=False)
     names = [_label(name) for name in builder.body_label]

@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from warp_touch.errors import InputError
-from warp_touch.explore import free_space_points, hand_surface_points
-from warp_touch.hand import REGION_NAMES, HandModel
+from warp_touch.explore import FreeSpaceRecord, hand_surface_points
+from warp_touch.hand import HandModel
 from warp_touch.hand_links import LINK_NAMES, hand_for_run, link_meshes, link_poses
 from warp_touch.io import RunData, _array, _check_pose, atomic_write, atomic_write_text, check_outputs, read_run
 from warp_touch.objects import ObjectMesh, load_mesh, load_object
@@ -44,6 +44,8 @@ APPLICATION_ID = "warp_touch"
 TIMELINE = "step"
 FINGER_COLORS = np.array([[228, 26, 28], [55, 126, 184], [77, 175, 74], [152, 78, 163], [255, 127, 0]], dtype=np.uint8)
 """RGB per finger (thumb, index, middle, ring, little)."""
+REGION_NAMES = ("tip", "bottom", "left", "right")
+"""Entity names of the FSR regions 0..3 (``world/contacts/<name>``; -1 is "none")."""
 UNKNOWN_COLOR = np.array([90, 90, 90], dtype=np.uint8)
 CONTACT_RADIUS = 0.0015
 """Drawn radius of a contact point [m]."""
@@ -116,10 +118,12 @@ def run_object(run: RunData, mesh: str | None = None, scale: float = 1.0) -> Obj
 
 def free_space_until(run: RunData, hand: HandModel, step: int) -> np.ndarray:
     """(M, 3) float32 free space of ``run`` as it was known after ``step``: the hand's surface at
-    rows 0..step of the wrist poses and finger bends, thinned as ``explore`` does
-    (``free_space_points``) around the contacts recorded up to ``step``; needs ``finger_bends``."""
-    points = [hand_surface_points(hand, run.wrist_poses[k], run.finger_bends[k]) for k in range(step + 1)]
-    return free_space_points(points, run.points[run.step <= step])
+    rows 0..step of the wrist poses and finger bends, recorded and selected as ``explore`` does
+    (``FreeSpaceRecord``) around the contacts recorded up to ``step``; needs ``finger_bends``."""
+    record = FreeSpaceRecord()
+    for k in range(step + 1):
+        record.add(hand_surface_points(hand, run.wrist_poses[k], run.finger_bends[k]))
+    return record.select(run.points[run.step <= step])
 
 
 def estimates_over_time(run: RunData, obj: ObjectMesh, every: int, hand: HandModel | None = None, seed: int = 0,
