@@ -26,14 +26,17 @@ Terms (index into the ``(H, NUM_TERMS)`` outputs):
   front-most surface sample) the model's ray-cast depth minus the observed depth. A ray that
   misses the model costs the constant rho(``MISS_RESIDUAL``).
 
-The model's distance comes from a baked signed-distance grid (trilinear; normals from the
-nearest grid node), or, with ``exact`` set, from ``wp.mesh_query_point_sign_normal`` within
+The model is object 0 of a ``kernels.sdf.ObjectSDFData`` baked with node normals
+(``warp_touch.sdf.ObjectSDF.build(..., normals=True)``): its distance comes from the grid
+(``sdf.object_grid_distance_grad``: trilinear, plus the distance to the grid box outside it;
+normals from the nearest node), or, with ``exact`` set, from ``sdf.mesh_signed_distance`` within
 ``max_dist`` (the grid is the fallback beyond it); the free-space term always uses the grid.
-The grid's values are defined at the nodes
-``lower + (i, j, k) * cell``; outside the grid the distance grows by the distance to the grid box.
 """
 
 import warp as wp
+
+from warp_touch.kernels.sdf import (ObjectSDFData, mesh_signed_distance, object_grid_distance_grad, object_matching_normal,
+                                    object_node_normal)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -47,148 +50,9 @@ MISS_RESIDUAL = 3.0
 
 
 @wp.kernel
-def _bake_sdf_kernel(
-    # model
-    mesh: wp.uint64,
-    lower: wp.vec3,
-    cell: float,
-    max_dist: float,
-    # data out
-    sdf_out: wp.array3d(dtype=float),
-    normal_out: wp.array3d(dtype=wp.vec3),
-):
-    """Signed distance and outward normal of the closest surface point at every grid node.
-
-    Launch with dim = sdf_out.shape.
-
-    Args:
-        mesh: id of a watertight ``wp.Mesh`` in object coordinates (metres).
-        lower: position of node (0, 0, 0), metres.
-        cell: node spacing, metres.
-        max_dist: search radius, metres; nodes farther from the surface get +max_dist (outside).
-        sdf_out: (nx, ny, nz) float32 signed distance, metres, negative inside.
-        normal_out: (nx, ny, nz) vec3 unit outward normal of the closest face (zero if none found).
-    """
-    i, j, k = wp.tid()
-    x = lower + wp.vec3(float(i), float(j), float(k)) * cell
-    q = wp.mesh_query_point_sign_normal(mesh, x, max_dist)
-    if q.result:
-        closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-        sdf_out[i, j, k] = q.sign * wp.length(x - closest)
-        normal_out[i, j, k] = wp.mesh_eval_face_normal(mesh, q.face)
-    else:
-        sdf_out[i, j, k] = max_dist
-        normal_out[i, j, k] = wp.vec3(0.0)
-
-
-def bake_sdf(mesh: wp.Mesh, lower, cell: float, shape, max_dist: float, device=None):
-    """Bake the signed-distance and normal grids of ``mesh`` (see ``_bake_sdf_kernel``).
-
-    Returns (sdf (nx, ny, nz) float32 array3d, normal (nx, ny, nz) vec3 array3d) on ``device``.
-    """
-    sdf = wp.zeros(shape, dtype=float, device=device)
-    normal = wp.zeros(shape, dtype=wp.vec3, device=device)
-    wp.launch(
-        _bake_sdf_kernel,
-        dim=shape,
-        inputs=[mesh.id, wp.vec3(*lower), float(cell), float(max_dist)],
-        outputs=[sdf, normal],
-        device=device,
-    )
-    return sdf, normal
-
-
-@wp.func
-def _grid_distance(sdf: wp.array3d(dtype=float), lower: wp.vec3, cell: float, x: wp.vec3):
-    """Trilinear signed distance at x (object frame) and its exact gradient; returns (d, grad)."""
-    nx = sdf.shape[0]
-    ny = sdf.shape[1]
-    nz = sdf.shape[2]
-    u = (x - lower) / cell
-    uc = wp.vec3(
-        wp.clamp(u[0], 0.0, float(nx - 1) - 1.0e-4),
-        wp.clamp(u[1], 0.0, float(ny - 1) - 1.0e-4),
-        wp.clamp(u[2], 0.0, float(nz - 1) - 1.0e-4),
-    )
-    i = int(wp.floor(uc[0]))
-    j = int(wp.floor(uc[1]))
-    k = int(wp.floor(uc[2]))
-    fx = uc[0] - float(i)
-    fy = uc[1] - float(j)
-    fz = uc[2] - float(k)
-    c000 = sdf[i, j, k]
-    c100 = sdf[i + 1, j, k]
-    c010 = sdf[i, j + 1, k]
-    c110 = sdf[i + 1, j + 1, k]
-    c001 = sdf[i, j, k + 1]
-    c101 = sdf[i + 1, j, k + 1]
-    c011 = sdf[i, j + 1, k + 1]
-    c111 = sdf[i + 1, j + 1, k + 1]
-    c00 = c000 + fx * (c100 - c000)
-    c10 = c010 + fx * (c110 - c010)
-    c01 = c001 + fx * (c101 - c001)
-    c11 = c011 + fx * (c111 - c011)
-    c0 = c00 + fy * (c10 - c00)
-    c1 = c01 + fy * (c11 - c01)
-    d = c0 + fz * (c1 - c0)
-    dx0 = (c100 - c000) + fy * ((c110 - c010) - (c100 - c000))
-    dx1 = (c101 - c001) + fy * ((c111 - c011) - (c101 - c001))
-    gx = (dx0 + fz * (dx1 - dx0)) / cell
-    gy = ((c10 - c00) + fz * ((c11 - c01) - (c10 - c00))) / cell
-    gz = (c1 - c0) / cell
-    grad = wp.vec3(gx, gy, gz)
-    out = (u - uc) * cell
-    extra = wp.length(out)
-    if extra > 0.0:
-        # outside the box: d = d(xc) + |x - xc|; clamped axes take the outward direction.
-        d = d + extra
-        for a in range(3):
-            if out[a] != 0.0:
-                grad[a] = out[a] / extra
-    return d, grad
-
-
-@wp.func
-def _matching_normal(normal: wp.array3d(dtype=wp.vec3), lower: wp.vec3, cell: float, x: wp.vec3, m: wp.vec3, n: wp.vec3):
-    """The model normal at x that best matches the measured normal n (object frame): the candidate
-    m or the normal stored at one of the 8 grid nodes around x, whichever has the largest n . m.
-
-    At an edge or a crease the closest face of a noisy contact is either face; the measured normal
-    belongs to one of them, so the model is compared with the face that matches it."""
-    u = (x - lower) / cell
-    i0 = wp.clamp(int(wp.floor(u[0])), 0, normal.shape[0] - 2)
-    j0 = wp.clamp(int(wp.floor(u[1])), 0, normal.shape[1] - 2)
-    k0 = wp.clamp(int(wp.floor(u[2])), 0, normal.shape[2] - 2)
-    best = m
-    best_dot = wp.dot(m, n)
-    for a in range(2):
-        for b in range(2):
-            for c in range(2):
-                cand = normal[i0 + a, j0 + b, k0 + c]
-                if wp.dot(cand, n) > best_dot:
-                    best = cand
-                    best_dot = wp.dot(cand, n)
-    return best
-
-
-@wp.func
-def _grid_normal(normal: wp.array3d(dtype=wp.vec3), lower: wp.vec3, cell: float, x: wp.vec3):
-    """Outward normal stored at the grid node nearest to x (object frame)."""
-    u = (x - lower) / cell
-    i = wp.clamp(int(wp.round(u[0])), 0, normal.shape[0] - 1)
-    j = wp.clamp(int(wp.round(u[1])), 0, normal.shape[1] - 1)
-    k = wp.clamp(int(wp.round(u[2])), 0, normal.shape[2] - 1)
-    return normal[i, j, k]
-
-
-@wp.kernel
 def _pose_system_kernel(
     # model
-    mesh: wp.uint64,
-    sdf: wp.array3d(dtype=float),
-    sdf_normal: wp.array3d(dtype=wp.vec3),
-    grid_lower: wp.vec3,
-    grid_cell: float,
+    sdf: ObjectSDFData,
     exact: int,
     max_dist: float,
     # data in
@@ -212,12 +76,8 @@ def _pose_system_kernel(
     One thread per hypothesis h (launch dim = H); each loops over all residuals.
 
     Args:
-        mesh: id of the model ``wp.Mesh`` (object frame, metres), used when ``exact`` is 1 and
-            for the depth rays.
-        sdf: (nx, ny, nz) float32 signed distance grid of the model, metres.
-        sdf_normal: (nx, ny, nz) vec3 outward unit normals of the grid nodes.
-        grid_lower: object-frame position of grid node (0, 0, 0), metres.
-        grid_cell: node spacing, metres.
+        sdf: the model as object 0 (grid with node normals; its mesh, object frame, metres, is
+            used when ``exact`` is 1 and for the depth rays).
         exact: 1 to take distances and normals from the mesh (within ``max_dist``), 0 for the grid.
         max_dist: search radius of the exact query, metres.
         poses_in: (H,) object-to-world transforms, quaternion xyzw.
@@ -236,6 +96,7 @@ def _pose_system_kernel(
         jtj_out: (H,) spatial_matrix Gauss-Newton matrix sum_i w_i J_i^T J_i of the weighted total.
     """
     h = wp.tid()
+    mesh = sdf.mesh_id[0]
     pose = poses_in[h]
     inv = wp.transform_inverse(pose)
     rot = wp.transform_get_rotation(pose)
@@ -250,21 +111,15 @@ def _pose_system_kernel(
     for i in range(points_in.shape[0]):
         p = points_in[i]
         x = wp.transform_point(inv, p)
-        d, g = _grid_distance(sdf, grid_lower, grid_cell, x)
-        m = _grid_normal(sdf_normal, grid_lower, grid_cell, x)
+        d, g = object_grid_distance_grad(sdf, 0, x)
+        m = object_node_normal(sdf, 0, x)
         if exact == 1:
-            q = wp.mesh_query_point_sign_normal(mesh, x, max_dist)
-            if q.result:
-                closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-                diff = x - closest
-                dist = wp.length(diff)
-                m = wp.mesh_eval_face_normal(mesh, q.face)
-                d = q.sign * dist
-                if dist > 1.0e-9:
-                    g = diff * (q.sign / dist)
-                else:
-                    g = m
-        m = _matching_normal(sdf_normal, grid_lower, grid_cell, x, m, wp.quat_rotate_inv(rot, normals_in[i]))
+            found, de, ge, face = mesh_signed_distance(mesh, x, max_dist)
+            if found == 1:
+                d = de
+                g = ge
+                m = wp.mesh_eval_face_normal(mesh, face)
+        m = object_matching_normal(sdf, 0, x, m, wp.quat_rotate_inv(rot, normals_in[i]))
         gw = wp.quat_rotate(rot, g)
         jac = wp.spatial_vector(-gw, wp.cross(gw, p - pivot))
         r = (d - contact_offset) / sigma[0]
@@ -293,7 +148,7 @@ def _pose_system_kernel(
         ball = free_in[i]
         c = wp.vec3(ball[0], ball[1], ball[2])
         x = wp.transform_point(inv, c)
-        d, g = _grid_distance(sdf, grid_lower, grid_cell, x)
+        d, g = object_grid_distance_grad(sdf, 0, x)
         if d < ball[3]:
             gw = wp.quat_rotate(rot, g)
             jac = wp.spatial_vector(gw, -wp.cross(gw, c - pivot)) / sigma[2]
@@ -342,11 +197,7 @@ def _pose_system_kernel(
 
 
 def pose_system(
-    mesh: wp.Mesh,
-    sdf: wp.array,
-    sdf_normal: wp.array,
-    grid_lower,
-    grid_cell: float,
+    sdf: ObjectSDFData,
     exact: bool,
     max_dist: float,
     poses: wp.array,
@@ -369,11 +220,7 @@ def pose_system(
         _pose_system_kernel,
         dim=poses.shape[0],
         inputs=[
-            mesh.id,
             sdf,
-            sdf_normal,
-            wp.vec3(*grid_lower),
-            float(grid_cell),
             int(exact),
             float(max_dist),
             poses,

@@ -13,6 +13,9 @@ Model (``ObjectSDFData``, one struct argument; O objects, each world picks one b
     grid_spacing  (O,) float32     node spacing h, metres
     grid_upper    (O,) vec3        position of the last node, grid_origin + h * (dims - 1), metres
     grid_inv_spacing (O,) float32  1 / h, per metre
+    grid_normal   (G,) or (0,) vec3  outward unit normal of each node's closest face, laid out as ``grid``;
+                                   empty when the grids were baked without normals (``object_node_normal``
+                                   and ``object_matching_normal`` need them)
     band          float32          distances are exact (mesh query) within ``band`` of the surface, metres
 
 Grid layout: node (i, j, k) of object o sits at ``grid_origin[o] + h * (i, j, k)`` and its value at
@@ -58,6 +61,7 @@ class ObjectSDFData:
     grid_spacing: wp.array(dtype=wp.float32)
     grid_upper: wp.array(dtype=wp.vec3)
     grid_inv_spacing: wp.array(dtype=wp.float32)
+    grid_normal: wp.array(dtype=wp.vec3)
     band: wp.float32
 
 
@@ -77,14 +81,15 @@ def mesh_signed_distance(mesh: wp.uint64, p: wp.vec3, max_dist: float):
     """Exact signed distance from p to the mesh, searched up to max_dist (metres); the sign from
     the angle-weighted normal of the closest feature.
 
-    Returns (found, distance, direction): found is 0 when no surface lies within max_dist (then
-    distance = max_dist, direction = 0); direction is the outward unit gradient of the distance.
+    Returns (found, distance, direction, face): found is 0 when no surface lies within max_dist
+    (then distance = max_dist, direction = 0, face = -1); direction is the outward unit gradient
+    of the distance, face the index of the closest triangle.
     """
     q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
     if q.result:
         d, n = _signed_direction(mesh, p, q.face, q.u, q.v, q.sign)
-        return 1, d, n
-    return 0, max_dist, wp.vec3(0.0)
+        return 1, d, n, q.face
+    return 0, max_dist, wp.vec3(0.0), -1
 
 
 @wp.func
@@ -179,7 +184,7 @@ def _exact_near_surface(sdf: ObjectSDFData, obj: int, p: wp.vec3, d: float, n: w
     signs are checked with the winding number."""
     if lower >= sdf.band or upper <= -sdf.band:
         return d, n
-    found, dm, nm = mesh_signed_distance(sdf.mesh_id[obj], p, wp.max(wp.abs(lower), wp.abs(upper)) + 1.0e-5)
+    found, dm, nm, _face = mesh_signed_distance(sdf.mesh_id[obj], p, wp.max(wp.abs(lower), wp.abs(upper)) + 1.0e-5)
     if found == 0:
         return d, n
     if (lower > 0.0 and dm < 0.0) or (upper < 0.0 and dm > 0.0):
@@ -261,12 +266,10 @@ def object_surface_within(sdf: ObjectSDFData, obj: int, p: wp.vec3, radius: floa
 
 
 @wp.func
-def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
-    """``object_distance`` and its outward unit gradient (vec3), as a pair.
-
-    Near the surface the gradient is the ground-truth surface normal direction: use it to resolve
-    penetration, never as a recorded contact normal.
-    """
+def object_grid_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
+    """The grid's trilinear interpolation at p (object frame) plus the distance to the grid box
+    outside it [m], and its exact gradient (vec3, not normalised: the interpolation's slope, 1 per
+    metre along the clamped axes outside the box). Never queries the mesh."""
     base, si, sj, f, h, e = _grid_cell(sdf, obj, p)
     a, b = _cell_corners(sdf.grid, base, si, sj)
     d = _trilinear(a, b, f)
@@ -274,11 +277,53 @@ def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
     de = wp.length(e)
     if de != 0.0:  # outside the grid box (or a NaN point, which then gives NaN)
         inside = wp.vec3(wp.where(e[0] == 0.0, 1.0, 0.0), wp.where(e[1] == 0.0, 1.0, 0.0), wp.where(e[2] == 0.0, 1.0, 0.0))
-        return d + de, wp.normalize(wp.cw_mul(g, inside) + e / de)
-    if wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:
+        return d + de, wp.cw_mul(g, inside) + e / de
+    return d, g
+
+
+@wp.func
+def object_distance_grad(sdf: ObjectSDFData, obj: int, p: wp.vec3):
+    """``object_distance`` and its outward unit gradient (vec3), as a pair.
+
+    Near the surface the gradient is the ground-truth surface normal direction: use it to resolve
+    penetration, never as a recorded contact normal.
+    """
+    d, g = object_grid_distance_grad(sdf, obj, p)
+    base, si, sj, f, h, e = _grid_cell(sdf, obj, p)
+    if wp.length(e) != 0.0 or wp.abs(d) - GRID_ERROR_FACTOR * h >= sdf.band:
         return d, wp.normalize(g)
+    a, b = _cell_corners(sdf.grid, base, si, sj)
     lower, upper = _corner_bounds(a, b, f, h)
     return _exact_near_surface(sdf, obj, p, d, wp.normalize(g), lower, upper)
+
+
+@wp.func
+def object_node_normal(sdf: ObjectSDFData, obj: int, p: wp.vec3):
+    """The baked normal (``grid_normal``) of the grid node nearest to p's clamp onto the grid box."""
+    base, si, sj, f, h, e = _grid_cell(sdf, obj, p)
+    i = wp.where(f[0] >= 0.5, si, 0)
+    j = wp.where(f[1] >= 0.5, sj, 0)
+    k = wp.where(f[2] >= 0.5, 1, 0)
+    return sdf.grid_normal[base + i + j + k]
+
+
+@wp.func
+def object_matching_normal(sdf: ObjectSDFData, obj: int, p: wp.vec3, m: wp.vec3, n: wp.vec3):
+    """The model normal at p that best matches a measured normal n (object frame): the candidate m
+    or the baked normal of one of the 8 nodes of p's cell, whichever has the largest dot product
+    with n. At an edge or a crease a noisy contact's closest face is either face; the measured
+    normal belongs to one of them, so the model is compared with the face that matches it."""
+    base, si, sj, f, h, e = _grid_cell(sdf, obj, p)
+    best = m
+    best_dot = wp.dot(m, n)
+    for a in range(2):
+        for b in range(2):
+            for c in range(2):
+                cand = sdf.grid_normal[base + a * si + b * sj + c]
+                if wp.dot(cand, n) > best_dot:
+                    best = cand
+                    best_dot = wp.dot(cand, n)
+    return best
 
 
 @wp.kernel
@@ -286,65 +331,47 @@ def _bake_grid_kernel(
     # model
     mesh_id: wp.uint64,
     max_dist: float,
+    winding: int,
     # data in
     nodes_in: wp.array(dtype=wp.vec3),
     # data out
     values_out: wp.array(dtype=wp.float32),
+    normals_out: wp.array(dtype=wp.vec3),
 ):
-    """Exact signed distance at grid nodes, signed by the angle-weighted normal test.
+    """Exact signed distance at grid nodes, and the outward normal of each node's closest face.
 
     nodes_in: (N,) vec3 node positions, object frame, metres; values_out: (N,) float32, metres,
-    negative inside; max_dist bounds the search (metres), nodes with no surface within it get
-    +max_dist.
+    negative inside; normals_out: (N,) vec3 unit, or (0,) to skip them (zero where no surface
+    was found). max_dist bounds the search (metres): nodes with no surface within it get
+    +max_dist. Signs: ``winding`` 0 the angle-weighted normal test (fast, wrong where opposite
+    faces are equidistant within its tolerance), 1 the generalised winding number (threshold
+    0.5; robust for open meshes and ties, O(faces) per node on meshes of few large triangles;
+    the mesh needs ``support_winding_number=True``). (Node positions come in an array:
+    computing them in the kernel made the winding query 5x slower on CPU.)
     """
-    n = wp.tid()
-    found, d, g = mesh_signed_distance(mesh_id, nodes_in[n], max_dist)
-    values_out[n] = d
-
-
-@wp.kernel
-def _bake_grid_winding_kernel(
-    # model
-    mesh_id: wp.uint64,
-    max_dist: float,
-    # data in
-    nodes_in: wp.array(dtype=wp.vec3),
-    # data out
-    values_out: wp.array(dtype=wp.float32),
-):
-    """As ``_bake_grid_kernel``, signed by the generalised winding number (threshold 0.5): robust
-    for open meshes and ties; the mesh needs ``support_winding_number=True``. (Node positions
-    come in an array: computing them in the kernel made this query 5x slower on CPU.)"""
     n = wp.tid()
     p = nodes_in[n]
-    q = wp.mesh_query_point_sign_winding_number(mesh_id, p, max_dist, 2.0, 0.5)
     d = max_dist
-    if q.result:
-        d = q.sign * wp.length(p - wp.mesh_eval_position(mesh_id, q.face, q.u, q.v))
+    face = int(-1)
+    if winding == 1:
+        q = wp.mesh_query_point_sign_winding_number(mesh_id, p, max_dist, 2.0, 0.5)
+        if q.result:
+            d = q.sign * wp.length(p - wp.mesh_eval_position(mesh_id, q.face, q.u, q.v))
+            face = q.face
+    else:
+        found, dn, g, fn = mesh_signed_distance(mesh_id, p, max_dist)
+        d = dn
+        face = fn
     values_out[n] = d
+    if normals_out.shape[0] > 0:
+        normal = wp.vec3(0.0)
+        if face >= 0:
+            normal = wp.mesh_eval_face_normal(mesh_id, face)
+        normals_out[n] = normal
 
 
 @wp.kernel
-def _query_distance_kernel(
-    # model
-    sdf: ObjectSDFData,
-    # data in
-    object_index_in: wp.array(dtype=wp.int32),
-    points_in: wp.array(dtype=wp.vec3),
-    # data out
-    distance_out: wp.array(dtype=wp.float32),
-):
-    """distance_out[n] = object_distance(sdf, object_index_in[n], points_in[n]).
-
-    object_index_in: (N,) int32 in [0, O); points_in: (N,) vec3, object frame, metres;
-    distance_out: (N,) float32, metres, negative inside.
-    """
-    n = wp.tid()
-    distance_out[n] = object_distance(sdf, object_index_in[n], points_in[n])
-
-
-@wp.kernel
-def _query_distance_grad_kernel(
+def _query_kernel(
     # model
     sdf: ObjectSDFData,
     # data in
@@ -353,89 +380,58 @@ def _query_distance_grad_kernel(
     # data out
     distance_out: wp.array(dtype=wp.float32),
     grad_out: wp.array(dtype=wp.vec3),
-):
-    """object_distance_grad for each point: distance_out (N,) float32 metres, grad_out (N,) vec3 unit.
-
-    object_index_in: (N,) int32 in [0, O); points_in: (N,) vec3, object frame, metres.
-    """
-    n = wp.tid()
-    d, g = object_distance_grad(sdf, object_index_in[n], points_in[n])
-    distance_out[n] = d
-    grad_out[n] = g
-
-
-@wp.kernel
-def _query_distance_bounds_kernel(
-    # model
-    sdf: ObjectSDFData,
-    # data in
-    object_index_in: wp.array(dtype=wp.int32),
-    points_in: wp.array(dtype=wp.vec3),
-    # data out
     lower_out: wp.array(dtype=wp.float32),
     upper_out: wp.array(dtype=wp.float32),
 ):
-    """object_distance_bounds for each point: lower_out, upper_out (N,) float32, metres.
+    """``object_distance_grad`` and ``object_distance_bounds`` of each point.
 
-    object_index_in: (N,) int32 in [0, O); points_in: (N,) vec3, object frame, metres.
+    object_index_in: (N,) int32 in [0, O); points_in: (N,) vec3, object frame, metres;
+    distance_out: (N,) float32, metres, negative inside (``object_distance``); grad_out: (N,) vec3
+    unit; lower_out, upper_out: (N,) float32, metres.
     """
     n = wp.tid()
+    d, g = object_distance_grad(sdf, object_index_in[n], points_in[n])
     lower, upper = object_distance_bounds(sdf, object_index_in[n], points_in[n])
+    distance_out[n] = d
+    grad_out[n] = g
     lower_out[n] = lower
     upper_out[n] = upper
 
 
-def bake_grid(mesh: wp.Mesh, nodes: wp.array, max_dist: float, winding: bool = False) -> wp.array:
-    """Launch ``_bake_grid_kernel`` (or ``_bake_grid_winding_kernel``) on the mesh's device;
-    returns the (N,) float32 values at nodes (N,) vec3."""
+def bake_grid(mesh: wp.Mesh, nodes: wp.array, max_dist: float, winding: bool = False, normals: bool = False) -> tuple[wp.array, wp.array]:
+    """Launch ``_bake_grid_kernel`` on the mesh's device over nodes (N,) vec3; returns the values
+    (N,) float32 and the normals, (N,) vec3 with ``normals``, else (0,)."""
     values = wp.empty(nodes.shape[0], dtype=wp.float32, device=mesh.device)
+    normal = wp.zeros(nodes.shape[0] if normals else 0, dtype=wp.vec3, device=mesh.device)
     wp.launch(
-        _bake_grid_winding_kernel if winding else _bake_grid_kernel,
+        _bake_grid_kernel,
         dim=nodes.shape[0],
-        inputs=[mesh.id, float(max_dist), nodes],
-        outputs=[values],
+        inputs=[mesh.id, float(max_dist), int(winding), nodes],
+        outputs=[values, normal],
         device=mesh.device,
     )
-    return values
+    return values, normal
 
 
-def query_distance(sdf: ObjectSDFData, object_index: wp.array, points: wp.array, distance: wp.array | None = None) -> wp.array:
-    """Launch ``_query_distance_kernel`` on the points' device; returns distance (N,) float32."""
-    if distance is None:
-        distance = wp.empty(points.shape[0], dtype=wp.float32, device=points.device)
-    wp.launch(
-        _query_distance_kernel,
-        dim=points.shape[0],
-        inputs=[sdf, object_index, points],
-        outputs=[distance],
-        device=points.device,
-    )
-    return distance
+def query(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> tuple[wp.array, wp.array, wp.array, wp.array]:
+    """Launch ``_query_kernel`` on the points' device; returns distance (N,) float32, grad (N,)
+    vec3, lower (N,) and upper (N,) float32."""
+    n, device = points.shape[0], points.device
+    out = [wp.empty(n, dtype=dtype, device=device) for dtype in (wp.float32, wp.vec3, wp.float32, wp.float32)]
+    wp.launch(_query_kernel, dim=n, inputs=[sdf, object_index, points], outputs=out, device=device)
+    return tuple(out)
+
+
+def query_distance(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> wp.array:
+    """``object_distance`` of each point (``query``): distance (N,) float32."""
+    return query(sdf, object_index, points)[0]
 
 
 def query_distance_grad(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> tuple[wp.array, wp.array]:
-    """Launch ``_query_distance_grad_kernel``; returns distance (N,) float32 and grad (N,) vec3."""
-    distance = wp.empty(points.shape[0], dtype=wp.float32, device=points.device)
-    grad = wp.empty(points.shape[0], dtype=wp.vec3, device=points.device)
-    wp.launch(
-        _query_distance_grad_kernel,
-        dim=points.shape[0],
-        inputs=[sdf, object_index, points],
-        outputs=[distance, grad],
-        device=points.device,
-    )
-    return distance, grad
+    """``object_distance_grad`` of each point (``query``): distance (N,) float32 and grad (N,) vec3."""
+    return query(sdf, object_index, points)[:2]
 
 
 def query_distance_bounds(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> tuple[wp.array, wp.array]:
-    """Launch ``_query_distance_bounds_kernel``; returns lower (N,) and upper (N,) float32 bounds."""
-    lower = wp.empty(points.shape[0], dtype=wp.float32, device=points.device)
-    upper = wp.empty(points.shape[0], dtype=wp.float32, device=points.device)
-    wp.launch(
-        _query_distance_bounds_kernel,
-        dim=points.shape[0],
-        inputs=[sdf, object_index, points],
-        outputs=[lower, upper],
-        device=points.device,
-    )
-    return lower, upper
+    """``object_distance_bounds`` of each point (``query``): lower (N,) and upper (N,) float32."""
+    return query(sdf, object_index, points)[2:]

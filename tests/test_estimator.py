@@ -58,7 +58,7 @@ def _losses(model, rot, trans, inputs, exact, device, offset=0.0):
     grad = wp.zeros((h, pose_loss.NUM_TERMS), dtype=wp.spatial_vector, device=device)
     jtj = wp.zeros(h, dtype=wp.spatial_matrix, device=device)
     pose_loss.pose_system(
-        model.mesh, model.sdf, model.sdf_normal, model.lower, model.cell, exact, 0.05,
+        model.sdf.data, exact, 0.05,
         to_transforms(rot, trans, device), pivot, _vec3(pts, device), _vec3(nrm, device), offset,
         wp.array(free.astype(np.float32), dtype=wp.vec4, device=device), _vec3(origins, device), _vec3(targets, device),
         (0.003, 0.2, 0.003, 0.004), (1.0, 1.0, 1.0, 1.0), loss, grad, jtj, device=device,

@@ -247,8 +247,8 @@ def test_baked_signs_match_winding_number(name, device):
     axes = [origin[a] + step * np.arange(dims[a]) for a in range(3)]
     nodes = wp.array(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3), dtype=wp.vec3, device=device)
     max_dist = 1.0
-    normal = sdf_kernels.bake_grid(wp_mesh, nodes, max_dist).numpy()
-    winding = sdf_kernels.bake_grid(wp_mesh, nodes, max_dist, winding=True).numpy()
+    normal = sdf_kernels.bake_grid(wp_mesh, nodes, max_dist)[0].numpy()
+    winding = sdf_kernels.bake_grid(wp_mesh, nodes, max_dist, winding=True)[0].numpy()
     clear = np.abs(winding) > 1e-5
     assert np.any(np.sign(normal[clear]) != np.sign(winding[clear]))
     np.testing.assert_allclose(np.abs(normal), np.abs(winding), atol=1e-6)

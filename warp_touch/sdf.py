@@ -8,9 +8,12 @@
 Grid parameters: node spacing ``DEFAULT_SPACING`` (2 mm); the grid covers the mesh's bounding box
 plus ``DEFAULT_PADDING`` (3 cm) on every side, since the hand's proxy points query several
 centimetres away; the spacing grows when an axis would need more than ``MAX_NODES_PER_AXIS``
-nodes. Queries are exact within ``DEFAULT_BAND`` (3 mm) of the surface.
+nodes. Queries are exact within ``DEFAULT_BAND`` (3 mm) of the surface. The pose estimator
+(``warp_touch.pose.estimator.prepare_model``) builds the same type with its own parameters (a
+coarser grid, every node's closest-face normal baked beside its distance) and the same cache.
 
-Cache: baked grids are stored as ``<cache>/sdf/<key>.npz``, the key hashing the mesh's vertices and
+Cache: baked grids are stored as ``<cache>/sdf/<key>.npz`` (arrays ``values``, ``origin``,
+``spacing`` and, baked with normals, ``normals``), the key hashing the mesh's vertices and
 faces and the grid parameters. ``<cache>`` is ``$WARP_TOUCH_CACHE`` if set, else
 ``~/.cache/warp_touch``. Files are written to a temporary name and renamed into place.
 """
@@ -48,12 +51,14 @@ class SDFGrid:
     """A baked signed-distance grid of one object.
 
     values: (nx, ny, nz) float32, metres, negative inside; node (i, j, k) at origin + spacing * (i, j, k).
-    origin: (3,) float64, object frame, metres. spacing: metres.
+    origin: (3,) float64, object frame, metres. spacing: metres. normals: (nx, ny, nz, 3) float32
+    outward unit normals of each node's closest face, or None when baked without them.
     """
 
     values: np.ndarray
     origin: np.ndarray
     spacing: float
+    normals: np.ndarray | None = None
 
     @property
     def nbytes(self) -> int:
@@ -71,9 +76,9 @@ def grid_layout(mesh: ObjectMesh, spacing: float = DEFAULT_SPACING, padding: flo
     return origin, spacing, dims
 
 
-def grid_key(mesh: ObjectMesh, spacing: float = DEFAULT_SPACING, padding: float = DEFAULT_PADDING) -> str:
+def grid_key(mesh: ObjectMesh, spacing: float = DEFAULT_SPACING, padding: float = DEFAULT_PADDING, normals: bool = False) -> str:
     """Cache key of a mesh's grid: a hash of the mesh bytes and the grid parameters."""
-    text = f"{_CACHE_FORMAT}|{mesh.sha}|{float(spacing)!r}|{float(padding)!r}|{MAX_NODES_PER_AXIS}"
+    text = f"{_CACHE_FORMAT}|{mesh.sha}|{float(spacing)!r}|{float(padding)!r}|{MAX_NODES_PER_AXIS}" + ("|normals" if normals else "")
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
@@ -98,10 +103,11 @@ def _write_atomic(path: Path, **arrays) -> None:
         raise
 
 
-def _read_cached(path: Path) -> SDFGrid | None:
+def _read_cached(path: Path, normals: bool) -> SDFGrid | None:
     try:
         with np.load(path) as f:
-            return SDFGrid(f["values"].astype(np.float32), f["origin"].astype(np.float64), float(f["spacing"]))
+            normal = f["normals"].astype(np.float32) if normals else None
+            return SDFGrid(f["values"].astype(np.float32), f["origin"].astype(np.float64), float(f["spacing"]), normal)
     except (OSError, KeyError, ValueError):
         return None
 
@@ -131,6 +137,7 @@ def bake_grid(
     device=None,
     cache: bool = True,
     wp_mesh: wp.Mesh | None = None,
+    normals: bool = False,
 ) -> SDFGrid:
     """Bake (or read from the cache) the signed-distance grid of one mesh.
 
@@ -140,11 +147,12 @@ def bake_grid(
     nodes that break the 1-Lipschitz property against a neighbour are re-queried with the
     generalised winding number (robust, but O(faces) per node on meshes of few large triangles)
     until none is left. Open meshes use the winding number everywhere. ``wp_mesh`` reuses an
-    existing ``wp.Mesh`` of this mesh (built with ``support_winding_number=True``).
+    existing ``wp.Mesh`` of this mesh (built with ``support_winding_number=True``). ``normals``
+    also stores each node's closest-face normal (``SDFGrid.normals``).
     """
-    path = cache_dir() / f"{grid_key(mesh, spacing, padding)}.npz"
+    path = cache_dir() / f"{grid_key(mesh, spacing, padding, normals)}.npz"
     if cache and path.is_file():
-        grid = _read_cached(path)
+        grid = _read_cached(path, normals)
         if grid is not None:
             return grid
     origin, step, dims = grid_layout(mesh, spacing, padding)
@@ -154,22 +162,26 @@ def bake_grid(
     axes = [(origin[a] + step * np.arange(dims[a])).astype(np.float32) for a in range(3)]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
-    def bake(points: np.ndarray, winding: bool) -> np.ndarray:
+    def bake(points: np.ndarray, winding: bool) -> tuple[np.ndarray, np.ndarray]:
         points = wp.array(points, dtype=wp.vec3, device=wp_mesh.device)
-        return sdf_kernels.bake_grid(wp_mesh, points, max_dist, winding).numpy()
+        values, normal = sdf_kernels.bake_grid(wp_mesh, points, max_dist, winding, normals)
+        return values.numpy(), normal.numpy()
 
-    values = bake(nodes, winding=not mesh.watertight)
+    values, normal = bake(nodes, winding=not mesh.watertight)
     redone = np.zeros(values.size, dtype=bool)
     while True:
         suspect = np.flatnonzero(_lipschitz_violations(values.reshape(tuple(dims)), step).reshape(-1) & ~redone)
         if suspect.size == 0:
             break
-        values[suspect] = bake(nodes[suspect], winding=True)
+        values[suspect], redone_normal = bake(nodes[suspect], winding=True)
+        if normals:
+            normal[suspect] = redone_normal
         redone[suspect] = True
-    grid = SDFGrid(values.reshape(tuple(dims)), origin, step)
+    grid = SDFGrid(values.reshape(tuple(dims)), origin, step, normal.reshape(*dims, 3) if normals else None)
     if cache:
+        extra = {} if grid.normals is None else {"normals": grid.normals}
         try:
-            _write_atomic(path, values=grid.values, origin=grid.origin, spacing=np.float64(grid.spacing))
+            _write_atomic(path, values=grid.values, origin=grid.origin, spacing=np.float64(grid.spacing), **extra)
         except OSError as e:
             warnings.warn(f"cannot cache the distance grid in {path.parent} ({e}); set {CACHE_ENV} to a writable folder", stacklevel=2)
     return grid
@@ -181,7 +193,8 @@ class ObjectSDF:
     Attributes (Warp arrays on ``device``, fields of ``data``): ``mesh_id`` (O,) uint64,
     ``grid`` (G,) float32, ``grid_start`` (O,) int32, ``grid_dims`` (O,)
     vec3i, ``grid_origin`` (O,) vec3, ``grid_spacing`` (O,) float32, ``grid_upper`` (O,) vec3,
-    ``grid_inv_spacing`` (O,) float32, ``band`` (metres).
+    ``grid_inv_spacing`` (O,) float32, ``grid_normal`` (G,) vec3 (when every grid has normals,
+    else (0,)), ``band`` (metres).
     ``meshes`` (the ``ObjectMesh`` list), ``wp_meshes`` (kept alive here: ``mesh_id`` refers to
     them) and ``grids`` (the ``SDFGrid`` list) are kept too.
     """
@@ -206,6 +219,9 @@ class ObjectSDF:
         upper = [g.origin + g.spacing * (np.array(g.values.shape) - 1) for g in grids]
         self.grid_upper = wp.array(np.array(upper), dtype=wp.vec3, device=d)
         self.grid_inv_spacing = wp.array([1.0 / g.spacing for g in grids], dtype=wp.float32, device=d)
+        with_normals = all(g.normals is not None for g in grids)
+        normal = np.concatenate([g.normals.reshape(-1, 3) for g in grids]) if with_normals else np.zeros((0, 3), np.float32)
+        self.grid_normal = wp.array(normal, dtype=wp.vec3, device=d)
         data = sdf_kernels.ObjectSDFData()
         data.mesh_id = self.mesh_id
         data.grid = self.grid
@@ -215,6 +231,7 @@ class ObjectSDF:
         data.grid_spacing = self.grid_spacing
         data.grid_upper = self.grid_upper
         data.grid_inv_spacing = self.grid_inv_spacing
+        data.grid_normal = self.grid_normal
         data.band = self.band
         self.data = data
 
@@ -227,14 +244,16 @@ class ObjectSDF:
         band: float = DEFAULT_BAND,
         device=None,
         cache: bool = True,
+        normals: bool = False,
     ) -> ObjectSDF:
-        """Bake (or read cached) grids for ``meshes`` and pack them; ``band`` in metres."""
+        """Bake (or read cached) grids for ``meshes`` (with their node normals when ``normals``) and
+        pack them; ``band`` in metres."""
         if not meshes:
             raise ValueError("ObjectSDF.build needs at least one mesh")
         if not 0.0 <= band < padding:
             raise ValueError(f"band ({band} m) must be in [0, padding = {padding} m)")
         wp_meshes = [make_wp_mesh(m, device) for m in meshes]
-        grids = [bake_grid(m, spacing, padding, device, cache, wm) for m, wm in zip(meshes, wp_meshes)]
+        grids = [bake_grid(m, spacing, padding, device, cache, wm, normals) for m, wm in zip(meshes, wp_meshes)]
         return cls(meshes, wp_meshes, grids, band, device)
 
     @property

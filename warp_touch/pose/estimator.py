@@ -30,21 +30,22 @@ array of points known to lie outside the object (each the centre of a ball of ra
 
 from __future__ import annotations
 
-import hashlib
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
-from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from warp_touch.errors import InputError
 from warp_touch.io import check_contact_offset
 from warp_touch.kernels import pose_loss, render
+from warp_touch.metrics import sample_surface
+from warp_touch.objects import ObjectMesh
 from warp_touch.pose.reconstruct import reconstruct_surface
+from warp_touch.sdf import ObjectSDF
 
 MIN_POINTS = 8
 MIN_SHARD = 64
@@ -155,18 +156,15 @@ class PoseEstimate:
 
 @dataclass
 class PoseModel:
-    """A model prepared for estimation: Warp mesh, baked distance grid, surface samples (object frame)."""
+    """A model prepared for estimation, object frame: its signed-distance model (``sdf``, one
+    object: Warp mesh and grid with node normals) and surface samples with their normals,
+    (``model_samples``, 3) and (``coverage_samples``, 3) float64."""
 
-    mesh: wp.Mesh
-    sdf: wp.array
-    sdf_normal: wp.array
-    lower: np.ndarray
-    cell: float
+    sdf: ObjectSDF
     samples: np.ndarray
     sample_normals: np.ndarray
     coverage_samples: np.ndarray
     coverage_normals: np.ndarray
-    sdf_values: np.ndarray
 
 
 _MODEL_CACHE: dict = {}
@@ -216,45 +214,24 @@ def validate_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
 
 
 def prepare_model(vertices: np.ndarray, faces: np.ndarray, config: PoseConfig | None = None, device=None) -> PoseModel:
-    """Build the Warp mesh, bake the distance grid and sample the surface; cached per mesh and device."""
+    """The model's signed-distance grid with node normals (``warp_touch.sdf``: ``sdf_nodes`` nodes
+    across its largest side plus ``sdf_margin`` on every side, baked once and read from the same
+    disk cache as the simulator's grids) and its surface samples (seed 0); kept in memory per
+    mesh and device."""
     config = config or PoseConfig()
     vertices, faces = validate_mesh(vertices, faces)
     device = wp.get_device(device)
-    key = (hashlib.sha1(vertices.tobytes() + faces.tobytes()).hexdigest(), str(device), config.sdf_nodes, config.sdf_margin,
-           config.model_samples, config.coverage_samples)
+    mesh = ObjectMesh("model", vertices, faces, source="estimate")
+    key = (mesh.sha, str(device), config.sdf_nodes, config.sdf_margin, config.model_samples, config.coverage_samples)
     if key in _MODEL_CACHE:
         return _MODEL_CACHE[key]
-    mesh = wp.Mesh(
-        points=wp.array(vertices.astype(np.float32), dtype=wp.vec3, device=device),
-        indices=wp.array(faces.reshape(-1), dtype=wp.int32, device=device),
-    )
-    lo = vertices.min(axis=0) - config.sdf_margin
-    hi = vertices.max(axis=0) + config.sdf_margin
-    cell = float(np.max(hi - lo) / (config.sdf_nodes - 1))
-    shape = tuple(int(np.ceil((hi[a] - lo[a]) / cell)) + 1 for a in range(3))
-    max_dist = float(np.linalg.norm(hi - lo))
-    sdf, sdf_normal = pose_loss.bake_sdf(mesh, lo, cell, shape, max_dist, device=device)
-    samples, sample_normals = _sample_mesh(vertices, faces, config.model_samples)
-    coverage = _sample_mesh(vertices, faces, config.coverage_samples)
-    model = PoseModel(mesh, sdf, sdf_normal, lo, cell, samples, sample_normals, *coverage, sdf.numpy())
+    spacing = float(np.max(mesh.extent) + 2.0 * config.sdf_margin) / (config.sdf_nodes - 1)
+    sdf = ObjectSDF.build([mesh], spacing=spacing, padding=config.sdf_margin, device=device, normals=True)
+    model = PoseModel(sdf, *sample_surface(vertices, faces, config.model_samples), *sample_surface(vertices, faces, config.coverage_samples))
     if len(_MODEL_CACHE) >= _MODEL_CACHE_SIZE:
         _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
     _MODEL_CACHE[key] = model
     return model
-
-
-def _sample_mesh(vertices, faces, n):
-    """n area-uniform surface samples (fixed seed) and their face normals, object frame."""
-    rng = np.random.default_rng(0)
-    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
-    cross = np.cross(b - a, c - a)
-    area = np.linalg.norm(cross, axis=1)
-    tri = rng.choice(len(faces), size=n, p=area / area.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1.0
-    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
-    pts = a[tri] + u[:, None] * (b[tri] - a[tri]) + v[:, None] * (c[tri] - a[tri])
-    return pts, cross[tri] / np.maximum(area[tri], 1e-18)[:, None]
 
 
 def rotation_grid(n_viewpoints: int, n_inplane: int, seed: int) -> np.ndarray:
@@ -377,7 +354,7 @@ class _Problem:
             grad = wp.zeros((len(r), pose_loss.NUM_TERMS), dtype=wp.spatial_vector, device=self.device)
             jtj = wp.zeros(len(r), dtype=wp.spatial_matrix, device=self.device)
             pose_loss.pose_system(
-                m.mesh, m.sdf, m.sdf_normal, m.lower, m.cell, stage.exact, c.exact_max_dist,
+                m.sdf.data, stage.exact, c.exact_max_dist,
                 to_transforms(r, t, self.device), self.pivot, pts, nrm, self.residual_offset, self.free, rays[0], rays[1],
                 sigma, weight, loss, grad, jtj, device=self.device,
             )
@@ -451,18 +428,11 @@ def distinct_best(rot, trans, loss, keep: int, min_angle: float, min_dist: float
     return order[accepted[:count]]
 
 
-def _grid_distance(model, x):
-    """Trilinear signed distance (metres) of object-frame points x (..., 3) on the model's baked
-    grid, clamped to the grid box (NumPy twin of ``pose_loss._grid_distance`` inside the box)."""
-    u = (x.reshape(-1, 3) - model.lower) / model.cell
-    return map_coordinates(model.sdf_values, u.T, order=1, mode="nearest").reshape(x.shape[:-1])
-
-
 def distinct_placements(rot, trans, loss, keep: int, model, min_dist: float) -> np.ndarray:
     """Indices of up to ``keep`` lowest-loss hypotheses that place the object differently.
 
     Like ``distinct_best``, but a hypothesis is a duplicate of an accepted one when its model
-    surface samples lie within ``min_dist`` (mean |signed distance|, baked grid) of the accepted
+    surface samples lie within ``min_dist`` (mean |signed distance|, ``ObjectSDF.query_distance``) of the accepted
     pose's surface: poses that differ by a symmetry of the object count as one placement. Poses
     whose surface-sample centroids are more than 4 ``min_dist`` apart are taken as distinct
     without the test (a symmetry keeps the surface's centroid in place).
@@ -476,7 +446,7 @@ def distinct_placements(rot, trans, loss, keep: int, model, min_dist: float) -> 
         if len(a):
             world = model.samples @ rot[i].T + trans[i]
             local = np.einsum("aji,asj->asi", rot[a], world[None] - trans[a][:, None, :])
-            if np.any(np.abs(_grid_distance(model, local)).mean(axis=1) < min_dist):
+            if np.any(np.abs(model.sdf.query_distance(0, local).reshape(local.shape[:-1])).mean(axis=1) < min_dist):
                 continue
         accepted.append(i)
         if len(accepted) == keep:
