@@ -375,3 +375,96 @@ def test_exact_sign_near_concave_features_agrees_with_containment(device, name):
     # there); that is inside the simulator's contact tolerance
     far_enough = np.abs(d) > 5e-4
     assert np.array_equal((d < 0)[far_enough], inside[far_enough])
+
+
+@wp.kernel
+def _grid_lookup_kernel(sdf_data: sdf_kernels.ObjectSDFData, points: wp.array(dtype=wp.vec3), measured: wp.array(dtype=wp.vec3),
+                        distance: wp.array(dtype=wp.float32), grad: wp.array(dtype=wp.vec3), nearest: wp.array(dtype=wp.vec3),
+                        matching: wp.array(dtype=wp.vec3)):
+    n = wp.tid()
+    d, g = sdf_kernels.object_grid_distance_grad(sdf_data, 0, points[n])
+    distance[n] = d
+    grad[n] = g
+    nearest[n] = sdf_kernels.object_node_normal(sdf_data, 0, points[n])
+    matching[n] = sdf_kernels.object_matching_normal(sdf_data, 0, points[n], wp.vec3(0.0, 0.0, 1.0), measured[n])
+
+
+def _grid_lookup(model, points, measured, device):
+    n = len(points)
+    out = [wp.empty(n, dtype=dtype, device=device) for dtype in (wp.float32, wp.vec3, wp.vec3, wp.vec3)]
+    wp.launch(_grid_lookup_kernel, dim=n, inputs=[model.data, _wp_inputs(points, device)[1], _wp_inputs(measured, device)[1]],
+              outputs=out, device=device)
+    return [a.numpy().astype(np.float64) for a in out]
+
+
+def test_grid_lookup_matches_numpy(device):
+    """The estimator's grid-only lookup: trilinear value plus the distance to the box, its
+    gradient (central differences of the NumPy interpolation), and the nearest node's and best
+    matching corner's normals (a random normal field, so that any indexing slip shows)."""
+    model = sdf.ObjectSDF.build([objects.make_primitive("cylinder", (0.06, 0.1))], spacing=0.006, padding=0.02, device=device,
+                                normals=True)
+    grid = model.grids[0]
+    rng = np.random.default_rng(3)
+    field = rng.normal(size=grid.normals.shape).astype(np.float32)
+    model.grid_normal.assign(field.reshape(-1, 3) / np.linalg.norm(field.reshape(-1, 3), axis=1, keepdims=True))
+    lo = grid.origin
+    hi = lo + grid.spacing * (np.array(grid.values.shape) - 1)
+    p = rng.uniform(lo - 0.03, hi + 0.03, (3000, 3))
+    u = (np.clip(p, lo, hi) - lo) / grid.spacing
+    frac = u - np.floor(u)
+    p = p[np.all(np.minimum(frac, 1.0 - frac) > 0.01, axis=1)]  # the gradient jumps across cell faces
+    measured = rng.normal(size=p.shape)
+    measured /= np.linalg.norm(measured, axis=1, keepdims=True)
+    d, g, nearest, matching = _grid_lookup(model, p, measured, device)
+
+    def reference(x):
+        clamped = np.clip(x, lo, hi)
+        return _trilinear_numpy(grid, clamped) + np.linalg.norm(x - clamped, axis=1)
+
+    np.testing.assert_allclose(d, reference(p), atol=2e-6)
+    step = 1e-5
+    fd = np.stack([(reference(p + step * e) - reference(p - step * e)) / (2 * step) for e in np.eye(3)], axis=1)
+    np.testing.assert_allclose(g, fd, atol=2e-3)
+    normals = model.grid_normal.numpy().reshape(grid.normals.shape)
+    u = (np.clip(p, lo, hi) - lo) / grid.spacing
+    np.testing.assert_array_equal(nearest, normals[tuple(np.rint(u).astype(int).T)])
+    base = np.minimum(np.floor(u).astype(int), np.array(grid.values.shape) - 2)
+    candidates = np.stack([normals[tuple((base + c).T)] for c in np.ndindex(2, 2, 2)] + [np.tile([0.0, 0.0, 1.0], (len(p), 1))], 1)
+    best = candidates[np.arange(len(p)), np.argmax(np.einsum("nkc,nc->nk", candidates, measured), axis=1)]
+    np.testing.assert_allclose(matching, best, atol=1e-7)
+
+
+def test_baked_normals_are_the_closest_faces(device):
+    """On a box, every node whose closest surface point lies inside one face (by a clear margin)
+    carries that face's outward normal, the symmetry-plane nodes the sign repair re-baked included."""
+    size = np.array([0.09, 0.06, 0.12])
+    half = size / 2
+    grid = sdf.bake_grid(objects.make_primitive("cuboid", size), 0.004, 0.02, device=device, normals=True)
+    axes = [grid.origin[a] + grid.spacing * np.arange(grid.values.shape[a]) for a in range(3)]
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    q = np.abs(x) - half
+    order = np.sort(q, axis=1)
+    outside_one = (q > 0).sum(axis=1) == 1  # beyond exactly one face's plane: that face is closest
+    inside_clear = np.all(q < 0, axis=1) & (order[:, 2] - order[:, 1] > 1e-4)
+    face_axis = np.argmax(q, axis=1)
+    pick = (outside_one & (order[:, 1] < -1e-4)) | inside_clear
+    expected = np.zeros_like(x)
+    expected[np.arange(len(x)), face_axis] = np.sign(x[np.arange(len(x)), face_axis])
+    baked = grid.normals.reshape(-1, 3)
+    assert pick.sum() > 0.5 * len(x)
+    np.testing.assert_allclose(baked[pick], expected[pick], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(baked, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(grid.values.reshape(-1), _box_sdf(x, half), atol=2e-6)
+
+
+def test_cache_keeps_normals_apart(tmp_path):
+    mesh = objects.make_primitive("sphere", 0.03)
+    plain = sdf.bake_grid(mesh, spacing=0.005)
+    assert plain.normals is None
+    with_normals = sdf.bake_grid(mesh, spacing=0.005, normals=True)
+    assert sdf.grid_key(mesh, 0.005, normals=True) != sdf.grid_key(mesh, 0.005)
+    assert len(list(sdf.cache_dir().iterdir())) == 2
+    np.testing.assert_array_equal(with_normals.values, plain.values)
+    cached = sdf.bake_grid(mesh, spacing=0.005, normals=True)
+    np.testing.assert_array_equal(cached.normals, with_normals.normals)
+    assert sdf.bake_grid(mesh, spacing=0.005).normals is None
