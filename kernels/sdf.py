@@ -35,6 +35,13 @@ Query (``object_distance``):
   ``object_distance_near`` returns its lower end unless that is within a given distance of the
   surface, and ``object_distance`` otherwise, from one cell lookup (or, on request, the grid's
   interpolation everywhere).
+- grid only, never the mesh (the pose estimator's coarse stages): ``object_grid_distance_grad``,
+  the interpolation (plus the distance to the grid box outside it) and its exact gradient;
+  ``object_node_normal`` and ``object_matching_normal``, the baked normals of the nearest node
+  and of the cell's node that best matches a measured normal.
+
+One bake (``_bake_grid_kernel``, ``bake_grid``) fills the simulator's and the estimator's grids
+alike; ``warp_touch.sdf.bake_grid`` repairs its signs and caches the result.
 
 Signs: the grid's are robust (see ``warp_touch.sdf.bake_grid``: normal test, winding number where
 a node breaks the Lipschitz property, winding number throughout for open meshes); the exact
