@@ -386,20 +386,24 @@ def _query_kernel(
     points_in: wp.array(dtype=wp.vec3),
     # data out
     distance_out: wp.array(dtype=wp.float32),
+    grad_distance_out: wp.array(dtype=wp.float32),
     grad_out: wp.array(dtype=wp.vec3),
     lower_out: wp.array(dtype=wp.float32),
     upper_out: wp.array(dtype=wp.float32),
 ):
-    """``object_distance_grad`` and ``object_distance_bounds`` of each point.
+    """``object_distance``, ``object_distance_grad`` and ``object_distance_bounds`` of each point.
 
     object_index_in: (N,) int32 in [0, O); points_in: (N,) vec3, object frame, metres;
-    distance_out: (N,) float32, metres, negative inside (``object_distance``); grad_out: (N,) vec3
-    unit; lower_out, upper_out: (N,) float32, metres.
+    distance_out (``object_distance``) and grad_distance_out (``object_distance_grad``'s): (N,)
+    float32, metres, negative inside; grad_out: (N,) vec3 unit; lower_out, upper_out: (N,)
+    float32, metres.
     """
     n = wp.tid()
-    d, g = object_distance_grad(sdf, object_index_in[n], points_in[n])
-    lower, upper = object_distance_bounds(sdf, object_index_in[n], points_in[n])
-    distance_out[n] = d
+    p = points_in[n]
+    d, g = object_distance_grad(sdf, object_index_in[n], p)
+    lower, upper = object_distance_bounds(sdf, object_index_in[n], p)
+    distance_out[n] = object_distance(sdf, object_index_in[n], p)
+    grad_distance_out[n] = d
     grad_out[n] = g
     lower_out[n] = lower
     upper_out[n] = upper
@@ -420,11 +424,11 @@ def bake_grid(mesh: wp.Mesh, nodes: wp.array, max_dist: float, winding: bool = F
     return values, normal
 
 
-def query(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> tuple[wp.array, wp.array, wp.array, wp.array]:
-    """Launch ``_query_kernel`` on the points' device; returns distance (N,) float32, grad (N,)
-    vec3, lower (N,) and upper (N,) float32."""
+def query(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> tuple[wp.array, ...]:
+    """Launch ``_query_kernel`` on the points' device; returns distance (N,) float32, the
+    gradient query's distance (N,) float32 and grad (N,) vec3, lower (N,) and upper (N,) float32."""
     n, device = points.shape[0], points.device
-    out = [wp.empty(n, dtype=dtype, device=device) for dtype in (wp.float32, wp.vec3, wp.float32, wp.float32)]
+    out = [wp.empty(n, dtype=dtype, device=device) for dtype in (wp.float32, wp.float32, wp.vec3, wp.float32, wp.float32)]
     wp.launch(_query_kernel, dim=n, inputs=[sdf, object_index, points], outputs=out, device=device)
     return tuple(out)
 
@@ -436,9 +440,9 @@ def query_distance(sdf: ObjectSDFData, object_index: wp.array, points: wp.array)
 
 def query_distance_grad(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> tuple[wp.array, wp.array]:
     """``object_distance_grad`` of each point (``query``): distance (N,) float32 and grad (N,) vec3."""
-    return query(sdf, object_index, points)[:2]
+    return query(sdf, object_index, points)[1:3]
 
 
 def query_distance_bounds(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> tuple[wp.array, wp.array]:
     """``object_distance_bounds`` of each point (``query``): lower (N,) and upper (N,) float32."""
-    return query(sdf, object_index, points)[2:]
+    return query(sdf, object_index, points)[3:]
