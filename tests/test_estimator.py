@@ -290,3 +290,27 @@ def test_uncovered_fraction_prefers_the_pose_the_contacts_cover(device):
                            np.array([0.4, 0.0, 0.15]), wp.get_device(device), pool)
         frac = problem.uncovered(np.stack([np.eye(3)] * 2), np.array([[0.0, 0.0, 0.15], [0.0, 0.04, 0.15]]))
     assert frac[0] == 0.0 and frac[1] > 0.0
+
+
+def test_model_grid_is_baked_once_into_the_disk_cache(tmp_path, monkeypatch, device):
+    """A fresh process (empty memory cache) reads the model's grid and node normals from the
+    simulator's disk cache instead of baking them again; the grid is the cube's signed distance."""
+    from warp_touch import sdf
+    from warp_touch.kernels import sdf as sdf_kernels
+    from warp_touch.pose import estimator
+
+    monkeypatch.setenv(sdf.CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(estimator, "_MODEL_CACHE", {})
+    first = prepare_model(CUBE.vertices, CUBE.faces, device=device).sdf.grids[0]
+    assert len(list(sdf.cache_dir().iterdir())) == 1
+    axes = [first.origin[a] + first.spacing * np.arange(first.values.shape[a]) for a in range(3)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    q = np.abs(nodes) - 0.05
+    box = np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+    np.testing.assert_allclose(first.values.reshape(-1), box, atol=2e-6)
+
+    monkeypatch.setattr(estimator, "_MODEL_CACHE", {})
+    monkeypatch.setattr(sdf_kernels, "bake_grid", lambda *a, **k: pytest.fail("baked again"))
+    second = prepare_model(CUBE.vertices, CUBE.faces, device=device).sdf.grids[0]
+    np.testing.assert_array_equal(second.values, first.values)
+    np.testing.assert_array_equal(second.normals, first.normals)
