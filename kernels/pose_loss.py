@@ -26,6 +26,9 @@ Terms (index into the ``(H, NUM_TERMS)`` outputs):
   front-most surface sample) the model's ray-cast depth minus the observed depth. A ray that
   misses the model costs the constant rho(``MISS_RESIDUAL``).
 
+``placement_gap`` measures how far apart two placements of the model are (``distinct_placements``
+in the estimator: symmetric copies of one placement count once).
+
 The model is object 0 of a ``kernels.sdf.ObjectSDFData`` baked with node normals
 (``warp_touch.sdf.ObjectSDF.build(..., normals=True)``): its distance comes from the grid
 (``sdf.object_grid_distance_grad``: trilinear, plus the distance to the grid box outside it;
@@ -237,3 +240,38 @@ def pose_system(
         outputs=[loss, grad, jtj],
         device=device,
     )
+
+
+@wp.kernel
+def _placement_gap_kernel(
+    # model
+    sdf: ObjectSDFData,
+    samples_in: wp.array(dtype=wp.vec3),
+    # data in
+    pose: wp.transform,
+    others_in: wp.array(dtype=wp.transform),
+    # data out
+    gap_out: wp.array(dtype=float),
+):
+    """How far apart two placements of the model are: the mean |signed distance| (grid only,
+    ``sdf.object_grid_distance_grad``) of the model's surface samples placed at ``pose`` to the
+    model placed at each of ``others_in``.
+
+    One thread per other pose (launch dim = K). sdf: the model as object 0; samples_in: (S,)
+    surface samples, object frame, metres; pose and others_in (K,): object-to-world transforms,
+    quaternion xyzw; gap_out: (K,) float32, metres.
+    """
+    k = wp.tid()
+    relative = wp.transform_multiply(wp.transform_inverse(others_in[k]), pose)
+    total = float(0.0)
+    for s in range(samples_in.shape[0]):
+        d, _g = object_grid_distance_grad(sdf, 0, wp.transform_point(relative, samples_in[s]))
+        total += wp.abs(d)
+    gap_out[k] = total / float(samples_in.shape[0])
+
+
+def placement_gap(sdf: ObjectSDFData, samples: wp.array, pose: wp.transform, others: wp.array, device=None) -> wp.array:
+    """Launch ``_placement_gap_kernel`` over the K poses of ``others``; returns gap (K,) float32, metres."""
+    gap = wp.empty(others.shape[0], dtype=float, device=device)
+    wp.launch(_placement_gap_kernel, dim=others.shape[0], inputs=[sdf, samples, pose, others], outputs=[gap], device=device)
+    return gap

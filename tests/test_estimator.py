@@ -314,3 +314,29 @@ def test_model_grid_is_baked_once_into_the_disk_cache(tmp_path, monkeypatch, dev
     second = prepare_model(CUBE.vertices, CUBE.faces, device=device).sdf.grids[0]
     np.testing.assert_array_equal(second.values, first.values)
     np.testing.assert_array_equal(second.normals, first.normals)
+
+
+def test_placement_gap_matches_numpy(device):
+    """``pose_loss.placement_gap``: mean |trilinear grid distance| (SciPy's interpolation of the
+    baked nodes, plus the distance to the grid box outside it) of the model's samples at one pose,
+    seen from the model at other poses."""
+    from scipy.ndimage import map_coordinates
+
+    model = prepare_model(CUBE.vertices, CUBE.faces, device=device)
+    grid = model.sdf.grids[0]
+    rng = np.random.default_rng(2)
+    rot = Rotation.random(5, random_state=rng).as_matrix()
+    trans = rng.uniform(-0.01, 0.01, (5, 3))
+    samples = wp.array(model.samples.astype(np.float32), dtype=wp.vec3, device=device)
+    poses = to_transforms(rot, trans, device).numpy()
+    gap = pose_loss.placement_gap(model.sdf.data, samples, wp.transform(*poses[0]),
+                                  wp.array(poses[1:], dtype=wp.transform, device=device), device=device).numpy()
+    world = model.samples @ rot[0].T + trans[0]
+    local = np.einsum("kji,ksj->ksi", rot[1:], world[None] - trans[1:, None, :])
+    upper = grid.origin + grid.spacing * (np.array(grid.values.shape) - 1)
+    clamped = np.clip(local.reshape(-1, 3), grid.origin, upper)
+    d = map_coordinates(grid.values.astype(np.float64), ((clamped - grid.origin) / grid.spacing).T, order=1)
+    d += np.linalg.norm(local.reshape(-1, 3) - clamped, axis=1)
+    ref = np.abs(d).reshape(4, -1).mean(axis=1)
+    assert np.all(ref > 1e-3)  # the poses differ: a real gap to compare
+    np.testing.assert_allclose(gap, ref, rtol=1e-3, atol=2e-6)

@@ -432,21 +432,25 @@ def distinct_placements(rot, trans, loss, keep: int, model, min_dist: float) -> 
     """Indices of up to ``keep`` lowest-loss hypotheses that place the object differently.
 
     Like ``distinct_best``, but a hypothesis is a duplicate of an accepted one when its model
-    surface samples lie within ``min_dist`` (mean |signed distance|, ``ObjectSDF.query_distance``) of the accepted
-    pose's surface: poses that differ by a symmetry of the object count as one placement. Poses
-    whose surface-sample centroids are more than 4 ``min_dist`` apart are taken as distinct
-    without the test (a symmetry keeps the surface's centroid in place).
+    surface samples lie within ``min_dist`` (mean |signed distance| on the grid,
+    ``pose_loss.placement_gap``) of the accepted pose's surface: poses that differ by a symmetry
+    of the object count as one placement. Poses whose surface-sample centroids are more than 4
+    ``min_dist`` apart are taken as distinct without the test (a symmetry keeps the surface's
+    centroid in place).
     """
     order = np.argsort(loss, kind="stable")
     centroid = rot @ model.samples.mean(axis=0) + trans
+    device = model.sdf.device
+    samples = wp.array(model.samples.astype(np.float32), dtype=wp.vec3, device=device)
+    poses = to_transforms(rot, trans, device).numpy()
     accepted = []
     for i in order:
         a = np.array(accepted, dtype=np.int64)
         a = a[((centroid[a] - centroid[i]) ** 2).sum(axis=1) < (4.0 * min_dist) ** 2]
         if len(a):
-            world = model.samples @ rot[i].T + trans[i]
-            local = np.einsum("aji,asj->asi", rot[a], world[None] - trans[a][:, None, :])
-            if np.any(np.abs(model.sdf.query_distance(0, local).reshape(local.shape[:-1])).mean(axis=1) < min_dist):
+            others = wp.array(poses[a], dtype=wp.transform, device=device)
+            gap = pose_loss.placement_gap(model.sdf.data, samples, wp.transform(*poses[i]), others, device=device).numpy()
+            if np.any(gap < min_dist):
                 continue
         accepted.append(i)
         if len(accepted) == keep:
