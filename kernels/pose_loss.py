@@ -248,21 +248,21 @@ def _placement_gap_kernel(
     sdf: ObjectSDFData,
     samples_in: wp.array(dtype=wp.vec3),
     # data in
-    pose: wp.transform,
+    poses_in: wp.array(dtype=wp.transform),
     others_in: wp.array(dtype=wp.transform),
     # data out
     gap_out: wp.array(dtype=float),
 ):
-    """How far apart two placements of the model are: the mean |signed distance| (grid only,
-    ``sdf.object_grid_distance_grad``) of the model's surface samples placed at ``pose`` to the
-    model placed at each of ``others_in``.
+    """How far apart pairs of placements of the model are: the mean |signed distance| (grid
+    only, ``sdf.object_grid_distance_grad``) of the model's surface samples placed at
+    ``poses_in[k]`` to the model placed at ``others_in[k]``.
 
-    One thread per other pose (launch dim = K). sdf: the model as object 0; samples_in: (S,)
-    surface samples, object frame, metres; pose and others_in (K,): object-to-world transforms,
+    One thread per pair (launch dim = K). sdf: the model as object 0; samples_in: (S,) surface
+    samples, object frame, metres; poses_in, others_in: (K,) object-to-world transforms,
     quaternion xyzw; gap_out: (K,) float32, metres.
     """
     k = wp.tid()
-    relative = wp.transform_multiply(wp.transform_inverse(others_in[k]), pose)
+    relative = wp.transform_multiply(wp.transform_inverse(others_in[k]), poses_in[k])
     total = float(0.0)
     for s in range(samples_in.shape[0]):
         d, _g = object_grid_distance_grad(sdf, 0, wp.transform_point(relative, samples_in[s]))
@@ -270,8 +270,8 @@ def _placement_gap_kernel(
     gap_out[k] = total / float(samples_in.shape[0])
 
 
-def placement_gap(sdf: ObjectSDFData, samples: wp.array, pose: wp.transform, others: wp.array, device=None) -> wp.array:
-    """Launch ``_placement_gap_kernel`` over the K poses of ``others``; returns gap (K,) float32, metres."""
-    gap = wp.empty(others.shape[0], dtype=float, device=device)
-    wp.launch(_placement_gap_kernel, dim=others.shape[0], inputs=[sdf, samples, pose, others], outputs=[gap], device=device)
+def placement_gap(sdf: ObjectSDFData, samples: wp.array, poses: wp.array, others: wp.array, device=None) -> wp.array:
+    """Launch ``_placement_gap_kernel`` over the K pairs (``poses``, ``others``); returns gap (K,) float32, metres."""
+    gap = wp.empty(poses.shape[0], dtype=float, device=device)
+    wp.launch(_placement_gap_kernel, dim=poses.shape[0], inputs=[sdf, samples, poses, others], outputs=[gap], device=device)
     return gap

@@ -329,7 +329,7 @@ def test_placement_gap_matches_numpy(device):
     trans = rng.uniform(-0.01, 0.01, (5, 3))
     samples = wp.array(model.samples.astype(np.float32), dtype=wp.vec3, device=device)
     poses = to_transforms(rot, trans, device).numpy()
-    gap = pose_loss.placement_gap(model.sdf.data, samples, wp.transform(*poses[0]),
+    gap = pose_loss.placement_gap(model.sdf.data, samples, wp.array(poses[[0] * 4], dtype=wp.transform, device=device),
                                   wp.array(poses[1:], dtype=wp.transform, device=device), device=device).numpy()
     world = model.samples @ rot[0].T + trans[0]
     local = np.einsum("kji,ksj->ksi", rot[1:], world[None] - trans[1:, None, :])

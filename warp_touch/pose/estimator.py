@@ -436,26 +436,29 @@ def distinct_placements(rot, trans, loss, keep: int, model, min_dist: float) -> 
     ``pose_loss.placement_gap``) of the accepted pose's surface: poses that differ by a symmetry
     of the object count as one placement. Poses whose surface-sample centroids are more than 4
     ``min_dist`` apart are taken as distinct without the test (a symmetry keeps the surface's
-    centroid in place).
+    centroid in place). Every close pair is measured at once (memory quadratic in the number of
+    hypotheses: meant for the few entering the exact stages).
     """
     order = np.argsort(loss, kind="stable")
-    centroid = rot @ model.samples.mean(axis=0) + trans
-    device = model.sdf.device
-    samples = wp.array(model.samples.astype(np.float32), dtype=wp.vec3, device=device)
-    poses = to_transforms(rot, trans, device).numpy()
+    centroid = (rot @ model.samples.mean(axis=0) + trans)[order]
+    # the gap of every close pair (a later hypothesis against an earlier one) in one launch
+    close = np.tril(((centroid[:, None] - centroid[None]) ** 2).sum(axis=2) < (4.0 * min_dist) ** 2, -1)
+    later, earlier = np.nonzero(close)
+    gap = np.full(close.shape, np.inf)
+    if len(later):
+        device = model.sdf.device
+        poses = to_transforms(rot[order], trans[order], device).numpy()
+        samples = wp.array(model.samples.astype(np.float32), dtype=wp.vec3, device=device)
+        pair = lambda idx: wp.array(poses[idx], dtype=wp.transform, device=device)
+        gap[later, earlier] = pose_loss.placement_gap(model.sdf.data, samples, pair(later), pair(earlier), device=device).numpy()
     accepted = []
-    for i in order:
-        a = np.array(accepted, dtype=np.int64)
-        a = a[((centroid[a] - centroid[i]) ** 2).sum(axis=1) < (4.0 * min_dist) ** 2]
-        if len(a):
-            others = wp.array(poses[a], dtype=wp.transform, device=device)
-            gap = pose_loss.placement_gap(model.sdf.data, samples, wp.transform(*poses[i]), others, device=device).numpy()
-            if np.any(gap < min_dist):
-                continue
+    for i in range(len(order)):
+        if np.any(gap[i, accepted] < min_dist):
+            continue
         accepted.append(i)
         if len(accepted) == keep:
             break
-    return np.array(accepted, dtype=np.int64)
+    return order[np.array(accepted, dtype=np.int64)]
 
 
 def _free_balls(free_space, radius) -> np.ndarray:
