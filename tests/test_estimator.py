@@ -58,7 +58,7 @@ def _losses(model, rot, trans, inputs, exact, device, offset=0.0):
     grad = wp.zeros((h, pose_loss.NUM_TERMS), dtype=wp.spatial_vector, device=device)
     jtj = wp.zeros(h, dtype=wp.spatial_matrix, device=device)
     pose_loss.pose_system(
-        model.mesh, model.sdf, model.sdf_normal, model.lower, model.cell, exact, 0.05,
+        model.sdf.data, exact, 0.05,
         to_transforms(rot, trans, device), pivot, _vec3(pts, device), _vec3(nrm, device), offset,
         wp.array(free.astype(np.float32), dtype=wp.vec4, device=device), _vec3(origins, device), _vec3(targets, device),
         (0.003, 0.2, 0.003, 0.004), (1.0, 1.0, 1.0, 1.0), loss, grad, jtj, device=device,
@@ -290,3 +290,53 @@ def test_uncovered_fraction_prefers_the_pose_the_contacts_cover(device):
                            np.array([0.4, 0.0, 0.15]), wp.get_device(device), pool)
         frac = problem.uncovered(np.stack([np.eye(3)] * 2), np.array([[0.0, 0.0, 0.15], [0.0, 0.04, 0.15]]))
     assert frac[0] == 0.0 and frac[1] > 0.0
+
+
+def test_model_grid_is_baked_once_into_the_disk_cache(tmp_path, monkeypatch, device):
+    """A fresh process (empty memory cache) reads the model's grid and node normals from the
+    simulator's disk cache instead of baking them again; the grid is the cube's signed distance."""
+    from warp_touch import sdf
+    from warp_touch.kernels import sdf as sdf_kernels
+    from warp_touch.pose import estimator
+
+    monkeypatch.setenv(sdf.CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(estimator, "_MODEL_CACHE", {})
+    first = prepare_model(CUBE.vertices, CUBE.faces, device=device).sdf.grids[0]
+    assert len(list(sdf.cache_dir().iterdir())) == 1
+    axes = [first.origin[a] + first.spacing * np.arange(first.values.shape[a]) for a in range(3)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    q = np.abs(nodes) - 0.05
+    box = np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+    np.testing.assert_allclose(first.values.reshape(-1), box, atol=2e-6)
+
+    monkeypatch.setattr(estimator, "_MODEL_CACHE", {})
+    monkeypatch.setattr(sdf_kernels, "bake_grid", lambda *a, **k: pytest.fail("baked again"))
+    second = prepare_model(CUBE.vertices, CUBE.faces, device=device).sdf.grids[0]
+    np.testing.assert_array_equal(second.values, first.values)
+    np.testing.assert_array_equal(second.normals, first.normals)
+
+
+def test_placement_gap_matches_numpy(device):
+    """``pose_loss.placement_gap``: mean |trilinear grid distance| (SciPy's interpolation of the
+    baked nodes, plus the distance to the grid box outside it) of the model's samples at one pose,
+    seen from the model at other poses."""
+    from scipy.ndimage import map_coordinates
+
+    model = prepare_model(CUBE.vertices, CUBE.faces, device=device)
+    grid = model.sdf.grids[0]
+    rng = np.random.default_rng(2)
+    rot = Rotation.random(5, random_state=rng).as_matrix()
+    trans = rng.uniform(-0.01, 0.01, (5, 3))
+    samples = wp.array(model.samples.astype(np.float32), dtype=wp.vec3, device=device)
+    poses = to_transforms(rot, trans, device).numpy()
+    gap = pose_loss.placement_gap(model.sdf.data, samples, wp.array(poses[[0] * 4], dtype=wp.transform, device=device),
+                                  wp.array(poses[1:], dtype=wp.transform, device=device), device=device).numpy()
+    world = model.samples @ rot[0].T + trans[0]
+    local = np.einsum("kji,ksj->ksi", rot[1:], world[None] - trans[1:, None, :])
+    upper = grid.origin + grid.spacing * (np.array(grid.values.shape) - 1)
+    clamped = np.clip(local.reshape(-1, 3), grid.origin, upper)
+    d = map_coordinates(grid.values.astype(np.float64), ((clamped - grid.origin) / grid.spacing).T, order=1)
+    d += np.linalg.norm(local.reshape(-1, 3) - clamped, axis=1)
+    ref = np.abs(d).reshape(4, -1).mean(axis=1)
+    assert np.all(ref > 1e-3)  # the poses differ: a real gap to compare
+    np.testing.assert_allclose(gap, ref, rtol=1e-3, atol=2e-6)
