@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("explore", help="explore one object and write the contact run file")
     _add_object_args(p)
     p.add_argument("--object-pose", default="random", help='"random" or "x y z qx qy qz qw" (object-to-world)')
-    p.add_argument("--explorer", choices=["grid", "random", "policy"], default="grid")
+    p.add_argument("--explorer", choices=["grid", "random", "nbt", "policy"], default="grid")
     p.add_argument("--policy", metavar="CKPT", help="policy checkpoint for --explorer policy")
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int_at_least(0), default=0)
@@ -94,10 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="explore + estimate per trial; IoU, ADD-S, AUC per trial and mean")
     _add_object_args(p, multiple=True)
-    p.add_argument("--explorer", choices=["grid", "random", "policy"], default="grid")
+    p.add_argument("--explorer", default="grid", metavar="NAMES",
+                   help="comma-separated explorers from grid, random, nbt, policy (default: %(default)s)")
     p.add_argument("--policy", metavar="CKPT")
     p.add_argument("--trials", type=int_at_least(1), default=4)
-    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--steps", default="100", metavar="BUDGETS",
+                   help="comma-separated, increasing touch budgets: one run to the largest, scored at each (default: %(default)s)")
+    p.add_argument("--plot", metavar="PNG", help="picture of success and AUC of ADD-S against steps, one curve per explorer")
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--json", action="store_true")
     _add_device_arg(p)

@@ -1,5 +1,6 @@
 """Explore + estimate per trial (``warp-touch evaluate``): IoU, ADD-S, AUC of ADD-S, ADD per
-trial, per object and overall."""
+trial, per object and overall, for each explorer and each touch budget (``--steps 5,10,25``:
+one run per trial to the largest budget, scored as it stood after each budget)."""
 
 from __future__ import annotations
 
@@ -12,8 +13,9 @@ import numpy as np
 
 from warp_touch import metrics
 from warp_touch.errors import InputError
-from warp_touch.explore import explore
-from warp_touch.io import RunData
+from warp_touch.explore import explore_budgets, parse_budgets
+from warp_touch.explorers import EXPLORERS
+from warp_touch.io import RunData, check_outputs
 from warp_touch.objects import ObjectMesh, objects_from_args
 from warp_touch.pose import estimate
 
@@ -61,35 +63,128 @@ def check_distinct(objects: list[ObjectMesh]) -> None:
         seen.add(key)
 
 
+SUCCESS_THRESHOLDS = {"success_5mm": 0.005, "success_1cm": 0.01}
+"""Success rates: the share of trials with an estimate under these ADD-S [m]."""
+TOUCH_BUDGET_SUCCESS = 0.9
+"""The touch budget of an explorer: the smallest budget at which this share of the trials is under 5 mm."""
+EXPLORER_NAMES = (*EXPLORERS, "nbt", "policy")
+
+
+def parse_explorers(text: str, policy=None) -> list[str]:
+    """Explorer names from a comma-separated list ("grid,nbt"); InputError for an unknown name,
+    a repeated one, or "policy" without a checkpoint."""
+    names = [t.strip() for t in str(text).split(",")]
+    for name in names:
+        if name not in EXPLORER_NAMES:
+            raise InputError(f"--explorer {text!r}: unknown explorer {name!r}; choose from {', '.join(EXPLORER_NAMES)}")
+    if len(set(names)) < len(names):
+        raise InputError(f"--explorer {text!r} names an explorer twice; list each once")
+    if "policy" in names and policy is None:
+        raise InputError("--explorer policy needs --policy CKPT (a checkpoint of train/train_explorer.py)")
+    return names
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Summary rows per (explorer, budget, object) and over all objects ("ALL"), in the order the
+    rows first name them: trials, failures (trials without an estimate), the mean contacts, iou,
+    voxel_iou, add_s_m, add_m over the trials that have them, auc_add_s (a failure counts 0) and
+    the success rates of ``SUCCESS_THRESHOLDS`` (a failure counts as no success)."""
+    keys = ["iou", "voxel_iou", "add_s_m", "add_m", "contacts"]
+    summary = []
+    groups = dict.fromkeys((r["explorer"], r["budget"]) for r in rows)
+    for explorer, budget in groups:
+        sel_eb = [r for r in rows if r["explorer"] == explorer and r["budget"] == budget]
+        for name in [*dict.fromkeys(r["object"] for r in sel_eb), "ALL"]:
+            sel = [r for r in sel_eb if name in ("ALL", r["object"])]
+            mean = {"explorer": explorer, "budget": budget, "object": name, "trials": len(sel),
+                    "failures": sum(r["add_s_m"] is None for r in sel)}
+            for k in keys:
+                vals = [r[k] for r in sel if r[k] is not None]
+                mean[k] = float(np.mean(vals)) if vals else None
+            add_s = [np.inf if r["add_s_m"] is None else r["add_s_m"] for r in sel]
+            mean["auc_add_s"] = metrics.auc_add_s(add_s)
+            for key, threshold in SUCCESS_THRESHOLDS.items():
+                mean[key] = float(np.mean([d < threshold for d in add_s]))
+            summary.append(mean)
+    return summary
+
+
+def touch_budgets(summary: list[dict], success: float = TOUCH_BUDGET_SUCCESS) -> dict:
+    """Per explorer, the smallest budget whose "ALL" row has ``success_5mm`` of at least
+    ``success``, or None when no budget reaches it."""
+    out = {}
+    for r in summary:
+        if r["object"] == "ALL":
+            out.setdefault(r["explorer"], None)
+            if out[r["explorer"]] is None and r["success_5mm"] >= success:
+                out[r["explorer"]] = r["budget"]
+    return out
+
+
+def plot_budgets(summary: list[dict], path) -> None:
+    """Picture of the "ALL" rows: success rates (ADD-S under 5 mm, solid; under 1 cm, dashed) and
+    AUC of ADD-S against the touch budget, one colour per explorer."""
+    import matplotlib.pyplot as plt
+
+    from warp_touch.plotting import save_figure
+
+    fig, (ax_s, ax_a) = plt.subplots(1, 2, figsize=(10, 4))
+    all_rows = [r for r in summary if r["object"] == "ALL"]
+    for i, explorer in enumerate(dict.fromkeys(r["explorer"] for r in all_rows)):
+        sel = [r for r in all_rows if r["explorer"] == explorer]
+        steps = [r["budget"] for r in sel]
+        color = f"C{i}"
+        ax_s.plot(steps, [r["success_5mm"] for r in sel], "o-", color=color, label=f"{explorer} (< 5 mm)")
+        ax_s.plot(steps, [r["success_1cm"] for r in sel], "s--", color=color, label=f"{explorer} (< 1 cm)")
+        ax_a.plot(steps, [r["auc_add_s"] for r in sel], "o-", color=color, label=explorer)
+    trials = all_rows[0]["trials"] if all_rows else 0
+    for ax, label in ((ax_s, "success rate"), (ax_a, "AUC of ADD-S")):
+        ax.set_xlabel("touch budget [steps]")
+        ax.set_ylabel(label)
+        ax.set_ylim(0.0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"touch budget: {trials} trials per explorer and budget")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def run(args) -> int:
+    budgets = parse_budgets(args.steps)
+    explorers = parse_explorers(args.explorer, args.policy)
+    check_outputs({"--plot": args.plot}, inputs=[*(args.mesh or []), args.policy], pictures=["--plot"])
     objects = objects_from_args(args)
     check_distinct(objects)
     rows = []
-    for obj in objects:
-        for trial in range(args.trials):
-            seed = args.seed + trial
-            run_data = explore(obj, args.explorer, args.steps, seed, device=args.device, progress=False, policy=args.policy)
-            row = evaluate_run(run_data, obj, seed=seed, device=args.device)
-            row["trial"] = trial
-            rows.append(row)
-            if row["error"] is not None:
-                warnings.warn(f"{obj.name} trial {trial}: no estimate ({row['error']}); it scores AUC 0 in the mean",
-                              stacklevel=1)
-            print(f"{obj.name} trial {trial}: {row['contacts']} contacts, IoU {row['iou']:.3f}, "
-                  f"ADD-S {row['add_s_m'] if row['add_s_m'] is None else round(row['add_s_m'], 4)}", file=sys.stderr)
-    keys = ["iou", "voxel_iou", "add_s_m", "auc_add_s", "add_m", "contacts"]
-    summary = []
-    for name in [o.name for o in objects] + ["ALL"]:
-        sel = [r for r in rows if name in ("ALL", r["object"])]
-        mean = {"object": name, "trials": len(sel)}
-        for k in keys:
-            vals = [r[k] for r in sel if r[k] is not None]
-            mean[k] = float(np.mean(vals)) if vals else None
-        # a trial without an estimate scores AUC 0 in the mean
-        mean["auc_add_s"] = float(np.mean([r["auc_add_s"] or 0.0 for r in sel]))
-        summary.append(mean)
+    for explorer in explorers:
+        for obj in objects:
+            for trial in range(args.trials):
+                seed = args.seed + trial
+                runs = explore_budgets(obj, explorer, budgets, seed, device=args.device, progress=False, policy=args.policy)
+                scored = []
+                for budget, run_data in zip(budgets, runs):
+                    row = evaluate_run(run_data, obj, seed=seed, device=args.device)
+                    row.update(explorer=explorer, trial=trial, budget=budget)
+                    rows.append(row)
+                    if row["error"] is not None:
+                        warnings.warn(f"{explorer} {obj.name} trial {trial} at {budget} steps: no estimate ({row['error']}); "
+                                      "it counts as a failure", stacklevel=1)
+                    scored.append(f"{budget}: {row['contacts']} contacts, ADD-S "
+                                  f"{'none' if row['add_s_m'] is None else round(row['add_s_m'], 4)}")
+                print(f"{explorer} {obj.name} trial {trial}: " + "; ".join(scored), file=sys.stderr)
+    summary = summarise(rows)
+    budget_90 = touch_budgets(summary)
+    if args.plot:
+        plot_budgets(summary, args.plot)
     if args.json:
-        print(json.dumps({"trials": rows, "summary": summary}))
+        print(json.dumps({"trials": rows, "summary": summary, "touch_budget_90": budget_90}))
     else:
-        print(metrics.summary_table(summary, ["object", "trials", "contacts", "iou", "voxel_iou", "add_s_m", "auc_add_s", "add_m"]))
+        columns = ["explorer", "budget", "object", "trials", "failures", "contacts", "iou", "voxel_iou", "add_s_m",
+                   "auc_add_s", "success_5mm", "success_1cm", "add_m"]
+        print(metrics.summary_table(summary, columns))
+        for explorer, budget in budget_90.items():
+            reached = f"{budget} steps" if budget is not None else f"not reached within {budgets[-1]} steps"
+            print(f"{explorer}: touch budget to {TOUCH_BUDGET_SUCCESS:.0%} of trials under 5 mm: {reached}")
+    if args.plot:
+        print(f"picture -> {args.plot}", file=sys.stderr)
     return 0

@@ -32,12 +32,14 @@ MAX_STEPS = 1_000_000
 """Most steps of one run (its wrist poses take 28 bytes a step; the free-space record is bounded)."""
 
 
-def _hand_points(env: TouchEnv, wrist: np.ndarray) -> np.ndarray:
-    """(2P, 3) world positions of the hand's proxies in world 0 at wrist pose ``wrist`` (7,),
+def hand_points(env: TouchEnv) -> np.ndarray:
+    """(W, 2P, 3) world positions of the hand's proxies in every world at its current wrist pose,
     with the fingers open and at their stops of the last step."""
-    bends = np.stack([env.model.hand.finger_s_min.numpy(), env.state.finger_bend.numpy()[0]])
-    points, _ = env.model.hand.proxy_points_world(np.tile(wrist[:3], (2, 1)), np.tile(wrist[3:], (2, 1)), bends)
-    return points.reshape(-1, 3)
+    W = env.num_worlds
+    wrist = env.state.wrist.numpy().astype(np.float64)
+    bends = np.concatenate([np.tile(env.model.hand.finger_s_min.numpy(), (W, 1)), env.state.finger_bend.numpy()])
+    points, _ = env.model.hand.proxy_points_world(np.tile(wrist[:, :3], (2, 1)), np.tile(wrist[:, 3:], (2, 1)), bends)
+    return points.reshape(2, W, -1, 3).transpose(1, 0, 2, 3).reshape(W, -1, 3)
 
 
 class FreeSpaceRecord:
@@ -149,6 +151,31 @@ def explore(
     """
     if not 1 <= steps <= MAX_STEPS:
         raise InputError(f"--steps must be between 1 and {MAX_STEPS:,}, got {steps}")
+    return explore_budgets(obj, explorer, [steps], seed, object_pose, device, hand, config, progress, policy, on_step)[0]
+
+
+def explore_budgets(
+    obj: ObjectMesh,
+    explorer: str,
+    budgets: list[int],
+    seed: int = 0,
+    object_pose: np.ndarray | None = None,
+    device=None,
+    hand: HandModel | None = None,
+    config: TouchConfig | None = None,
+    progress: bool = True,
+    policy=None,
+    on_step: Callable[[int], None] | None = None,
+) -> list[RunData]:
+    """One run of ``max(budgets)`` actions (``explore``), returned as it stood after each budget:
+    the run of ``budgets[i]`` steps holds the contacts, wrist poses and free space recorded up to
+    and including that step (contacts of step 0 come from the approach), exactly what ``explore``
+    returns for ``steps=budgets[i]`` with the same arguments. ``budgets``: increasing positive
+    integers (``check_budgets``)."""
+    budgets = check_budgets(budgets)
+    steps = budgets[-1]
+    if steps > MAX_STEPS:
+        raise InputError(f"--steps must be between 1 and {MAX_STEPS:,}, got {steps}")
     if object_pose is not None:
         object_pose = check_object_pose(object_pose)
     config = config or TouchConfig()
@@ -162,43 +189,48 @@ def explore(
         wrists = np.empty((steps + 1, 7), dtype=np.float32)
         wrists[0] = env.state.wrist.numpy()[0]
         free = FreeSpaceRecord()
-        free.add(_hand_points(env, wrists[0]))
+        free.add(hand_points(env)[0])
         terminations = []
+        runs = []
         for step in tqdm(range(1, steps + 1), desc=f"explore {obj.name}", unit="step", disable=not progress):
             if env.step(agent.act(), auto_reset=False).numpy()[0]:
                 terminations.append(step)
             wrists[step] = env.state.wrist.numpy()[0]
-            free.add(_hand_points(env, wrists[step]))
+            free.add(hand_points(env)[0])
             if on_step is not None:
                 on_step(step)
-        contacts = env.contacts(0)
-        dropped = {k: int(v[0]) for k, v in env.dropped().items()}
-        warn_dropped(dropped, config)
-        meta = {
-            "version": __version__,
-            "seed": seed,
-            "explorer": explorer,
-            "policy": None if policy is None else str(policy),
-            "object": obj.name,
-            "steps": steps,
-            "terminations": terminations,
-            "dropped": dropped,
-            "config": dataclasses.asdict(config),
-        }
-        return RunData(
-            points=contacts["points"],
-            normals=contacts["normals"],
-            step=contacts["step"],
-            finger=contacts["finger"],
-            region=contacts["region"],
-            wrist_poses=wrists,
-            viewpoint_origin=env.state.wrist_start.numpy()[0][:3].astype(np.float32),
-            object_pose=env.object_pose_matrix(0),
-            mesh=obj.source,
-            free_space=free.select(contacts["points"]),
-            contact_offset=config.contact_offset,
-            meta=meta,
-        )
+            if step not in budgets:
+                continue
+            contacts = env.contacts(0)
+            dropped = {k: int(v[0]) for k, v in env.dropped().items()}
+            if step == steps:  # one warning for the run
+                warn_dropped(dropped, config)
+            meta = {
+                "version": __version__,
+                "seed": seed,
+                "explorer": explorer,
+                "policy": None if policy is None else str(policy),
+                "object": obj.name,
+                "steps": step,
+                "terminations": list(terminations),
+                "dropped": dropped,
+                "config": dataclasses.asdict(config),
+            }
+            runs.append(RunData(
+                points=contacts["points"],
+                normals=contacts["normals"],
+                step=contacts["step"],
+                finger=contacts["finger"],
+                region=contacts["region"],
+                wrist_poses=wrists[: step + 1].copy(),
+                viewpoint_origin=env.state.wrist_start.numpy()[0][:3].astype(np.float32),
+                object_pose=env.object_pose_matrix(0),
+                mesh=obj.source,
+                free_space=free.select(contacts["points"]),
+                contact_offset=config.contact_offset,
+                meta=meta,
+            ))
+        return runs
     finally:
         env.close()
 
@@ -210,6 +242,33 @@ def warn_if_no_contact(run_data: RunData, obj: ObjectMesh) -> None:
         warnings.warn(f"the run on {obj.name} ({max(obj.extent):.3g} m across) ended after {run_data.meta['steps']} steps "
                       "without a contact: nothing to estimate a pose from; explore longer, or check the object's size "
                       "(--scale) and pose", stacklevel=2)
+
+
+def check_budgets(budgets, option: str = "--steps") -> list[int]:
+    """``budgets`` as a list of ints when they are strictly increasing positive integers (touch
+    budgets, steps); InputError naming the problem otherwise."""
+    budgets = list(budgets)
+    text = ",".join(str(b) for b in budgets)
+    if not budgets:
+        raise InputError(f"{option} is empty: give one or more step counts separated by commas, e.g. 5,10,25")
+    if not all(isinstance(b, (int, np.integer)) for b in budgets):
+        raise InputError(f"{option} {text}: every budget must be an integer, e.g. 5,10,25")
+    if min(budgets) < 1:
+        raise InputError(f"{option} {text}: every budget must be at least 1 step")
+    if any(b <= a for a, b in zip(budgets[:-1], budgets[1:])):
+        raise InputError(f"{option} {text}: budgets must be strictly increasing, e.g. 5,10,25")
+    return [int(b) for b in budgets]
+
+
+def parse_budgets(text: str, option: str = "--steps") -> list[int]:
+    """Touch budgets from a comma-separated list ("5,10,25"), checked by ``check_budgets``."""
+    items = [t.strip() for t in str(text).split(",")]
+    if not all(items):
+        raise InputError(f"{option} {text!r}: give one or more step counts separated by commas, e.g. 5,10,25")
+    try:
+        return check_budgets([int(t) for t in items], option)
+    except ValueError:
+        raise InputError(f"{option} {text!r}: every budget must be an integer, e.g. 5,10,25") from None
 
 
 def run(args) -> int:

@@ -11,6 +11,8 @@
   object blocks a sweep move (less than half of it executed), backs off one step and repeats
   the move, starting the next row after ``max_retries`` such tries.
 
+- ``warp_touch.nbt.NextBestTouchExplorer``: next-best-touch, the action whose simulated touch
+  outcomes disagree most across the pose estimate's weighted hypotheses.
 - ``warp_touch.rl.PolicyExplorer``: a PPO policy trained by ``train/train_explorer.py``.
 
 An explorer has ``reset(mask)`` (forget the worlds in the boolean (W,) mask; call it for the
@@ -131,8 +133,13 @@ EXPLORERS = {"grid": GridExplorer, "random": RandomExplorer}
 
 
 def make_explorer(name: str, env: TouchEnv, seed: int = 0, policy=None):
-    """An explorer by name: "grid", "random", or "policy" (a checkpoint ``policy`` of
-    ``train/train_explorer.py``, run by ``warp_touch.rl.PolicyExplorer``)."""
+    """An explorer by name: "grid", "random", "nbt" (next-best-touch, ``warp_touch.nbt``), or
+    "policy" (a checkpoint ``policy`` of ``train/train_explorer.py``, run by
+    ``warp_touch.rl.PolicyExplorer``)."""
+    if name == "nbt":
+        from warp_touch.nbt import NextBestTouchExplorer  # the estimator loads only for next-best-touch
+
+        return NextBestTouchExplorer(env, seed=seed)
     if name == "policy":
         if policy is None:
             raise InputError("--explorer policy needs --policy CKPT (a checkpoint of train/train_explorer.py)")

@@ -1,0 +1,157 @@
+"""Next-best-touch: an information-driven explorer, not learned (``--explorer nbt``).
+
+At each step, per world: estimate the object's pose from the contacts and the free space so far
+(``warp_touch.pose.estimate``), take its ranked hypotheses as a weighted set of poses (weights
+proportional to their scores), simulate each of the 12 actions from the current wrist pose in a
+planning world per (action, hypothesis) (one batched ``TouchEnv`` step), and choose the action
+whose predicted touch outcomes (the 20 binary FSR states after the move) are the most uncertain
+under the weighted hypotheses. With a noise-free simulator a hypothesis predicts one outcome, so
+the expected information gain of an action about the hypothesis equals the entropy of its
+predicted outcome distribution, ``-sum_o p(o) log p(o)``, p(o) the weight of the hypotheses
+that predict outcome o (the Bayesian active-touch criterion, with the estimator's hypotheses as
+the particles).
+
+Before an estimate is possible (fewer than the estimator's minimum of contacts), and when no
+action separates the hypotheses (every action's gain is zero), it takes the grid search's move
+(``GridExplorer``), which it keeps updated with the actions taken.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from warp_touch.env import NUM_ACTIONS, TouchEnv
+from warp_touch.errors import InputError
+from warp_touch.explore import free_space_points, hand_points
+from warp_touch.explorers import GridExplorer
+from warp_touch.pose import PoseConfig, estimate
+from warp_touch.pose.estimator import MIN_POINTS
+
+
+def outcome_entropy(outcomes: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Entropy [nat] of the predicted outcome per action.
+
+    Args:
+        outcomes: (A, K, D) predicted outcome of action a under hypothesis k (compared exactly,
+            e.g. D binary touch states).
+        weights: (K,) non-negative hypothesis weights summing to 1.
+
+    Returns:
+        (A,) ``-sum_o p(o) log p(o)``, p(o) the summed weight of the hypotheses predicting o.
+    """
+    gain = np.zeros(len(outcomes))
+    for a, rows in enumerate(outcomes):
+        _, group = np.unique(rows, axis=0, return_inverse=True)
+        p = np.bincount(group.ravel(), weights=weights)
+        p = p[p > 0]
+        gain[a] = float(-(p * np.log(p)).sum())
+    return gain
+
+
+class NextBestTouchExplorer:
+    """The next-best-touch explorer (see the module docstring).
+
+    Args:
+        env: the environment (any number of worlds; each is estimated on its own).
+        seed: seeds the grid fallback and the estimates.
+        hypotheses: at most this many of the estimate's ranked hypotheses are simulated per action.
+        pose_config: settings of the estimates (default ``PoseConfig()``).
+        min_gain: an action is informative when its gain exceeds this [nat]; below it for all
+            actions the grid search moves.
+
+    After each ``act``, ``last_gain`` (W, 12) holds the actions' gains (0 where the grid moved)
+    and ``planned`` (W,) bool marks the worlds whose action was chosen by gain.
+    """
+
+    def __init__(self, env: TouchEnv, seed: int = 0, hypotheses: int = 8, pose_config: PoseConfig | None = None,
+                 min_gain: float = 1e-6):
+        if hypotheses < 1:
+            raise InputError(f"next-best-touch needs at least 1 hypothesis per action, got {hypotheses}")
+        self.env = env
+        self.seed = seed
+        self.hypotheses = hypotheses
+        self.pose_config = pose_config
+        self.min_gain = min_gain
+        self.grid = GridExplorer(env, seed=seed)
+        W = env.num_worlds
+        self._hand = [[] for _ in range(W)]
+        self.last_gain = np.zeros((W, NUM_ACTIONS))
+        self.planned = np.zeros(W, dtype=bool)
+        # planning world (w, a, k) = (w * NUM_ACTIONS + a) * hypotheses + k, same objects, no horizon,
+        # one thread (no pool to shut down; the estimates dominate the cost)
+        config = dataclasses.replace(env.config, max_steps=2**30, threads=1)
+        object_index = np.repeat(env.model.object_index.numpy(), NUM_ACTIONS * hypotheses)
+        self.plan = TouchEnv(env.model.objects, len(object_index), config=config, seed=seed, device=env.device,
+                             hand=env.model.hand, object_index=object_index)
+        self.plan.reset()
+
+    def reset(self, mask: np.ndarray) -> None:
+        self.grid.reset(mask)
+        for w in np.flatnonzero(mask):
+            self._hand[w] = []
+
+    def _weighted_hypotheses(self, w: int):
+        """(K, 4, 4) poses and (K,) normalised weights of world ``w``'s estimate, or None before
+        one is possible."""
+        c = self.env.contacts(w)
+        if len(c["points"]) < MIN_POINTS:
+            return None
+        obj = self.env.model.objects[int(self.env.model.object_index.numpy()[w])]
+        try:
+            est = estimate(c["points"], c["normals"], obj.vertices, obj.faces,
+                           viewpoint_origin=self.env.state.wrist_start.numpy()[w][:3],
+                           free_space=free_space_points(self._hand[w], c["points"]), seed=self.seed,
+                           device=self.env.device, config=self.pose_config, contact_offset=self.env.config.contact_offset)
+        except InputError:  # a degenerate cloud (collinear contacts, say): no estimate yet
+            return None
+        ranked = est.ranked[: self.hypotheses]
+        poses = np.stack([p for p, _ in ranked])
+        scores = np.array([s for _, s in ranked], dtype=np.float64)
+        total = scores.sum()
+        weights = scores / total if total > 0 else np.full(len(scores), 1.0 / len(scores))
+        return poses, weights
+
+    def _simulate(self, hyps: list) -> np.ndarray:
+        """(W, 12, K, 20) predicted touch states after each action under each hypothesis (worlds
+        without hypotheses are simulated at an arbitrary pose and ignored)."""
+        W, K, A = self.env.num_worlds, self.hypotheses, NUM_ACTIONS
+        poses = np.tile(np.eye(4), (W, A, K, 1, 1))
+        for w, h in enumerate(hyps):
+            if h is not None:
+                p = h[0]
+                poses[w, :, :, :, :] = p[np.minimum(np.arange(K), len(p) - 1)][None]
+        self.plan.set_object_poses(poses.reshape(-1, 4, 4))
+        wrist = np.repeat(self.env.state.wrist.numpy(), A * K, axis=0)
+        self.plan.touch_at(wrist)
+        actions = np.tile(np.repeat(np.arange(A, dtype=np.int32), K), W)
+        self.plan.step(actions, auto_reset=False)
+        return self.plan.state.touch.numpy().reshape(W, A, K, -1) > 0.5
+
+    def act(self) -> np.ndarray:
+        grid_action = self.grid.act()
+        points = hand_points(self.env)
+        for w in range(self.env.num_worlds):
+            self._hand[w].append(points[w])
+        hyps = [self._weighted_hypotheses(w) for w in range(self.env.num_worlds)]
+        self.last_gain[:] = 0.0
+        self.planned[:] = False
+        action = grid_action.copy()
+        if any(h is not None for h in hyps):
+            outcomes = self._simulate(hyps)
+            for w, h in enumerate(hyps):
+                if h is None:
+                    continue
+                K = len(h[1])  # padded hypotheses repeat the last one with zero weight
+                weights = np.zeros(self.hypotheses)
+                weights[:K] = h[1]
+                gain = outcome_entropy(outcomes[w], weights)
+                self.last_gain[w] = gain
+                if gain.max() > self.min_gain:
+                    action[w] = int(np.argmax(gain))
+                    self.planned[w] = True
+        # the grid search goes on from the move actually taken
+        self.grid.last = np.where(self.planned, action, self.grid.last)
+        self.grid.retry = np.where(self.planned, -1, self.grid.retry)
+        return action.astype(np.int32)
