@@ -266,9 +266,10 @@ def parse_budgets(text: str, option: str = "--steps") -> list[int]:
     if not all(items):
         raise InputError(f"{option} {text!r}: give one or more step counts separated by commas, e.g. 5,10,25")
     try:
-        return check_budgets([int(t) for t in items], option)
+        budgets = [int(t) for t in items]
     except ValueError:
         raise InputError(f"{option} {text!r}: every budget must be an integer, e.g. 5,10,25") from None
+    return check_budgets(budgets, option)
 
 
 def run(args) -> int:
