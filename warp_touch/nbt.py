@@ -19,6 +19,7 @@ action separates the hypotheses (every action's gain is zero), it takes the grid
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 
@@ -62,7 +63,9 @@ class NextBestTouchExplorer:
             actions the grid search moves.
 
     After each ``act``, ``last_gain`` (W, 12) holds the actions' gains (0 where the grid moved)
-    and ``planned`` (W,) bool marks the worlds whose action was chosen by gain.
+    and ``planned`` (W,) bool marks the worlds whose action was chosen by gain; ``seconds``
+    accumulates the wall time of the estimates ("estimate") and of the planning simulation
+    ("simulate") over all calls.
     """
 
     def __init__(self, env: TouchEnv, seed: int = 0, hypotheses: int = 8, pose_config: PoseConfig | None = None,
@@ -79,6 +82,7 @@ class NextBestTouchExplorer:
         self._hand = [[] for _ in range(W)]
         self.last_gain = np.zeros((W, NUM_ACTIONS))
         self.planned = np.zeros(W, dtype=bool)
+        self.seconds = {"estimate": 0.0, "simulate": 0.0}
         # planning world (w, a, k) = (w * NUM_ACTIONS + a) * hypotheses + k, same objects, no horizon,
         # one thread (no pool to shut down; the estimates dominate the cost)
         config = dataclasses.replace(env.config, max_steps=2**30, threads=1)
@@ -134,12 +138,16 @@ class NextBestTouchExplorer:
         points = hand_points(self.env)
         for w in range(self.env.num_worlds):
             self._hand[w].append(points[w])
+        start = time.perf_counter()
         hyps = [self._weighted_hypotheses(w) for w in range(self.env.num_worlds)]
+        self.seconds["estimate"] += time.perf_counter() - start
         self.last_gain[:] = 0.0
         self.planned[:] = False
         action = grid_action.copy()
         if any(h is not None for h in hyps):
+            start = time.perf_counter()
             outcomes = self._simulate(hyps)
+            self.seconds["simulate"] += time.perf_counter() - start
             for w, h in enumerate(hyps):
                 if h is None:
                     continue
