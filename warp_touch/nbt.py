@@ -25,7 +25,7 @@ import numpy as np
 
 from warp_touch.env import NUM_ACTIONS, TouchEnv
 from warp_touch.errors import InputError
-from warp_touch.explore import free_space_points, hand_points
+from warp_touch.explore import FreeSpaceRecord, hand_points
 from warp_touch.explorers import GridExplorer
 from warp_touch.pose import PoseConfig, estimate
 from warp_touch.pose.estimator import MIN_POINTS
@@ -79,7 +79,7 @@ class NextBestTouchExplorer:
         self.min_gain = min_gain
         self.grid = GridExplorer(env, seed=seed)
         W = env.num_worlds
-        self._hand = [[] for _ in range(W)]
+        self._free = [FreeSpaceRecord() for _ in range(W)]
         self.last_gain = np.zeros((W, NUM_ACTIONS))
         self.planned = np.zeros(W, dtype=bool)
         self.seconds = {"estimate": 0.0, "simulate": 0.0}
@@ -94,7 +94,7 @@ class NextBestTouchExplorer:
     def reset(self, mask: np.ndarray) -> None:
         self.grid.reset(mask)
         for w in np.flatnonzero(mask):
-            self._hand[w] = []
+            self._free[w] = FreeSpaceRecord()
 
     def _weighted_hypotheses(self, w: int):
         """(K, 4, 4) poses and (K,) normalised weights of world ``w``'s estimate, or None before
@@ -106,7 +106,7 @@ class NextBestTouchExplorer:
         try:
             est = estimate(c["points"], c["normals"], obj.vertices, obj.faces,
                            viewpoint_origin=self.env.state.wrist_start.numpy()[w][:3],
-                           free_space=free_space_points(self._hand[w], c["points"]), seed=self.seed,
+                           free_space=self._free[w].select(c["points"]), seed=self.seed,
                            device=self.env.device, config=self.pose_config, contact_offset=self.env.config.contact_offset)
         except InputError:  # a degenerate cloud (collinear contacts, say): no estimate yet
             return None
@@ -137,7 +137,7 @@ class NextBestTouchExplorer:
         grid_action = self.grid.act()
         points = hand_points(self.env)
         for w in range(self.env.num_worlds):
-            self._hand[w].append(points[w])
+            self._free[w].add(points[w])
         start = time.perf_counter()
         hyps = [self._weighted_hypotheses(w) for w in range(self.env.num_worlds)]
         self.seconds["estimate"] += time.perf_counter() - start
