@@ -56,7 +56,7 @@ class NextBestTouchExplorer:
 
     Args:
         env: the environment (any number of worlds; each is estimated on its own).
-        seed: seeds the grid fallback and the estimates.
+        seed: seeds the estimates and the planning env.
         hypotheses: at most this many of the estimate's ranked hypotheses are simulated per action.
         pose_config: settings of the estimates (default ``PoseConfig()``).
         min_gain: an action is informative when its gain exceeds this [nat]; below it for all
@@ -77,7 +77,7 @@ class NextBestTouchExplorer:
         self.hypotheses = hypotheses
         self.pose_config = pose_config
         self.min_gain = min_gain
-        self.grid = GridExplorer(env, seed=seed)
+        self.grid = GridExplorer(env)
         W = env.num_worlds
         self._free = [FreeSpaceRecord() for _ in range(W)]
         self.last_gain = np.zeros((W, NUM_ACTIONS))
