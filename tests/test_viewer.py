@@ -179,8 +179,8 @@ def test_evaluate_rrd_holds_one_recording_per_trial(tmp_path, capsys):
     result = json.loads(capsys.readouterr().out)
     assert rrd_verify(out).returncode == 0
     recordings = read_recordings(out)
-    assert sorted(recordings) == ["box_trial0", "box_trial1"]
-    for trial, rows in zip(result["trials"], (recordings["box_trial0"], recordings["box_trial1"])):
+    assert sorted(recordings) == ["grid_box_trial0", "grid_box_trial1"]
+    for trial, rows in zip(result["trials"], (recordings["grid_box_trial0"], recordings["grid_box_trial1"])):
         assert sum(len(c["Points3D:positions"]) for p, e in rows.items() if p.startswith("/world/contacts/")
                    for _, c in e) == trial["contacts"]
         if trial["pose"] is not None:

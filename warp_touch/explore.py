@@ -33,11 +33,23 @@ MAX_STEPS = 1_000_000
 
 
 def hand_surface_points(hand: HandModel, wrist: np.ndarray, bend: np.ndarray) -> np.ndarray:
-    """(2P, 3) world positions of the hand's proxies at wrist pose ``wrist`` (7,), x y z qx qy
-    qz qw, with the fingers open and at the bends ``bend`` (5,) [rad] (their stops of a step)."""
-    bends = np.stack([hand.finger_s_min.numpy(), np.asarray(bend, dtype=np.float32)])
-    points, _ = hand.proxy_points_world(np.tile(wrist[:3], (2, 1)), np.tile(wrist[3:], (2, 1)), bends)
-    return points.reshape(-1, 3)
+    """World positions of the hand's proxies at wrist poses ``wrist`` (W, 7), x y z qx qy qz qw,
+    with the fingers open and at the bends ``bend`` (W, 5) [rad] (their stops of a step):
+    (W, 2P, 3), or (2P, 3) for one pose (7,) and bends (5,)."""
+    wrist = np.asarray(wrist, dtype=np.float64)
+    single = wrist.ndim == 1
+    wrist, bend = np.atleast_2d(wrist), np.atleast_2d(np.asarray(bend, dtype=np.float32))
+    W = len(wrist)
+    bends = np.concatenate([np.tile(hand.finger_s_min.numpy(), (W, 1)), bend])
+    points, _ = hand.proxy_points_world(np.tile(wrist[:, :3], (2, 1)), np.tile(wrist[:, 3:], (2, 1)), bends)
+    points = points.reshape(2, W, -1, 3).transpose(1, 0, 2, 3).reshape(W, -1, 3)
+    return points[0] if single else points
+
+
+def hand_points(env: TouchEnv) -> np.ndarray:
+    """(W, 2P, 3) ``hand_surface_points`` of every world of ``env`` at its current wrist pose and
+    the fingers' stops of the last step."""
+    return hand_surface_points(env.model.hand, env.state.wrist.numpy(), env.state.finger_bend.numpy())
 
 
 class FreeSpaceRecord:
@@ -149,6 +161,31 @@ def explore(
     """
     if not 1 <= steps <= MAX_STEPS:
         raise InputError(f"--steps must be between 1 and {MAX_STEPS:,}, got {steps}")
+    return explore_budgets(obj, explorer, [steps], seed, object_pose, device, hand, config, progress, policy, on_step)[0]
+
+
+def explore_budgets(
+    obj: ObjectMesh,
+    explorer: str,
+    budgets: list[int],
+    seed: int = 0,
+    object_pose: np.ndarray | None = None,
+    device=None,
+    hand: HandModel | None = None,
+    config: TouchConfig | None = None,
+    progress: bool = True,
+    policy=None,
+    on_step: Callable[[int], None] | None = None,
+) -> list[RunData]:
+    """One run of ``max(budgets)`` actions (``explore``), returned as it stood after each budget:
+    the run of ``budgets[i]`` steps holds the contacts, wrist poses and free space recorded up to
+    and including that step (contacts of step 0 come from the approach), exactly what ``explore``
+    returns for ``steps=budgets[i]`` with the same arguments. ``budgets``: increasing positive
+    integers (``check_budgets``)."""
+    budgets = check_budgets(budgets)
+    steps = budgets[-1]
+    if steps > MAX_STEPS:
+        raise InputError(f"--steps must be between 1 and {MAX_STEPS:,}, got {steps}")
     if object_pose is not None:
         object_pose = check_object_pose(object_pose)
     config = config or TouchConfig()
@@ -166,6 +203,7 @@ def explore(
         free = FreeSpaceRecord()
         free.add(hand_surface_points(env.model.hand, wrists[0], bends[0]))
         terminations = []
+        runs = []
         for step in tqdm(range(1, steps + 1), desc=f"explore {obj.name}", unit="step", disable=not progress):
             if env.step(agent.act(), auto_reset=False).numpy()[0]:
                 terminations.append(step)
@@ -174,35 +212,39 @@ def explore(
             free.add(hand_surface_points(env.model.hand, wrists[step], bends[step]))
             if on_step is not None:
                 on_step(step)
-        contacts = env.contacts(0)
-        dropped = {k: int(v[0]) for k, v in env.dropped().items()}
-        warn_dropped(dropped, config)
-        meta = {
-            "version": __version__,
-            "seed": seed,
-            "explorer": explorer,
-            "policy": None if policy is None else str(policy),
-            "object": obj.name,
-            "steps": steps,
-            "terminations": terminations,
-            "dropped": dropped,
-            "config": dataclasses.asdict(config),
-        }
-        return RunData(
-            points=contacts["points"],
-            normals=contacts["normals"],
-            step=contacts["step"],
-            finger=contacts["finger"],
-            region=contacts["region"],
-            wrist_poses=wrists,
-            viewpoint_origin=env.state.wrist_start.numpy()[0][:3].astype(np.float32),
-            object_pose=env.object_pose_matrix(0),
-            mesh=obj.source,
-            free_space=free.select(contacts["points"]),
-            contact_offset=config.contact_offset,
-            meta=meta,
-            finger_bends=bends,
-        )
+            if step not in budgets:
+                continue
+            contacts = env.contacts(0)
+            dropped = {k: int(v[0]) for k, v in env.dropped().items()}
+            if step == steps:  # one warning for the run
+                warn_dropped(dropped, config)
+            meta = {
+                "version": __version__,
+                "seed": seed,
+                "explorer": explorer,
+                "policy": None if policy is None else str(policy),
+                "object": obj.name,
+                "steps": step,
+                "terminations": list(terminations),
+                "dropped": dropped,
+                "config": dataclasses.asdict(config),
+            }
+            runs.append(RunData(
+                points=contacts["points"],
+                normals=contacts["normals"],
+                step=contacts["step"],
+                finger=contacts["finger"],
+                region=contacts["region"],
+                wrist_poses=wrists[: step + 1].copy(),
+                viewpoint_origin=env.state.wrist_start.numpy()[0][:3].astype(np.float32),
+                object_pose=env.object_pose_matrix(0),
+                mesh=obj.source,
+                free_space=free.select(contacts["points"]),
+                contact_offset=config.contact_offset,
+                meta=meta,
+                finger_bends=bends[: step + 1].copy(),
+            ))
+        return runs
     finally:
         env.close()
 
@@ -214,6 +256,34 @@ def warn_if_no_contact(run_data: RunData, obj: ObjectMesh) -> None:
         warnings.warn(f"the run on {obj.name} ({max(obj.extent):.3g} m across) ended after {run_data.meta['steps']} steps "
                       "without a contact: nothing to estimate a pose from; explore longer, or check the object's size "
                       "(--scale) and pose", stacklevel=2)
+
+
+def check_budgets(budgets, option: str = "--steps") -> list[int]:
+    """``budgets`` as a list of ints when they are strictly increasing positive integers (touch
+    budgets, steps); InputError naming the problem otherwise."""
+    budgets = list(budgets)
+    text = ",".join(str(b) for b in budgets)
+    if not budgets:
+        raise InputError(f"{option} is empty: give one or more step counts separated by commas, e.g. 5,10,25")
+    if not all(isinstance(b, (int, np.integer)) for b in budgets):
+        raise InputError(f"{option} {text}: every budget must be an integer, e.g. 5,10,25")
+    if min(budgets) < 1:
+        raise InputError(f"{option} {text}: every budget must be at least 1 step")
+    if any(b <= a for a, b in zip(budgets[:-1], budgets[1:])):
+        raise InputError(f"{option} {text}: budgets must be strictly increasing, e.g. 5,10,25")
+    return [int(b) for b in budgets]
+
+
+def parse_budgets(text: str, option: str = "--steps") -> list[int]:
+    """Touch budgets from a comma-separated list ("5,10,25"), checked by ``check_budgets``."""
+    items = [t.strip() for t in str(text).split(",")]
+    if not all(items):
+        raise InputError(f"{option} {text!r}: give one or more step counts separated by commas, e.g. 5,10,25")
+    try:
+        budgets = [int(t) for t in items]
+    except ValueError:
+        raise InputError(f"{option} {text!r}: every budget must be an integer, e.g. 5,10,25") from None
+    return check_budgets(budgets, option)
 
 
 def run(args) -> int:
