@@ -253,6 +253,13 @@ def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
     assert len(curve["reward"]) == 3 and {"/reward/touch", "/reward/curiosity", "/reward/short_memory"} <= set(curve)
     assert {"/dropped/contacts", "/dropped/voxel_visits"} <= set(curve)
     assert (out / "curve.png").stat().st_size > 0
+    # the same per-term scalars in TensorBoard (rsl-rl's writer), one per iteration
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(out))
+    events.Reload()
+    for key in ("/reward/touch", "/reward/curiosity", "/reward/short_memory", "/dropped/contacts"):
+        assert [e.step for e in events.Scalars(key)] == [0, 1, 2], key
     ckpt = out / "explorer.pt"
     # the policy explorer acts deterministically: two runs are identical
     runs = []
