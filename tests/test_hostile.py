@@ -257,11 +257,20 @@ def test_a_run_without_a_contact_says_so(tmp_path, capsys, monkeypatch):
     assert len(err) == 1 and err[0].startswith("warp-touch: warning:") and "without a contact" in err[0], err
     assert len(io.read_run(out).points) == 0  # still a valid run file
     # evaluate says which trials had no estimate instead of reporting AUC 0 as a result
-    monkeypatch.setattr("warp_touch.evaluate.explore", without_contacts)
+    real_budgets = explore_module.explore_budgets
+
+    def budgets_without_contacts(*args, **kwargs):
+        runs = real_budgets(*args, **kwargs)
+        for run in runs:
+            for key in ("points", "normals", "step", "finger", "region"):
+                setattr(run, key, getattr(run, key)[:0])
+        return runs
+
+    monkeypatch.setattr("warp_touch.evaluate.explore_budgets", budgets_without_contacts)
     assert main(["evaluate", "--object", "box", "--trials", "1", "--steps", "2", "--json"]) == 0
     captured = capsys.readouterr()
     warned = [line for line in captured.err.splitlines() if line.startswith("warp-touch: warning:")]
-    assert len(warned) == 1 and "no estimate" in warned[0] and "AUC 0" in warned[0], captured.err
+    assert len(warned) == 1 and "no estimate" in warned[0] and "counts as a failure" in warned[0], captured.err
     assert json.loads(captured.out)["trials"][0]["add_s_m"] is None
 
 
