@@ -296,10 +296,10 @@ class HandModel:
         coord_index = {}
         for j in range(hand.joint_count):
             if hand.joint_type[j] == newton.JointType.REVOLUTE:
-                coord_index[_label(hand.joint_label[j])] = hand.joint_q_start[j]
+                coord_index[link_label(hand.joint_label[j])] = hand.joint_q_start[j]
         return NewtonHand(
             model=model,
-            body_index={_label(n): i for i, n in enumerate(hand.body_label)},
+            body_index={link_label(n): i for i, n in enumerate(hand.body_label)},
             bodies_per_world=hand.body_count,
             coords_per_world=len(hand.joint_q),
             coord_index=coord_index,
@@ -410,7 +410,7 @@ def _hand_arrays(path: Path, spacings: tuple, thumb_rotator: float | None, seed:
         builder.add_urdf(str(path), floating=False)
     except Exception as exc:  # the URDF parser raises many types for a malformed file
         raise InputError(f"hand URDF {path} cannot be read ({exc}): pass a valid Ability Hand URDF") from exc
-    bodies = {_label(name): i for i, name in enumerate(builder.body_label)}
+    bodies = {link_label(name): i for i, name in enumerate(builder.body_label)}
     joint_of = {builder.joint_child[j]: j for j in range(builder.joint_count)}
 
     chains = [_finger_chain(builder, bodies, joint_of, name) for name in URDF_FINGERS]
@@ -425,8 +425,8 @@ def _hand_arrays(path: Path, spacings: tuple, thumb_rotator: float | None, seed:
     rate2 = np.array([1.0] + [c["mimic"][1] for c in chains[1:]])
     s_min, s_max = _bend_range(chains, offset1, rate1, offset2, rate2)
 
-    names = [_label(name) for name in builder.body_label]
-    shapes = _collision_shapes(builder)
+    names = [link_label(name) for name in builder.body_label]
+    shapes = collision_shapes(builder)
     fsr = _fsrs(builder, bodies, joint_of, chains)
     prx = _proxies(shapes, names, bodies["base"], chains, fsr, spacings, seed)
     reach = _proxy_reach(prx["pos"], prx["link"], prx["finger"], chains, rate1, rate2)
@@ -465,7 +465,7 @@ def _hand_arrays(path: Path, spacings: tuple, thumb_rotator: float | None, seed:
     }
 
 
-def _label(name: str) -> str:
+def link_label(name: str) -> str:
     """A Newton body/joint label without its articulation prefix ("ability_hand/fsr3" -> "fsr3")."""
     return name.rsplit("/", 1)[-1]
 
@@ -489,11 +489,11 @@ def _finger_chain(builder, bodies, joint_of, name: str) -> dict:
     for k, body in ((1, chain["l1"]), (2, chain["l2"])):
         j = joint_of[body]
         if builder.joint_type[j] != newton.JointType.REVOLUTE:
-            raise InputError(f"hand URDF joint {_label(builder.joint_label[j])} is not revolute: fix the URDF")
+            raise InputError(f"hand URDF joint {link_label(builder.joint_label[j])} is not revolute: fix the URDF")
         X_c = np.asarray(builder.joint_X_c[j])
         if not np.allclose(X_c, [0, 0, 0, 0, 0, 0, 1], atol=1e-7):
             raise InputError(
-                f"hand URDF joint {_label(builder.joint_label[j])} has a child offset: use URDF joint frames"
+                f"hand URDF joint {link_label(builder.joint_label[j])} has a child offset: use URDF joint frames"
             )
         d = builder.joint_qd_start[j]
         chain[f"X_j{k}"] = np.asarray(builder.joint_X_p[j], dtype=np.float64)
@@ -520,7 +520,7 @@ def _bend_range(chains, offset1, rate1, offset2, rate2) -> tuple[np.ndarray, np.
     return s_min, s_max
 
 
-def _collision_shapes(builder) -> dict[int, list[tuple]]:
+def collision_shapes(builder) -> dict[int, list[tuple]]:
     """Collision shapes per body: (type, scale (3,), rotation (3, 3), translation (3,), source),
     the type a ``newton.GeoType`` name in lower case ("box", "sphere", "cylinder", "capsule", "mesh")."""
     import newton

@@ -13,7 +13,7 @@ import trimesh
 import warp as wp
 
 from warp_touch.errors import InputError
-from warp_touch.hand import URDF_FINGERS, HandModel, _collision_shapes, _label
+from warp_touch.hand import URDF_FINGERS, HandModel, collision_shapes, link_label
 from warp_touch.kernels import hand as hand_kernels
 from warp_touch.metrics import transform_points
 from warp_touch.transforms import transform_to_matrix
@@ -59,8 +59,8 @@ def link_meshes(hand: HandModel) -> dict[str, trimesh.Trimesh]:
 
     builder = newton.ModelBuilder()
     builder.add_urdf(str(hand.urdf_path), floating=False)
-    names = [_label(name) for name in builder.body_label]
-    shapes = _collision_shapes(builder)
+    names = [link_label(name) for name in builder.body_label]
+    shapes = collision_shapes(builder)
     meshes = {}
     for body, body_shapes in shapes.items():
         if names[body] in LINK_NAMES:

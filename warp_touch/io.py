@@ -220,7 +220,7 @@ def atomic_write_text(path, text: str) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
-def _array(name: str, value, dtype, shape: tuple) -> np.ndarray:
+def as_array(name: str, value, dtype, shape: tuple) -> np.ndarray:
     """``value`` as ``dtype`` with ``shape`` (None = any length), finite; else InputError."""
     a = np.asarray(value)
     if a.dtype.kind not in "biuf" or a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
@@ -241,7 +241,8 @@ def _check_unit(name: str, normals: np.ndarray) -> None:
         raise InputError(f"'{name}' are not unit vectors (tolerance {UNIT_TOLERANCE}); normalise them before saving")
 
 
-def _check_pose(pose: np.ndarray) -> None:
+def check_pose(pose: np.ndarray) -> None:
+    """InputError unless ``pose`` (4, 4) is a rigid object-to-world transform."""
     r = pose[:3, :3]
     if not (np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6) and np.allclose(r @ r.T, np.eye(3), atol=1e-4)
             and np.linalg.det(r) > 0.0):
@@ -263,26 +264,26 @@ def check_contact_offset(value, name: str = "'contact_offset'") -> float:
 
 
 def _validated(run: RunData) -> RunData:
-    points = _array("points", run.points, np.float32, (None, 3))
+    points = as_array("points", run.points, np.float32, (None, 3))
     n = len(points)
-    normals = _array("normals", run.normals, np.float32, (n, 3))
+    normals = as_array("normals", run.normals, np.float32, (n, 3))
     _check_unit("normals", normals)
-    step = _array("step", run.step, np.int32, (n,))
-    finger = _array("finger", run.finger, np.int8, (n,))
-    region = _array("region", run.region, np.int8, (n,))
-    wrist = _array("wrist_poses", run.wrist_poses, np.float32, (None, 7))
+    step = as_array("step", run.step, np.int32, (n,))
+    finger = as_array("finger", run.finger, np.int8, (n,))
+    region = as_array("region", run.region, np.int8, (n,))
+    wrist = as_array("wrist_poses", run.wrist_poses, np.float32, (None, 7))
     if len(wrist) and np.max(np.abs(np.linalg.norm(wrist[:, 3:].astype(np.float64), axis=1) - 1.0)) > UNIT_TOLERANCE:
         raise InputError("'wrist_poses' quaternions (columns qx qy qz qw) are not unit; normalise them")
-    origin = None if run.viewpoint_origin is None else _array("viewpoint_origin", run.viewpoint_origin, np.float32, (3,))
-    pose = None if run.object_pose is None else _array("object_pose", run.object_pose, np.float64, (4, 4))
+    origin = None if run.viewpoint_origin is None else as_array("viewpoint_origin", run.viewpoint_origin, np.float32, (3,))
+    pose = None if run.object_pose is None else as_array("object_pose", run.object_pose, np.float64, (4, 4))
     if pose is not None:
-        _check_pose(pose)
-    free = None if run.free_space is None else _array("free_space", run.free_space, np.float32, (None, 3))
+        check_pose(pose)
+    free = None if run.free_space is None else as_array("free_space", run.free_space, np.float32, (None, 3))
     if run.mesh is not None and not isinstance(run.mesh, (str, os.PathLike)):
         raise InputError(f"'mesh' must be a path string, not {type(run.mesh).__name__}")
     if not isinstance(run.meta, dict):
         raise InputError(f"'meta' must be a dict (stored as JSON), not {type(run.meta).__name__}")
-    bends = None if run.finger_bends is None else _array("finger_bends", run.finger_bends, np.float32, (len(wrist), 5))
+    bends = None if run.finger_bends is None else as_array("finger_bends", run.finger_bends, np.float32, (len(wrist), 5))
     return RunData(points, normals, step, finger, region, wrist, origin, pose,
                    None if run.mesh is None else str(run.mesh), free, check_contact_offset(run.contact_offset), dict(run.meta),
                    finger_bends=bends)
@@ -404,14 +405,14 @@ def ply_writer(points, normals, extras: dict | None = None, binary: bool = True)
             ``step``, ``finger``, ``region``.
         binary: binary little-endian (default) or ASCII.
     """
-    points = _array("points", points, np.float32, (None, 3))
-    normals = _array("normals", normals, np.float32, (len(points), 3))
+    points = as_array("points", points, np.float32, (None, 3))
+    normals = as_array("normals", normals, np.float32, (len(points), 3))
     _check_unit("normals", normals)
     columns = [("x", points[:, 0]), ("y", points[:, 1]), ("z", points[:, 2]),
                ("nx", normals[:, 0]), ("ny", normals[:, 1]), ("nz", normals[:, 2])]
     for name, value in (extras or {}).items():
         value = np.asarray(value)
-        columns.append((name, _array(name, value, value.dtype.newbyteorder("<"), (len(points),))))
+        columns.append((name, as_array(name, value, value.dtype.newbyteorder("<"), (len(points),))))
     dtype = np.dtype([(name, col.dtype.newbyteorder("<")) for name, col in columns])
     table = np.empty(len(points), dtype=dtype)
     for name, col in columns:
@@ -521,8 +522,8 @@ def read_ply(path) -> tuple[np.ndarray, np.ndarray, dict]:
     for need in (("x", "y", "z"), ("nx", "ny", "nz")):
         if not all(k in table for k in need):
             raise InputError(f"{path} lacks the vertex properties {' '.join(need)}; save the cloud with normals")
-    points = _array("points", np.column_stack([table.pop(k) for k in ("x", "y", "z")]), np.float32, (None, 3))
-    normals = _array("normals", np.column_stack([table.pop(k) for k in ("nx", "ny", "nz")]), np.float32, (None, 3))
+    points = as_array("points", np.column_stack([table.pop(k) for k in ("x", "y", "z")]), np.float32, (None, 3))
+    normals = as_array("normals", np.column_stack([table.pop(k) for k in ("nx", "ny", "nz")]), np.float32, (None, 3))
     _check_unit("normals", normals)
     return points, normals, table
 
@@ -541,18 +542,18 @@ def read_cloud(path) -> Cloud:
         missing = [k for k in ("points", "normals") if k not in data]
         if missing:
             raise InputError(f"{path} lacks the keys {', '.join(missing)}; a cloud file needs points (N, 3) and normals (N, 3)")
-        points = _array("points", data["points"], np.float32, (None, 3))
-        normals = _array("normals", data["normals"], np.float32, (len(points), 3))
+        points = as_array("points", data["points"], np.float32, (None, 3))
+        normals = as_array("normals", data["normals"], np.float32, (len(points), 3))
         _check_unit("normals", normals)
         origin = data.get("viewpoint_origin")
         pose = data.get("object_pose")
         if pose is not None:
-            pose = _array("object_pose", pose, np.float64, (4, 4))
-            _check_pose(pose)
+            pose = as_array("object_pose", pose, np.float64, (4, 4))
+            check_pose(pose)
         free = data.get("free_space")
         cloud = Cloud(points, normals,
-                      None if origin is None else _array("viewpoint_origin", origin, np.float32, (3,)), pose,
-                      _string(data, "mesh"), None if free is None else _array("free_space", free, np.float32, (None, 3)),
+                      None if origin is None else as_array("viewpoint_origin", origin, np.float32, (3,)), pose,
+                      _string(data, "mesh"), None if free is None else as_array("free_space", free, np.float32, (None, 3)),
                       check_contact_offset(data.get("contact_offset", 0.0)), _meta(data, path))
     else:
         raise InputError(f"{path} has suffix '{path.suffix}'; pass a run file (.npz) or a point cloud with normals (.ply)")

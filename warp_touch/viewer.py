@@ -35,7 +35,7 @@ from warp_touch.errors import InputError
 from warp_touch.explore import FreeSpaceRecord, hand_surface_points
 from warp_touch.hand import HandModel
 from warp_touch.hand_links import LINK_NAMES, hand_for_run, link_meshes, link_poses
-from warp_touch.io import RunData, _array, _check_pose, atomic_write, atomic_write_text, check_outputs, read_run
+from warp_touch.io import RunData, as_array, check_pose, atomic_write, atomic_write_text, check_outputs, read_run
 from warp_touch.objects import ObjectMesh, load_mesh, load_object
 from warp_touch.transforms import matrix_to_transform
 
@@ -93,10 +93,10 @@ def read_pose_file(path) -> np.ndarray:
     if not isinstance(record, dict) or "pose" not in record:
         raise InputError(f"--estimate {path} has no 'pose' entry; it must hold {{\"pose\": 4x4 object-to-world}}")
     try:
-        pose = _array("pose", record["pose"], np.float64, (4, 4))
+        pose = as_array("pose", record["pose"], np.float64, (4, 4))
     except (ValueError, TypeError):
         raise InputError(f"--estimate {path}: 'pose' is not a 4x4 array of numbers") from None
-    _check_pose(pose)
+    check_pose(pose)
     return pose
 
 
