@@ -90,6 +90,9 @@ class PoseConfig:
     max_rays: int = 128
     cpu_threads: int = 2
     coarse_points: int = 32
+    coarse_free: int = 64
+    """Free-space balls (farthest-point subset) the stages without ``all_points`` use; those stages
+    refine thousands of hypotheses, and the free term's ball lookups were most of their cost."""
     model_samples: int = 256
     coverage_samples: int = 1024
     coverage_gap: float = 0.01
@@ -330,8 +333,10 @@ class _Problem:
         idx = _farthest_points(points, config.coarse_points, np.random.default_rng(0))
         self.points_coarse, self.normals_coarse = vec3(points[idx]), vec3(normals[idx])
         self.counts = {"all": len(points), "coarse": len(idx)}
-        self.free = wp.array(free.astype(np.float32), dtype=wp.vec4, device=device)
-        self.n_free = len(free)
+        vec4 = lambda a: wp.array(np.asarray(a, dtype=np.float32).reshape(-1, 4), dtype=wp.vec4, device=device)
+        self.free_all = vec4(free)
+        self.free_coarse = vec4(free[_farthest_points(free[:, :3], config.coarse_free, np.random.default_rng(0))])
+        self.n_free = {"all": len(free), "coarse": min(len(free), config.coarse_free)}
         self.ray_origin, self.ray_target = vec3(rays[0]), vec3(rays[1])
         self.empty_rays = vec3(np.zeros((0, 3)))
         self.n_rays = len(rays[0])
@@ -340,15 +345,17 @@ class _Problem:
         """Per-hypothesis loss per term (H, 4), gradient (H, 4, 6) and Gauss-Newton matrix (H, 6, 6)."""
         c, m, h = self.config, self.model, len(rot)
         if stage.all_points:
-            pts, nrm, n = self.points_all, self.normals_all, self.counts["all"]
+            pts, nrm, free = self.points_all, self.normals_all, self.free_all
         else:
-            pts, nrm, n = self.points_coarse, self.normals_coarse, self.counts["coarse"]
+            pts, nrm, free = self.points_coarse, self.normals_coarse, self.free_coarse
+        subset = "all" if stage.all_points else "coarse"
+        n, n_free = self.counts[subset], self.n_free[subset]
         rays = (self.ray_origin, self.ray_target) if stage.exact and self.n_rays else (self.empty_rays, self.empty_rays)
         n_rays = self.n_rays if stage.exact else 0
         weight = (
             c.weight_point / n,
             c.weight_normal / n,
-            c.weight_free / max(self.n_free, 1),
+            c.weight_free / max(n_free, 1),
             c.weight_depth / max(n_rays, 1),
         )
         sigma = (stage.sigma_point, stage.sigma_normal, c.sigma_free, c.sigma_depth)
@@ -360,7 +367,7 @@ class _Problem:
             jtj = wp.zeros(len(r), dtype=wp.spatial_matrix, device=self.device)
             pose_loss.pose_system(
                 m.sdf.data, stage.exact, c.exact_max_dist,
-                to_transforms(r, t, self.device), self.pivot, pts, nrm, self.residual_offset, self.free, rays[0], rays[1],
+                to_transforms(r, t, self.device), self.pivot, pts, nrm, self.residual_offset, free, rays[0], rays[1],
                 sigma, weight, loss, grad, jtj, device=self.device,
             )
             return loss.numpy(), grad.numpy(), jtj.numpy()
