@@ -20,7 +20,7 @@ import tempfile
 import time
 import urllib.request
 
-from warp_touch.viewer import _rerun_cli, viewer_env
+from warp_touch.viewer import rerun_executable, viewer_env
 
 WEB_PORT = 9190
 GRPC_PORT = 9976
@@ -79,7 +79,7 @@ def main() -> None:
     p.add_argument("out")
     p.add_argument("--wait", type=float, default=60.0, help="seconds to let the viewer load and draw")
     args = p.parse_args()
-    server = subprocess.Popen([_rerun_cli(), args.rrd, "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port",
+    server = subprocess.Popen([rerun_executable(), args.rrd, "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port",
                                str(WEB_PORT), "--port", str(GRPC_PORT)], env=dict(viewer_env(), BROWSER="true"),
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

@@ -23,7 +23,7 @@ from warp_touch.hand_links import LINK_NAMES, hand_for_run, link_meshes, link_po
 from warp_touch.io import RunData, read_run, write_run  # noqa: E402
 from warp_touch.objects import load_object  # noqa: E402
 from warp_touch.transforms import transform_to_matrix  # noqa: E402
-from warp_touch.viewer import REGION_NAMES, _rerun_cli, free_space_until, viewer_env  # noqa: E402
+from warp_touch.viewer import REGION_NAMES, free_space_until, rerun_executable, viewer_env  # noqa: E402
 
 STEPS = 12
 EVERY = 4
@@ -47,7 +47,7 @@ def read_recordings(path) -> dict:
 
 
 def rrd_verify(path) -> subprocess.CompletedProcess:
-    return subprocess.run([_rerun_cli(), "rrd", "verify", str(path)], env=viewer_env(), capture_output=True, text=True)
+    return subprocess.run([rerun_executable(), "rrd", "verify", str(path)], env=viewer_env(), capture_output=True, text=True)
 
 
 @pytest.fixture(scope="module")
@@ -196,9 +196,9 @@ def test_viewer_env_turns_rerun_analytics_off(tmp_path, monkeypatch):
     code = "import rerun_bindings; print(rerun_bindings.analytics_allowed())"
     allowed = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert allowed.stdout.strip() == "False"
-    details = subprocess.run([_rerun_cli(), "analytics", "details"], env=env, capture_output=True, text=True)
+    details = subprocess.run([rerun_executable(), "analytics", "details"], env=env, capture_output=True, text=True)
     assert details.returncode == 0
-    subprocess.run([_rerun_cli(), "--version"], env=env, capture_output=True, check=True)
+    subprocess.run([rerun_executable(), "--version"], env=env, capture_output=True, check=True)
     written = [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file()]
     assert written == ["rerun/config/rerun/analytics.json"]
 

@@ -287,7 +287,7 @@ def _write(path, writer) -> None:
         raise InputError(f"cannot write {path} ({e.strerror or e}); choose another output path") from None
 
 
-def _rerun_cli() -> str:
+def rerun_executable() -> str:
     """Path of the ``rerun`` executable that the SDK installs."""
     from rerun_cli import __file__ as cli_init
 
@@ -298,7 +298,7 @@ def merge_recordings(parts: list[Path], path) -> None:
     """Write the recordings ``parts`` (.rrd files) as one .rrd holding each of them, atomically
     (``rerun rrd merge``); InputError with the tool's last line if it fails."""
     def writer(tmp: Path) -> None:
-        done = subprocess.run([_rerun_cli(), "rrd", "merge", *map(str, parts), "-o", str(tmp)], env=viewer_env(),
+        done = subprocess.run([rerun_executable(), "rrd", "merge", *map(str, parts), "-o", str(tmp)], env=viewer_env(),
                               capture_output=True, text=True)
         if done.returncode != 0:
             lines = (done.stderr or done.stdout).strip().splitlines() or ["no output"]
@@ -328,7 +328,7 @@ def viewer_env() -> dict:
 
 def spawn_viewer(path) -> subprocess.Popen:
     """Open the recording ``path`` in Rerun's native viewer, detached, analytics off (``viewer_env``)."""
-    return subprocess.Popen([_rerun_cli(), str(path)], env=viewer_env(), start_new_session=True,
+    return subprocess.Popen([rerun_executable(), str(path)], env=viewer_env(), start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
