@@ -3,6 +3,7 @@ with Rerun's own tools, the hand's link meshes and poses, the per-step finger be
 file and the run picture."""
 
 import json
+import os
 import subprocess
 import sys
 from collections import defaultdict
@@ -257,3 +258,29 @@ def test_run_file_finger_bends_round_trip_and_shape_check(tmp_path):
         write_run(tmp_path / "c.npz", RunData(**empty, finger_bends=bends[:2]))
     assert not (tmp_path / "c.npz").exists()
 
+
+
+def test_view_spawn_opens_the_written_recording(explored, tmp_path, capsys, monkeypatch):
+    """``--spawn`` starts Rerun's viewer on the recording it has just written, detached and with the
+    analytics-off environment (the viewer needs a display, so the process start is recorded here)."""
+    from warp_touch import viewer
+
+    started = []
+
+    class FakeProcess:
+        pid = 4242
+
+        def __init__(self, command, **kwargs):
+            assert os.path.isfile(command[1])  # the recording exists before the viewer opens it
+            started.append((command, kwargs))
+
+    monkeypatch.setattr(viewer.subprocess, "Popen", FakeProcess)
+    folder, _ = explored
+    out = tmp_path / "spawned.rrd"
+    assert main(["view", str(folder / "run.npz"), "--out", str(out), "--spawn"]) == 0
+    ((command, kwargs),) = started
+    assert command == [rerun_executable(), str(out)]
+    assert kwargs["start_new_session"] and kwargs["env"]["XDG_CONFIG_HOME"] == viewer_env()["XDG_CONFIG_HOME"]
+    assert f"process {FakeProcess.pid}" in capsys.readouterr().out
+    monkeypatch.undo()
+    assert rrd_verify(out).returncode == 0
