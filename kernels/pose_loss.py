@@ -34,6 +34,14 @@ The model is object 0 of a ``kernels.sdf.ObjectSDFData`` baked with node normals
 (``sdf.object_grid_distance_grad``: trilinear, plus the distance to the grid box outside it;
 normals from the nearest node), or, with ``exact`` set, from ``sdf.mesh_signed_distance`` within
 ``max_dist`` (the grid is the fallback beyond it); the free-space term always uses the grid.
+
+Two kernels evaluate the same residuals (the ``_contact_residuals``, ``_free_residual`` and
+``_ray_residual`` functions): ``pose_system`` (one thread per hypothesis, analytic gradient and
+Gauss-Newton matrix, what the estimator launches) and ``robust_loss`` (one thread per
+(hypothesis, residual), atomic adds into the loss and nothing else: the kernel ``wp.Tape``
+differentiates with respect to the poses, the points, the normals, the free balls and the
+rays once ``warp_touch.kernels.enable_gradients()`` has been called). ``apply_twist`` moves
+poses by twists, differentiably, so that a tape gives the gradient with respect to xi.
 """
 
 import warp as wp
@@ -50,6 +58,71 @@ TERM_DEPTH = 3
 NUM_TERMS = 4
 
 MISS_RESIDUAL = 3.0
+
+
+@wp.func
+def _robust(weight: float, r2: float):
+    """Weighted Cauchy loss ``weight * 0.5 * log(1 + r2)`` of a squared standardised residual."""
+    return weight * 0.5 * wp.log(1.0 + r2)
+
+
+@wp.func
+def _contact_residuals(
+    sdf: ObjectSDFData, exact: int, max_dist: float, inv: wp.transform, rot: wp.quat, p: wp.vec3, n: wp.vec3,
+    contact_offset: float, sigma: wp.vec4,
+):
+    """Residuals of contact p (world, metres) with measured normal n (world, unit) against the model
+    at the pose whose inverse is ``inv`` and rotation ``rot``.
+
+    Returns (r, gw, e, mw): the point residual (signed distance - contact_offset) / sigma[0], the
+    distance's gradient in the world frame (vec3, 1 per metre), the normal residual
+    (mw - n) / sigma[1] (vec3) and the matched model normal mw (world). The distance is the grid's
+    or, with ``exact`` 1, the mesh's within ``max_dist``; its gradient with respect to p is the
+    tape's through either (the closest point's motion is tangent to the surface, so the direction
+    to it is the gradient even though the query's own adjoint ignores the sign).
+    """
+    x = wp.transform_point(inv, p)
+    d, g = object_grid_distance_grad(sdf, 0, x)
+    m = object_node_normal(sdf, 0, x)
+    if exact == 1:
+        mesh = sdf.mesh_id[0]
+        found, de, ge, face = mesh_signed_distance(mesh, x, max_dist)
+        if found == 1:
+            d = de
+            g = ge
+            m = wp.mesh_eval_face_normal(mesh, face)
+    m = object_matching_normal(sdf, 0, x, m, wp.quat_rotate_inv(rot, n))
+    mw = wp.quat_rotate(rot, m)
+    return (d - contact_offset) / sigma[0], wp.quat_rotate(rot, g), (mw - n) / sigma[1], mw
+
+
+@wp.func
+def _free_residual(sdf: ObjectSDFData, inv: wp.transform, rot: wp.quat, ball: wp.vec4, sigma_free: float):
+    """(r, gw): the overlap (radius - grid signed distance of the ball's centre) / sigma_free of a
+    free-space ball (x, y, z, radius; world, metres), positive when model surface lies inside it,
+    and the distance's gradient in the world frame."""
+    d, g = object_grid_distance_grad(sdf, 0, wp.transform_point(inv, wp.vec3(ball[0], ball[1], ball[2])))
+    return (ball[3] - d) / sigma_free, wp.quat_rotate(rot, g)
+
+
+@wp.func
+def _ray_residual(mesh: wp.uint64, inv: wp.transform, rot: wp.quat, o: wp.vec3, target: wp.vec3, sigma_depth: float):
+    """Render and compare along the ray from camera centre o to the observed surface point target
+    (world, metres).
+
+    Returns (hit, r, mw, dw, s): hit 1 when the model's ray cast hits at a usable angle
+    (|mw . dw| > 1e-3), else 0 with r = ``MISS_RESIDUAL``; r = (s - |target - o|) / sigma_depth;
+    the hit face's world normal mw; the unit ray direction dw; the model's depth s along the ray
+    (metres). The tape differentiates s through ``wp.mesh_query_ray``'s ray/triangle intersection.
+    """
+    s_obs = wp.length(target - o)
+    dw = (target - o) / s_obs
+    hit = wp.mesh_query_ray(mesh, wp.transform_point(inv, o), wp.transform_vector(inv, dw), 4.0 * s_obs)
+    if hit.result:
+        mw = wp.quat_rotate(rot, hit.normal)
+        if wp.abs(wp.dot(mw, dw)) > 1.0e-3:
+            return 1, (hit.t - s_obs) / sigma_depth, mw, dw, hit.t
+    return 0, MISS_RESIDUAL, wp.vec3(0.0), dw, 0.0
 
 
 @wp.kernel
@@ -113,30 +186,17 @@ def _pose_system_kernel(
     gn = wp.spatial_vector()
     for i in range(points_in.shape[0]):
         p = points_in[i]
-        x = wp.transform_point(inv, p)
-        d, g = object_grid_distance_grad(sdf, 0, x)
-        m = object_node_normal(sdf, 0, x)
-        if exact == 1:
-            found, de, ge, face = mesh_signed_distance(mesh, x, max_dist)
-            if found == 1:
-                d = de
-                g = ge
-                m = wp.mesh_eval_face_normal(mesh, face)
-        m = object_matching_normal(sdf, 0, x, m, wp.quat_rotate_inv(rot, normals_in[i]))
-        gw = wp.quat_rotate(rot, g)
+        r, gw, e, mw = _contact_residuals(sdf, exact, max_dist, inv, rot, p, normals_in[i], contact_offset, sigma)
         jac = wp.spatial_vector(-gw, wp.cross(gw, p - pivot))
-        r = (d - contact_offset) / sigma[0]
         w = 1.0 / (1.0 + r * r)
-        lp += weight[0] * 0.5 * wp.log(1.0 + r * r)
+        lp += _robust(weight[0], r * r)
         gp += jac * (weight[0] * w * r / sigma[0])
         jtj += wp.outer(jac, jac) * (weight[0] * w / (sigma[0] * sigma[0]))
 
         # d(mw)/d(xi) = [0, -[mw]x]: gradient (0, mw x e), Gauss-Newton block [mw]x [mw]x^T = I - mw mw^T
-        mw = wp.quat_rotate(rot, m)
-        e = (mw - normals_in[i]) / sigma[1]
         r2 = wp.dot(e, e)
         wn = weight[1] / (1.0 + r2)
-        ln += weight[1] * 0.5 * wp.log(1.0 + r2)
+        ln += _robust(weight[1], r2)
         gn += wp.spatial_vector(wp.vec3(0.0), wp.cross(mw, e)) * (wn / sigma[1])
         jtj_normal += (wp.identity(n=3, dtype=float) * wp.dot(mw, mw) - wp.outer(mw, mw)) * (wn / (sigma[1] * sigma[1]))
 
@@ -149,15 +209,11 @@ def _pose_system_kernel(
     gf = wp.spatial_vector()
     for i in range(free_in.shape[0]):
         ball = free_in[i]
-        c = wp.vec3(ball[0], ball[1], ball[2])
-        x = wp.transform_point(inv, c)
-        d, g = object_grid_distance_grad(sdf, 0, x)
-        if d < ball[3]:
-            gw = wp.quat_rotate(rot, g)
-            jac = wp.spatial_vector(gw, -wp.cross(gw, c - pivot)) / sigma[2]
-            r = (ball[3] - d) / sigma[2]
+        r, gw = _free_residual(sdf, inv, rot, ball, sigma[2])
+        if r > 0.0:
+            jac = wp.spatial_vector(gw, -wp.cross(gw, wp.vec3(ball[0], ball[1], ball[2]) - pivot)) / sigma[2]
             w = weight[2] / (1.0 + r * r)
-            lf += weight[2] * 0.5 * wp.log(1.0 + r * r)
+            lf += _robust(weight[2], r * r)
             gf += jac * (w * r)
             jtj += wp.outer(jac, jac) * w
 
@@ -166,27 +222,14 @@ def _pose_system_kernel(
     gd = wp.spatial_vector()
     for i in range(ray_origin_in.shape[0]):
         o = ray_origin_in[i]
-        target = ray_target_in[i]
-        s_obs = wp.length(target - o)
-        dw = (target - o) / s_obs
-        ol = wp.transform_point(inv, o)
-        dl = wp.transform_vector(inv, dw)
-        hit = wp.mesh_query_ray(mesh, ol, dl, 4.0 * s_obs)
-        if hit.result:
-            mw = wp.quat_rotate(rot, hit.normal)
+        hit, r, mw, dw, s = _ray_residual(mesh, inv, rot, o, ray_target_in[i], sigma[3])
+        ld += _robust(weight[3], r * r)
+        if hit == 1:
             den = wp.dot(mw, dw)
-            if wp.abs(den) > 1.0e-3:
-                s = hit.t
-                jac = wp.spatial_vector(mw / den, (wp.cross(mw, pivot - o) - wp.cross(mw, dw) * s) / den) / sigma[3]
-                r = (s - s_obs) / sigma[3]
-                w = weight[3] / (1.0 + r * r)
-                ld += weight[3] * 0.5 * wp.log(1.0 + r * r)
-                gd += jac * (w * r)
-                jtj += wp.outer(jac, jac) * w
-            else:
-                ld += weight[3] * 0.5 * wp.log(1.0 + MISS_RESIDUAL * MISS_RESIDUAL)
-        else:
-            ld += weight[3] * 0.5 * wp.log(1.0 + MISS_RESIDUAL * MISS_RESIDUAL)
+            jac = wp.spatial_vector(mw / den, (wp.cross(mw, pivot - o) - wp.cross(mw, dw) * s) / den) / sigma[3]
+            w = weight[3] / (1.0 + r * r)
+            gd += jac * (w * r)
+            jtj += wp.outer(jac, jac) * w
 
     loss_out[h, 0] = lp
     loss_out[h, 1] = ln
@@ -240,6 +283,144 @@ def pose_system(
         outputs=[loss, grad, jtj],
         device=device,
     )
+
+
+@wp.kernel
+def _robust_loss_kernel(
+    # model
+    sdf: ObjectSDFData,
+    exact: int,
+    max_dist: float,
+    # data in
+    poses_in: wp.array(dtype=wp.transform),
+    points_in: wp.array(dtype=wp.vec3),
+    normals_in: wp.array(dtype=wp.vec3),
+    contact_offset: float,
+    free_in: wp.array(dtype=wp.vec4),
+    ray_origin_in: wp.array(dtype=wp.vec3),
+    ray_target_in: wp.array(dtype=wp.vec3),
+    sigma: wp.vec4,
+    weight: wp.vec4,
+    # data out
+    loss_out: wp.array2d(dtype=float),
+):
+    """``_pose_system_kernel``'s robust loss per term, one thread per (hypothesis, residual), summed
+    by atomic adds: the form ``wp.Tape`` differentiates (arguments as there).
+
+    Launch with dim = (H, N + M + Q): residual i < N is contact i (point and normal terms), the
+    next M the free balls, the last Q the depth rays. ``loss_out`` (H, 4) float32 must be zero
+    first.
+    """
+    h, i = wp.tid()
+    pose = poses_in[h]
+    inv = wp.transform_inverse(pose)
+    rot = wp.transform_get_rotation(pose)
+    n_points = points_in.shape[0]
+    n_free = free_in.shape[0]
+    if i < n_points:
+        r, gw, e, mw = _contact_residuals(sdf, exact, max_dist, inv, rot, points_in[i], normals_in[i], contact_offset, sigma)
+        wp.atomic_add(loss_out, h, TERM_POINT, _robust(weight[0], r * r))
+        wp.atomic_add(loss_out, h, TERM_NORMAL, _robust(weight[1], wp.dot(e, e)))
+    elif i < n_points + n_free:
+        r, gw = _free_residual(sdf, inv, rot, free_in[i - n_points], sigma[2])
+        if r > 0.0:
+            wp.atomic_add(loss_out, h, TERM_FREE, _robust(weight[2], r * r))
+    else:
+        j = i - n_points - n_free
+        hit, r, mw, dw, s = _ray_residual(sdf.mesh_id[0], inv, rot, ray_origin_in[j], ray_target_in[j], sigma[3])
+        wp.atomic_add(loss_out, h, TERM_DEPTH, _robust(weight[3], r * r))
+
+
+def robust_loss(
+    sdf: ObjectSDFData,
+    exact: bool,
+    max_dist: float,
+    poses: wp.array,
+    points: wp.array,
+    normals: wp.array,
+    contact_offset: float,
+    free: wp.array,
+    ray_origin: wp.array,
+    ray_target: wp.array,
+    sigma,
+    weight,
+    loss: wp.array | None = None,
+    device=None,
+) -> wp.array:
+    """Launch ``_robust_loss_kernel``: the weighted robust loss per term of each hypothesis,
+    (H, 4) float32, the same values as ``pose_system``'s ``loss`` (arguments as there).
+
+    ``loss``, when given, is zeroed and filled (pass one with ``requires_grad=True`` to tape it);
+    otherwise a new array with ``requires_grad=True`` is returned. Under a ``wp.Tape`` (with
+    ``warp_touch.kernels.enable_gradients()`` called first) the backward pass accumulates the
+    gradients into ``poses.grad``, ``points.grad``, ``normals.grad``, ``free.grad``,
+    ``ray_origin.grad`` and ``ray_target.grad`` of the arrays created with ``requires_grad=True``.
+    """
+    if loss is None:
+        loss = wp.zeros((poses.shape[0], NUM_TERMS), dtype=float, device=device, requires_grad=True)
+    else:
+        loss.zero_()
+    count = points.shape[0] + free.shape[0] + ray_origin.shape[0]
+    wp.launch(
+        _robust_loss_kernel,
+        dim=(poses.shape[0], count),
+        inputs=[
+            sdf,
+            int(exact),
+            float(max_dist),
+            poses,
+            points,
+            normals,
+            float(contact_offset),
+            free,
+            ray_origin,
+            ray_target,
+            wp.vec4(*sigma),
+            wp.vec4(*weight),
+        ],
+        outputs=[loss],
+        device=device,
+    )
+    return loss
+
+
+@wp.kernel
+def _apply_twist_kernel(
+    # data in
+    twists_in: wp.array(dtype=wp.spatial_vector),
+    pivot: wp.vec3,
+    poses_in: wp.array(dtype=wp.transform),
+    # data out
+    poses_out: wp.array(dtype=wp.transform),
+):
+    """The left twist update of the module docstring, ``T(xi) = Trans(c) [Rot(w), v] Trans(-c) T``.
+
+    One thread per pose (launch dim = H). twists_in: (H,) xi = (v, w), linear first (metres,
+    radians; Rot(w) is the exponential of the rotation vector w); pivot: c, world, metres;
+    poses_in, poses_out: (H,) object-to-world transforms, quaternion xyzw. Differentiable at
+    w = 0 (below 1e-6 rad the quaternion is normalize(w / 2, 1), equal to the exponential to
+    first order).
+    """
+    h = wp.tid()
+    xi = twists_in[h]
+    v = wp.vec3(xi[0], xi[1], xi[2])
+    w = wp.vec3(xi[3], xi[4], xi[5])
+    angle = wp.length(w)
+    dq = wp.normalize(wp.quat(0.5 * w[0], 0.5 * w[1], 0.5 * w[2], 1.0))
+    if angle > 1.0e-6:
+        dq = wp.quat_from_axis_angle(w / angle, angle)
+    pose = poses_in[h]
+    t = wp.transform_get_translation(pose)
+    poses_out[h] = wp.transform(pivot + wp.quat_rotate(dq, t - pivot) + v, dq * wp.transform_get_rotation(pose))
+
+
+def apply_twist(twists: wp.array, pivot, poses: wp.array, device=None) -> wp.array:
+    """Launch ``_apply_twist_kernel``; returns the moved poses (H,) ``wp.transform`` (with
+    ``requires_grad`` when ``twists`` or ``poses`` has it, so that a tape reaches them)."""
+    requires_grad = bool(twists.requires_grad or poses.requires_grad)
+    out = wp.empty(poses.shape[0], dtype=wp.transform, device=device, requires_grad=requires_grad)
+    wp.launch(_apply_twist_kernel, dim=poses.shape[0], inputs=[twists, wp.vec3(*pivot), poses], outputs=[out], device=device)
+    return out
 
 
 @wp.kernel
