@@ -28,4 +28,5 @@ def enable_gradients(enable: bool = True) -> None:
     modules (touch, hand, memory, observe) stay forward only."""
     for name in GRADIENT_MODULES:
         module = importlib.import_module(f"{__name__}.{name}")
-        wp.set_module_options({"enable_backward": bool(enable)}, module=module)
+        if wp.get_module_options(module).get("enable_backward") != bool(enable):  # a change marks the module for rebuilding
+            wp.set_module_options({"enable_backward": bool(enable)}, module=module)

@@ -95,10 +95,16 @@ def render_depth(points, normals, poses, views, intrinsics, height: int, width: 
 
     Returns:
         depth ``wp.array4d`` float32 metres (+inf where empty), and the owners array if asked.
+        The depth has ``requires_grad`` when any input array has: under a ``wp.Tape`` (with
+        ``warp_touch.kernels.enable_gradients()`` called first) the gradient of a pixel's depth
+        reaches the sample that won it (the atomic min's adjoint) and through it the points,
+        the poses and the views; which sample wins, and so the set of filled pixels, is
+        piecewise constant.
     """
     shape = (poses.shape[0], views.shape[0], int(height), int(width))
     k = wp.vec4(*intrinsics)
-    depth = wp.full(shape, EMPTY_DEPTH, dtype=float, device=device)
+    requires_grad = any(a.requires_grad for a in (points, normals, poses, views))
+    depth = wp.full(shape, EMPTY_DEPTH, dtype=float, device=device, requires_grad=requires_grad)
     dim = (poses.shape[0], views.shape[0], points.shape[0])
     wp.launch(_render_depth_kernel, dim=dim, inputs=[points, normals, k, poses, views], outputs=[depth], device=device)
     if not owners:

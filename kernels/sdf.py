@@ -73,9 +73,24 @@ class ObjectSDFData:
 
 
 @wp.func
+def _closest_point(mesh: wp.uint64, face: int, u: float, v: float):
+    """The position of a closest-point query's result (face, u, v), object frame, metres."""
+    return wp.mesh_eval_position(mesh, face, u, v)
+
+
+@wp.func_grad(_closest_point)
+def _adj_closest_point(mesh: wp.uint64, face: int, u: float, v: float, adj_ret: wp.vec3):
+    """No gradient through the closest point: it moves along the surface, orthogonally to p - cp,
+    so the distance's gradient is the unit direction alone (Warp's query adjoint differentiates
+    (u, v) as if the point were inside the face, which is wrong on an edge or a vertex)."""
+    wp.adjoint[u] += 0.0
+
+
+@wp.func
 def _signed_direction(mesh: wp.uint64, p: wp.vec3, face: int, u: float, v: float, sign: float):
-    """Signed distance and outward unit direction from the closest point (face, u, v)."""
-    cp = wp.mesh_eval_position(mesh, face, u, v)
+    """Signed distance and outward unit direction from the closest point (face, u, v); taped, the
+    distance's gradient with respect to p is that direction."""
+    cp = _closest_point(mesh, face, u, v)
     e = p - cp
     dist = wp.length(e)
     if dist > 1.0e-9:
@@ -426,9 +441,14 @@ def bake_grid(mesh: wp.Mesh, nodes: wp.array, max_dist: float, winding: bool = F
 
 def query(sdf: ObjectSDFData, object_index: wp.array, points: wp.array) -> tuple[wp.array, ...]:
     """Launch ``_query_kernel`` on the points' device; returns distance (N,) float32, the
-    gradient query's distance (N,) float32 and grad (N,) vec3, lower (N,) and upper (N,) float32."""
+    gradient query's distance (N,) float32 and grad (N,) vec3, lower (N,) and upper (N,) float32.
+
+    The outputs have ``requires_grad`` when ``points`` has: under a ``wp.Tape`` (with
+    ``warp_touch.kernels.enable_gradients()`` called first) the distances' gradient with respect
+    to the points is the outward unit normal direction near the surface (the exact query's) and
+    the interpolation's slope elsewhere."""
     n, device = points.shape[0], points.device
-    out = [wp.empty(n, dtype=dtype, device=device) for dtype in (wp.float32, wp.float32, wp.vec3, wp.float32, wp.float32)]
+    out = [wp.empty(n, dtype=dtype, device=device, requires_grad=points.requires_grad) for dtype in (wp.float32, wp.float32, wp.vec3, wp.float32, wp.float32)]
     wp.launch(_query_kernel, dim=n, inputs=[sdf, object_index, points], outputs=out, device=device)
     return tuple(out)
 
