@@ -280,3 +280,98 @@ def test_sdf_query_gradient_matches_central_differences_and_trimesh():
     radial = pts[~near] / np.linalg.norm(pts[~near], axis=1, keepdims=True)
     cos = np.sum(taped[~near] * radial, axis=1) / np.linalg.norm(taped[~near], axis=1)
     assert near.sum() > 120 and (~near).sum() > 20 and cos.min() > np.cos(np.radians(5.0))
+
+
+def test_torch_pose_loss_passes_gradcheck(cube):
+    from warp_touch.differentiable import LossSetup, pose_loss as torch_pose_loss
+
+    rot, trans, data, pivot = _start(np.random.default_rng(4))
+    arr = _arrays(data)
+    setup = LossSetup(cube.sdf.data, pivot, arr["free"], arr["origins"], arr["targets"], SIGMA, WEIGHT, exact=True)
+    q = Rotation.from_matrix(rot[0]).as_quat()
+    tensor = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, requires_grad=True)
+    inputs = (tensor(np.zeros((1, 6))), tensor(np.concatenate([trans[0], q])[None]), tensor(data["points"]), tensor(data["normals"]))
+    loss = torch_pose_loss(setup, *inputs)
+    np.testing.assert_allclose(loss.detach().numpy(), _loss_np(cube, rot, trans, data, True, 0.0), rtol=1e-5)
+    # the kernels are float32 and so are the inputs (the zero-copy path), so gradcheck's central
+    # differences (step eps, absolute tolerance on each Jacobian entry) need a loss whose third
+    # derivative is small at that step: scales of 1 cm (0.5 for the normals) and the weights
+    # divided by the residual counts, as the estimator's are; step 1e-4 (metres, radians,
+    # quaternion and normal components), float32 rounding then under 1e-3
+    n, m, k = len(data["points"]), len(data["free"]), len(data["targets"])
+    setup.sigma, setup.weight = (0.01, 0.5, 0.01, 0.01), (1.0 / n, 0.5 / n, 1.0 / m, 0.7 / k)
+    assert np.all(torch_pose_loss(setup, *inputs).detach().numpy() > 1e-3)
+    with pytest.warns(UserWarning, match="not a double precision"):
+        assert torch.autograd.gradcheck(lambda *x: torch_pose_loss(setup, *x), inputs, eps=1e-4, atol=1e-2, rtol=1e-2)
+
+
+def _example(*args):
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "docs" / "examples" / "gradient_refine.py"
+    return subprocess.run([sys.executable, str(script), *map(str, args)], capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def simulated_run(tmp_path_factory):
+    """A run file of a dense synthetic cloud (``warp_touch.pose.synthetic``) on the generated tool, and its mesh."""
+    from warp_touch.io import RunData, write_run
+    from warp_touch.pose.synthetic import make_cloud
+    from warp_touch.shapes import tool_shape
+
+    folder = tmp_path_factory.mktemp("refine")
+    tool = tool_shape()
+    trimesh.Trimesh(tool.vertices, tool.faces, process=False).export(folder / "tool.obj")
+    cloud = make_cloud(tool.vertices, tool.faces, "dense", seed=1)
+    n = len(cloud.points)
+    write_run(folder / "run.npz", RunData(
+        points=cloud.points.astype(np.float32), normals=cloud.normals.astype(np.float32), step=np.arange(n, dtype=np.int32),
+        finger=np.full(n, -1, np.int8), region=np.full(n, -1, np.int8), wrist_poses=np.zeros((0, 7), np.float32),
+        viewpoint_origin=cloud.viewpoint_origin.astype(np.float32), object_pose=cloud.object_pose,
+        free_space=cloud.free_space.astype(np.float32)))
+    return folder, tool
+
+
+def test_gradient_refine_example_converges_to_the_estimators_pose(simulated_run):
+    import json
+
+    from warp_touch.io import read_run
+    from warp_touch.metrics import add_s, sample_model_points
+    from warp_touch.pose import estimate
+
+    folder, tool = simulated_run
+    done = _example(folder / "run.npz", "--mesh", folder / "tool.obj", "--out", folder / "pose.json")
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert sum(line.startswith("iteration ") for line in lines) == 200
+    record = json.loads((folder / "pose.json").read_text())
+    assert set(record) == {"pose", "score", "time_s", "add_s_m", "auc_add_s", "add_m", "fit", "ranked"}
+    run = read_run(folder / "run.npz")
+    # the estimator is deterministic: the same call gives the pose the example started from
+    reference = estimate(run.points, run.normals, tool.vertices, tool.faces, viewpoint_origin=run.viewpoint_origin,
+                         free_space=run.free_space, seed=0).pose
+    points = sample_model_points(tool.vertices, tool.faces)
+    start = [line for line in lines if line.startswith("start:")][0]
+    assert float(start.split("estimator's pose ")[1].split(" mm")[0]) > 5.0  # 1 cm and 10 degrees off
+    assert add_s(np.array(record["pose"]), reference, points) < 0.001
+    assert record["add_s_m"] == pytest.approx(add_s(np.array(record["pose"]), run.object_pose, points))
+
+
+@pytest.mark.parametrize("case", ["missing mesh", "no true pose", "iterations"])
+def test_gradient_refine_bad_input_is_one_line_exit_2(simulated_run, tmp_path, case):
+    folder, _tool = simulated_run
+    run, mesh, extra = folder / "run.npz", folder / "tool.obj", []
+    if case == "missing mesh":
+        mesh = tmp_path / "absent.obj"
+    elif case == "no true pose":
+        data = dict(np.load(run, allow_pickle=False))
+        data.pop("object_pose")
+        run = tmp_path / "run.npz"
+        np.savez(run, **data)
+        extra = ["--start", "true"]
+    else:
+        extra = ["--iterations", "0"]
+    done = _example(run, "--mesh", mesh, "--out", tmp_path / "pose.json", *extra)
+    assert done.returncode == 2
+    assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert not (tmp_path / "pose.json").exists()

@@ -47,6 +47,25 @@ def _plot(path, cloud, vertices, faces, pose, record) -> None:
     save_figure(fig, path)
 
 
+def pose_record(pose, score: float, time_s: float, fit, object_pose, vertices, faces) -> dict:
+    """``estimate-pose``'s JSON object: {"pose" (4x4 list), "score", "time_s", "add_s_m",
+    "auc_add_s", "add_m", "fit"}, the metrics against ``object_pose`` (None: null)."""
+    record = {"pose": np.asarray(pose).tolist(), "score": score, "time_s": time_s,
+              "add_s_m": None, "auc_add_s": None, "add_m": None, "fit": fit.as_dict()}
+    if object_pose is not None:
+        model_points = sample_model_points(vertices, faces)
+        record["add_s_m"] = add_s(pose, object_pose, model_points)
+        record["add_m"] = add(pose, object_pose, model_points)
+        record["auc_add_s"] = auc_add_s([record["add_s_m"]])
+    return record
+
+
+def write_pose_json(path, record: dict, ranked) -> None:
+    """Write ``record`` plus "ranked" ([(pose (4, 4), score), ...]) to ``path`` atomically (``--out``)."""
+    ranked = [{"pose": np.asarray(p).tolist(), "score": s} for p, s in ranked]
+    atomic_write_text(path, json.dumps({**record, "ranked": ranked}, indent=1) + "\n")
+
+
 def run_estimate_pose(args) -> int:
     """Run the ``estimate-pose`` command (arguments as defined in ``warp_touch.cli``)."""
     wp.config.log_level = wp.LOG_WARNING  # stdout carries only the result (one JSON object with --json)
@@ -66,16 +85,9 @@ def run_estimate_pose(args) -> int:
         if not args.accept_poor_fit:
             raise InputError(f"{result.fit.reason}; or pass --accept-poor-fit to report the pose anyway")
         warnings.warn(f"{result.fit.reason}; reported anyway (--accept-poor-fit)", stacklevel=1)
-    record = {"pose": result.pose.tolist(), "score": result.score, "time_s": result.time_s,
-              "add_s_m": None, "auc_add_s": None, "add_m": None, "fit": result.fit.as_dict()}
-    if cloud.object_pose is not None:
-        model_points = sample_model_points(mesh.vertices, mesh.faces)
-        record["add_s_m"] = add_s(result.pose, cloud.object_pose, model_points)
-        record["add_m"] = add(result.pose, cloud.object_pose, model_points)
-        record["auc_add_s"] = auc_add_s([record["add_s_m"]])
+    record = pose_record(result.pose, result.score, result.time_s, result.fit, cloud.object_pose, mesh.vertices, mesh.faces)
     if args.out:
-        ranked = [{"pose": p.tolist(), "score": s} for p, s in result.ranked]
-        atomic_write_text(args.out, json.dumps({**record, "ranked": ranked}, indent=1) + "\n")
+        write_pose_json(args.out, record, result.ranked)
     if args.plot:
         _plot(args.plot, cloud, mesh.vertices, mesh.faces, result.pose, record)
     if args.json:
