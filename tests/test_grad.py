@@ -19,7 +19,7 @@ import warp as wp
 from scipy.spatial.transform import Rotation
 
 from warp_touch import kernels
-from warp_touch.kernels import pose_loss, render
+from warp_touch.kernels import pose_loss, pose_tape, render
 from warp_touch.kernels import sdf as sdf_kernels
 from warp_touch.objects import make_primitive
 from warp_touch.pose.estimator import apply_twist, prepare_model, to_transforms
@@ -80,7 +80,7 @@ def _arrays(data, grad=False):
 
 
 def _loss(model, poses, arr, exact, offset):
-    return pose_loss.robust_loss(model.sdf.data, exact, 0.05, poses, arr["points"], arr["normals"], offset, arr["free"],
+    return pose_tape.robust_loss(model.sdf.data, exact, 0.05, poses, arr["points"], arr["normals"], offset, arr["free"],
                                  arr["origins"], arr["targets"], SIGMA, WEIGHT)
 
 
@@ -104,7 +104,7 @@ def _taped(model, rot, trans, data, pivot, exact, offset):
     arr = _arrays(data, grad=True)
     tape = wp.Tape()
     with tape:
-        loss = _loss(model, pose_loss.apply_twist(xi, pivot, to_transforms(rot, trans)), arr, exact, offset)
+        loss = _loss(model, pose_tape.apply_twist(xi, pivot, to_transforms(rot, trans)), arr, exact, offset)
     out = {}
     for k, seed in enumerate([np.eye(4)[t] for t in range(4)] + [np.ones(4)]):
         tape.backward(grads={loss: wp.array(seed[None].astype(np.float32))})
@@ -133,14 +133,17 @@ def _close(taped, fd, what):
 
 
 def test_defaults_stay_forward_only():
-    # a fresh process that imports the estimator and the simulator compiles nothing with adjoints
-    code = ("import warp as wp, warp_touch.pose.estimator, warp_touch.env, warp_touch.kernels as k\n"
-            "from warp_touch.kernels import hand, memory, observe, pose_loss, render, sdf, touch\n"
-            "print([wp.get_module_options(m)['enable_backward'] for m in (hand, memory, observe, pose_loss, render, sdf, touch)])\n"
+    # a fresh process that imports the estimator and the simulator compiles nothing with adjoints,
+    # and does not even load the taped pose loss
+    code = ("import sys, warp as wp, warp_touch.pose.estimator, warp_touch.env, warp_touch.kernels as k\n"
+            "print('warp_touch.kernels.pose_tape' in sys.modules)\n"
+            "from warp_touch.kernels import hand, memory, observe, pose_loss, pose_tape, render, sdf, touch\n"
+            "print([wp.get_module_options(m)['enable_backward'] for m in (hand, memory, observe, pose_tape, render, sdf, touch, pose_loss)])\n"
             "k.enable_gradients()\n"
-            "print([wp.get_module_options(m)['enable_backward'] for m in (hand, memory, observe, pose_loss, render, sdf, touch)])\n")
+            "print([wp.get_module_options(m)['enable_backward'] for m in (hand, memory, observe, pose_tape, render, sdf, touch, pose_loss)])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
-    before, after = eval(out[0]), eval(out[1])
+    assert out[0] == "False"
+    before, after = eval(out[1]), eval(out[2])
     assert before[3:6] == [False, False, False] and after[3:6] == [True, True, True]
     assert before[:3] + before[6:] == after[:3] + after[6:]  # the other modules are left as they were
 
@@ -205,7 +208,7 @@ def test_render_depth_gradient_matches_central_differences():
     weights = rng.uniform(0.5, 1.5, (1, 1, 32, 32))
 
     def objective(points, twist):
-        poses = pose_loss.apply_twist(twist, pivot, wp.array([wp.transform_identity()], dtype=wp.transform))
+        poses = pose_tape.apply_twist(twist, pivot, wp.array([wp.transform_identity()], dtype=wp.transform))
         return render.render_depth(points, _vec(nrm), poses, views, k, 32, 32)
 
     points = _vec(pts, grad=True)

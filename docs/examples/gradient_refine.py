@@ -53,7 +53,7 @@ def perturbed(pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def _twisted(pose: np.ndarray, xi: np.ndarray, pivot: np.ndarray) -> np.ndarray:
-    """(4, 4) pose moved by the left twist xi (6,) about pivot (``kernels.pose_loss.apply_twist``)."""
+    """(4, 4) pose moved by the left twist xi (6,) about pivot (``kernels.pose_tape.apply_twist``)."""
     out = pose.copy()
     dr = Rotation.from_rotvec(xi[3:]).as_matrix()
     out[:3, :3] = dr @ pose[:3, :3]

@@ -1,0 +1,100 @@
+"""What the taped pose loss costs beside the estimator's analytic one, in one process.
+
+    WARP_CACHE_PATH=$(mktemp -d) python scripts/bench_grad.py [--hypotheses 1,2016] [--repeat 20]
+
+On a dense synthetic cloud of the generated tool (``warp_touch.pose.synthetic``, seed 1; its
+contacts, free-space points and the estimator's last stage's scales and weights): the first
+launch of ``pose_system`` (the forward-only module's compile when the Warp cache is empty),
+the first taped launch after ``enable_gradients()`` (the module compiled again, with adjoints),
+then the median wall time of ``pose_system`` (loss, gradient and Gauss-Newton matrix),
+``robust_loss`` alone and ``robust_loss`` taped with its backward pass, for each batch size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import warp as wp
+
+from warp_touch import kernels
+from warp_touch.differentiable import LossSetup
+from warp_touch.kernels import pose_loss, pose_tape
+from warp_touch.pose.estimator import PoseConfig, prepare_model, to_transforms
+from warp_touch.pose.synthetic import make_cloud
+from warp_touch.shapes import tool_shape
+
+
+def _median(fn, repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--hypotheses", default="1,2016")
+    parser.add_argument("--repeat", type=int, default=20)
+    args = parser.parse_args()
+    wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    tool = tool_shape()
+    cloud = make_cloud(tool.vertices, tool.faces, "dense", seed=1)
+    config = PoseConfig()
+    model = prepare_model(tool.vertices, tool.faces, config)
+    setup, pts, nrm = LossSetup.from_estimator(model, cloud.points, cloud.normals, cloud.free_space, config=config)
+    points, normals = (wp.array(a, dtype=wp.vec3) for a in (pts, nrm))
+    print(f"{len(pts)} contacts, {setup.free.shape[0]} free balls")
+
+    def system(poses):
+        h = poses.shape[0]
+        loss = wp.zeros((h, 4), dtype=float)
+        grad = wp.zeros((h, 4), dtype=wp.spatial_vector)
+        jtj = wp.zeros(h, dtype=wp.spatial_matrix)
+        pose_loss.pose_system(setup.sdf, setup.exact, setup.max_dist, poses, setup.pivot, points, normals, setup.contact_offset,
+                              setup.free, setup.ray_origin, setup.ray_target, setup.sigma, setup.weight, loss, grad, jtj)
+        wp.synchronize()
+
+    def forward(poses):
+        pose_tape.robust_loss(setup.sdf, setup.exact, setup.max_dist, poses, points, normals, setup.contact_offset, setup.free,
+                              setup.ray_origin, setup.ray_target, setup.sigma, setup.weight)
+        wp.synchronize()
+
+    def taped(poses):
+        tape = wp.Tape()
+        with tape:
+            loss = pose_tape.robust_loss(setup.sdf, setup.exact, setup.max_dist, poses, points, normals, setup.contact_offset,
+                                         setup.free, setup.ray_origin, setup.ray_target, setup.sigma, setup.weight)
+        tape.backward(grads={loss: wp.ones(loss.shape, dtype=float)})
+        wp.synchronize()
+
+    rng = np.random.default_rng(0)
+    sizes = [int(h) for h in args.hypotheses.split(",")]
+    batches = {}
+    for h in sizes:
+        rot = np.repeat(cloud.object_pose[None, :3, :3], h, axis=0)
+        trans = cloud.object_pose[None, :3, 3] + rng.normal(0.0, 0.002, (h, 3))
+        batches[h] = to_transforms(rot, trans)
+    start = time.perf_counter()
+    system(batches[sizes[0]])
+    print(f"first pose_system launch (forward-only module): {time.perf_counter() - start:.2f} s")
+    kernels.enable_gradients()
+    grad_poses = {h: wp.array(b.numpy(), dtype=wp.transform, requires_grad=True) for h, b in batches.items()}
+    start = time.perf_counter()
+    taped(grad_poses[sizes[0]])
+    print(f"first taped launch (module with adjoints): {time.perf_counter() - start:.2f} s")
+    for h in sizes:
+        t_system = _median(lambda: system(batches[h]), args.repeat)
+        t_forward = _median(lambda: forward(grad_poses[h]), args.repeat)
+        t_taped = _median(lambda: taped(grad_poses[h]), args.repeat)
+        print(f"H={h}: pose_system {1e3 * t_system:.2f} ms, robust_loss {1e3 * t_forward:.2f} ms, "
+              f"taped with backward {1e3 * t_taped:.2f} ms ({t_taped / t_system:.2f}x pose_system)")
+
+
+if __name__ == "__main__":
+    main()
