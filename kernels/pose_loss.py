@@ -36,9 +36,10 @@ normals from the nearest node), or, with ``exact`` set, from ``sdf.mesh_signed_d
 ``max_dist`` (the grid is the fallback beyond it); the free-space term always uses the grid.
 
 The residuals are functions (``_contact_residuals``, ``_free_residual``, ``_ray_residual``,
-``_robust``) shared with ``kernels.pose_tape.robust_loss``, the same loss in the form ``wp.Tape``
-differentiates (``pose_system`` accumulates in per-thread loops, which a tape cannot replay).
-That kernel lives in its own module so that the estimator's cold start does not compile it.
+``_robust``). After ``warp_touch.kernels.enable_gradients()`` a ``wp.Tape`` differentiates
+``pose_system``'s loss with respect to the poses, the contact points, the measured normals, the
+free balls and the depth rays (``robust_loss`` launches it for that, loss only);
+``kernels.pose_tape.apply_twist`` gives the gradient with respect to a twist.
 """
 
 import warp as wp
@@ -280,6 +281,36 @@ def pose_system(
         outputs=[loss, grad, jtj],
         device=device,
     )
+
+
+def robust_loss(
+    sdf: ObjectSDFData,
+    exact: bool,
+    max_dist: float,
+    poses: wp.array,
+    points: wp.array,
+    normals: wp.array,
+    contact_offset: float,
+    free: wp.array,
+    ray_origin: wp.array,
+    ray_target: wp.array,
+    sigma,
+    weight,
+    device=None,
+) -> wp.array:
+    """``pose_system``'s weighted robust loss per term alone, (H, 4) float32 with
+    ``requires_grad`` (arguments as there; its gradient and Gauss-Newton outputs are made here
+    and dropped), for taping: under a ``wp.Tape`` (with ``warp_touch.kernels.enable_gradients()``
+    called first) the backward pass accumulates the gradients into the ``.grad`` of ``poses``,
+    ``points``, ``normals``, ``free``, ``ray_origin`` and ``ray_target``, those created with
+    ``requires_grad=True``."""
+    h = poses.shape[0]
+    loss = wp.zeros((h, NUM_TERMS), dtype=float, device=device, requires_grad=True)
+    grad = wp.zeros((h, NUM_TERMS), dtype=wp.spatial_vector, device=device, requires_grad=True)
+    jtj = wp.zeros(h, dtype=wp.spatial_matrix, device=device, requires_grad=True)
+    pose_system(sdf, exact, max_dist, poses, (0.0, 0.0, 0.0), points, normals, contact_offset, free, ray_origin, ray_target,
+                sigma, weight, loss, grad, jtj, device=device)
+    return loss
 
 
 @wp.kernel

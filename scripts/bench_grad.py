@@ -5,9 +5,10 @@
 On a dense synthetic cloud of the generated tool (``warp_touch.pose.synthetic``, seed 1; its
 contacts, free-space points and the estimator's last stage's scales and weights): the first
 launch of ``pose_system`` (the forward-only module's compile when the Warp cache is empty),
-the first taped launch after ``enable_gradients()`` (the module compiled again, with adjoints),
-then the median wall time of ``pose_system`` (loss, gradient and Gauss-Newton matrix),
-``robust_loss`` alone and ``robust_loss`` taped with its backward pass, for each batch size.
+the first taped launch after ``enable_gradients()`` (the modules compiled again, with
+adjoints), then the median wall time of ``pose_system`` untaped and taped (``apply_twist`` at
+xi = 0, ``robust_loss``, the backward pass) for each batch size, and how far the taped twist
+gradient is from the analytic one.
 """
 
 from __future__ import annotations
@@ -60,18 +61,17 @@ def main() -> None:
                               setup.free, setup.ray_origin, setup.ray_target, setup.sigma, setup.weight, loss, grad, jtj)
         wp.synchronize()
 
-    def forward(poses):
-        pose_tape.robust_loss(setup.sdf, setup.exact, setup.max_dist, poses, points, normals, setup.contact_offset, setup.free,
-                              setup.ray_origin, setup.ray_target, setup.sigma, setup.weight)
-        wp.synchronize()
-
     def taped(poses):
+        h = poses.shape[0]
+        xi = wp.zeros(h, dtype=wp.spatial_vector, requires_grad=True)
         tape = wp.Tape()
         with tape:
-            loss = pose_tape.robust_loss(setup.sdf, setup.exact, setup.max_dist, poses, points, normals, setup.contact_offset,
+            moved = pose_tape.apply_twist(xi, setup.pivot, poses)
+            loss = pose_loss.robust_loss(setup.sdf, setup.exact, setup.max_dist, moved, points, normals, setup.contact_offset,
                                          setup.free, setup.ray_origin, setup.ray_target, setup.sigma, setup.weight)
         tape.backward(grads={loss: wp.ones(loss.shape, dtype=float)})
         wp.synchronize()
+        return xi.grad.numpy()
 
     rng = np.random.default_rng(0)
     sizes = [int(h) for h in args.hypotheses.split(",")]
@@ -84,16 +84,21 @@ def main() -> None:
     system(batches[sizes[0]])
     print(f"first pose_system launch (forward-only module): {time.perf_counter() - start:.2f} s")
     kernels.enable_gradients()
-    grad_poses = {h: wp.array(b.numpy(), dtype=wp.transform, requires_grad=True) for h, b in batches.items()}
     start = time.perf_counter()
-    taped(grad_poses[sizes[0]])
-    print(f"first taped launch (module with adjoints): {time.perf_counter() - start:.2f} s")
+    taped_grad = taped(batches[sizes[0]])
+    print(f"first taped launch (the modules with adjoints): {time.perf_counter() - start:.2f} s")
+    h = sizes[0]
+    loss = wp.zeros((h, 4), dtype=float)
+    grad = wp.zeros((h, 4), dtype=wp.spatial_vector)
+    jtj = wp.zeros(h, dtype=wp.spatial_matrix)
+    pose_loss.pose_system(setup.sdf, setup.exact, setup.max_dist, batches[h], setup.pivot, points, normals, setup.contact_offset,
+                          setup.free, setup.ray_origin, setup.ray_target, setup.sigma, setup.weight, loss, grad, jtj)
+    analytic = grad.numpy().sum(axis=1)
+    print(f"taped twist gradient vs the analytic one: largest difference {np.abs(taped_grad - analytic).max() / np.abs(analytic).max():.1e} of the largest component")
     for h in sizes:
         t_system = _median(lambda: system(batches[h]), args.repeat)
-        t_forward = _median(lambda: forward(grad_poses[h]), args.repeat)
-        t_taped = _median(lambda: taped(grad_poses[h]), args.repeat)
-        print(f"H={h}: pose_system {1e3 * t_system:.2f} ms, robust_loss {1e3 * t_forward:.2f} ms, "
-              f"taped with backward {1e3 * t_taped:.2f} ms ({t_taped / t_system:.2f}x pose_system)")
+        t_taped = _median(lambda: taped(batches[h]), args.repeat)
+        print(f"H={h}: pose_system {1e3 * t_system:.2f} ms, taped with backward {1e3 * t_taped:.2f} ms ({t_taped / t_system:.2f}x)")
 
 
 if __name__ == "__main__":

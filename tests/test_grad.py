@@ -80,7 +80,7 @@ def _arrays(data, grad=False):
 
 
 def _loss(model, poses, arr, exact, offset):
-    return pose_tape.robust_loss(model.sdf.data, exact, 0.05, poses, arr["points"], arr["normals"], offset, arr["free"],
+    return pose_loss.robust_loss(model.sdf.data, exact, 0.05, poses, arr["points"], arr["normals"], offset, arr["free"],
                                  arr["origins"], arr["targets"], SIGMA, WEIGHT)
 
 
@@ -134,7 +134,7 @@ def _close(taped, fd, what):
 
 def test_defaults_stay_forward_only():
     # a fresh process that imports the estimator and the simulator compiles nothing with adjoints,
-    # and does not even load the taped pose loss
+    # and does not load the twist update
     code = ("import sys, warp as wp, warp_touch.pose.estimator, warp_touch.env, warp_touch.kernels as k\n"
             "print('warp_touch.kernels.pose_tape' in sys.modules)\n"
             "from warp_touch.kernels import hand, memory, observe, pose_loss, pose_tape, render, sdf, touch\n"
@@ -144,8 +144,8 @@ def test_defaults_stay_forward_only():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
     assert out[0] == "False"
     before, after = eval(out[1]), eval(out[2])
-    assert before[3:6] == [False, False, False] and after[3:6] == [True, True, True]
-    assert before[:3] + before[6:] == after[:3] + after[6:]  # the other modules are left as they were
+    assert before[3:6] + before[7:] == [False] * 4 and after[3:6] + after[7:] == [True] * 4
+    assert before[:3] + before[6:7] == after[:3] + after[6:7]  # the other modules are left as they were
 
 
 @pytest.mark.parametrize("exact, offset", [(False, 0.0), (True, 0.0), (True, 0.001)])

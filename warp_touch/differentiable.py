@@ -1,7 +1,7 @@
 """The pose loss as a differentiable function of torch tensors, through Warp's tape.
 
 ``PoseLoss`` is a ``torch.autograd.Function`` around ``kernels.pose_tape.apply_twist`` followed by
-``kernels.pose_tape.robust_loss`` (the estimator's robust loss per term: contact distance,
+``kernels.pose_loss.robust_loss`` (the estimator's robust loss per term: contact distance,
 normal agreement, free space and the render-and-compare depth along observed rays), so a torch
 user can optimise a pose, or learn something upstream of the contacts, with ``torch.optim``:
 
@@ -16,7 +16,7 @@ user can optimise a pose, or learn something upstream of the contacts, with ``to
 
 Tensors are float32 and contiguous on the device of ``setup`` (CPU tensors for the CPU device);
 they are shared with Warp without copies (``wp.from_torch``; the loss comes back through
-``wp.to_torch``). ``pose_loss`` compiles the taped pose-loss module with its adjoints on first use
+``wp.to_torch``). ``pose_loss`` compiles the pose-loss modules with their adjoints on first use
 (``warp_touch.kernels.enable_gradients``). See ``docs/pose.md``, "Gradients".
 """
 
@@ -29,6 +29,7 @@ import torch
 import warp as wp
 
 from warp_touch import kernels
+from warp_touch.kernels import pose_loss as pose_loss_kernels
 from warp_touch.kernels import pose_tape
 from warp_touch.pose.estimator import PoseConfig, PoseModel, _free_balls
 from warp_touch.pose.fit import downsample_cloud
@@ -37,7 +38,7 @@ from warp_touch.pose.fit import downsample_cloud
 @dataclass
 class LossSetup:
     """Everything of the pose loss but its differentiable inputs (arguments of
-    ``kernels.pose_tape.robust_loss``).
+    ``kernels.pose_loss.robust_loss``).
 
     sdf: the model (``ObjectSDF.data``, object 0 with node normals); pivot: (3,) world point the
     twist's rotation acts about, metres; free: (M,) ``wp.vec4`` free balls (x, y, z, radius), world,
@@ -119,7 +120,7 @@ class PoseLoss(torch.autograd.Function):
         tape = wp.Tape()
         with tape:
             moved = pose_tape.apply_twist(arrays[0], setup.pivot, arrays[1], device=setup.device)
-            loss = pose_tape.robust_loss(
+            loss = pose_loss_kernels.robust_loss(
                 setup.sdf, setup.exact, setup.max_dist, moved, arrays[2], arrays[3], setup.contact_offset, setup.free,
                 setup.ray_origin, setup.ray_target, setup.sigma, setup.weight, device=setup.device,
             )
