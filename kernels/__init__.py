@@ -5,7 +5,7 @@ each kernel's docstring gives the shapes, dtypes and layout of its arrays. The m
 no orchestration state.
 
 Every module compiles its kernels forward only (``enable_backward: False``): the pose loss
-differentiates itself analytically and nothing in warp-touch is taped, so the adjoints would
+differentiates itself analytically and neither the estimator nor the simulator is taped, so the adjoints would
 only double the compile time. ``enable_gradients()`` turns them on for the modules whose
 kernels are meant to be taped (``GRADIENT_MODULES``: the pose loss and its twist update, the
 depth render and the signed-distance queries); call it before their first launch (a module launched before is
