@@ -14,9 +14,9 @@ user can optimise a pose, or learn something upstream of the contacts, with ``to
     loss = pose_loss(setup, twist, pose7, fit_points, normals).sum()   # pose7 (1, 7): x y z qx qy qz qw
     loss.backward()                                          # twist.grad, and pose7.grad etc. if asked
 
-Tensors are float32 and contiguous on the device of ``setup`` (CPU tensors for the CPU device);
-they are shared with Warp without copies (``wp.from_torch``; the loss comes back through
-``wp.to_torch``). ``pose_loss`` compiles the pose-loss modules with their adjoints on first use
+Tensors are float32; contiguous ones on the device of ``setup`` are shared with Warp without
+copies (``wp.from_torch``; the loss comes back through ``wp.to_torch``, on that device), others
+are copied there first and their gradients copied back. ``pose_loss`` compiles the pose-loss modules with their adjoints on first use
 (``warp_touch.kernels.enable_gradients``). See ``docs/pose.md``, "Gradients".
 """
 
@@ -111,9 +111,11 @@ class PoseLoss(torch.autograd.Function):
     @staticmethod
     def forward(ctx, twists, poses, points, normals, setup):
         kernels.enable_gradients()
+        device = wp.device_to_torch(wp.get_device(setup.device))
+        ctx.devices = [t.device for t in (twists, poses, points, normals)]
         arrays, grads = [], []
         for tensor, dtype in zip((twists, poses, points, normals), _DTYPES):
-            tensor = tensor.detach().contiguous()
+            tensor = tensor.detach().to(device).contiguous()  # no copy when it is there already
             grad = torch.zeros_like(tensor)
             arrays.append(wp.from_torch(tensor, dtype=dtype, grad=wp.from_torch(grad, dtype=dtype)))
             grads.append(grad)
@@ -132,7 +134,7 @@ class PoseLoss(torch.autograd.Function):
         ctx.tape.zero()
         ctx.tape.backward(grads={ctx.loss: wp.from_torch(adj_loss.contiguous().to(torch.float32))})
         # copies: the tape's gradient buffers are zeroed again by the next backward pass
-        return (*(grad.clone() for grad in ctx.grads), None)
+        return (*(grad.to(d, copy=True) for grad, d in zip(ctx.grads, ctx.devices)), None)
 
 
 def pose_loss(setup: LossSetup, twists, poses, points, normals):
