@@ -31,7 +31,7 @@ import warp as wp
 from warp_touch import kernels
 from warp_touch.kernels import pose_loss as pose_loss_kernels
 from warp_touch.kernels import pose_tape
-from warp_touch.pose.estimator import PoseConfig, PoseModel, _free_balls
+from warp_touch.pose.estimator import PoseConfig, PoseModel, free_balls
 from warp_touch.pose.fit import downsample_cloud
 
 
@@ -77,7 +77,7 @@ class LossSetup:
         device = wp.get_device(device)
         points, normals = downsample_cloud(np.asarray(points, np.float64), np.asarray(normals, np.float64), seed=seed)
         points = points - config.offset_along_normal * contact_offset * normals
-        free = _free_balls(free_space, config.free_space_radius)
+        free = free_balls(free_space, config.free_space_radius)
         st = config.stages[stage]
         no_rays = wp.zeros(0, dtype=wp.vec3, device=device)
         setup = cls(

@@ -473,7 +473,7 @@ def distinct_placements(rot, trans, loss, keep: int, model, min_dist: float) -> 
     return order[np.array(accepted, dtype=np.int64)]
 
 
-def _free_balls(free_space, radius) -> np.ndarray:
+def free_balls(free_space, radius) -> np.ndarray:
     """(M, 4) float64 free-space balls from an (M, 3) or (M, 4) array (see the module docstring)."""
     if free_space is None:
         return np.zeros((0, 4))
@@ -648,7 +648,7 @@ def estimate(
     check_cloud_extent(points, vertices)
     contacts = points
     points = points - config.offset_along_normal * contact_offset * normals
-    free = _free_balls(free_space, config.free_space_radius)
+    free = free_balls(free_space, config.free_space_radius)
     if viewpoint_origin is None:
         viewpoint_origin = default_viewpoint(points, normals)
     viewpoint_origin = np.asarray(viewpoint_origin, dtype=np.float64).reshape(-1)
