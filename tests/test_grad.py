@@ -317,22 +317,17 @@ def _example(*args):
 
 @pytest.fixture(scope="module")
 def simulated_run(tmp_path_factory):
-    """A run file of a dense synthetic cloud (``warp_touch.pose.synthetic``) on the generated tool, and its mesh."""
-    from warp_touch.io import RunData, write_run
-    from warp_touch.pose.synthetic import make_cloud
-    from warp_touch.shapes import tool_shape
+    """A simulator run (``warp_touch.explore``: the grid explorer, 60 steps, seed 0) on the
+    built-in cylinder, written as a run file, and the cylinder's mesh file."""
+    from warp_touch.explore import explore
+    from warp_touch.io import write_run
+    from warp_touch.objects import load_object
 
     folder = tmp_path_factory.mktemp("refine")
-    tool = tool_shape()
-    trimesh.Trimesh(tool.vertices, tool.faces, process=False).export(folder / "tool.obj")
-    cloud = make_cloud(tool.vertices, tool.faces, "dense", seed=1)
-    n = len(cloud.points)
-    write_run(folder / "run.npz", RunData(
-        points=cloud.points.astype(np.float32), normals=cloud.normals.astype(np.float32), step=np.arange(n, dtype=np.int32),
-        finger=np.full(n, -1, np.int8), region=np.full(n, -1, np.int8), wrist_poses=np.zeros((0, 7), np.float32),
-        viewpoint_origin=cloud.viewpoint_origin.astype(np.float32), object_pose=cloud.object_pose,
-        free_space=cloud.free_space.astype(np.float32)))
-    return folder, tool
+    cylinder = load_object("cylinder")
+    trimesh.Trimesh(cylinder.vertices, cylinder.faces, process=False).export(folder / "cylinder.obj")
+    write_run(folder / "run.npz", explore(cylinder, "grid", steps=60, seed=0, progress=False))
+    return folder, cylinder
 
 
 def test_gradient_refine_example_converges_to_the_estimators_pose(simulated_run):
@@ -342,18 +337,18 @@ def test_gradient_refine_example_converges_to_the_estimators_pose(simulated_run)
     from warp_touch.metrics import add_s, sample_model_points
     from warp_touch.pose import estimate
 
-    folder, tool = simulated_run
-    done = _example(folder / "run.npz", "--mesh", folder / "tool.obj", "--out", folder / "pose.json")
+    folder, cylinder = simulated_run
+    done = _example(folder / "run.npz", "--mesh", folder / "cylinder.obj", "--out", folder / "pose.json")
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()
-    assert sum(line.startswith("iteration ") for line in lines) == 200
+    assert sum(line.startswith("iteration ") for line in lines) == 600
     record = json.loads((folder / "pose.json").read_text())
     assert set(record) == {"pose", "score", "time_s", "add_s_m", "auc_add_s", "add_m", "fit", "ranked"}
     run = read_run(folder / "run.npz")
     # the estimator is deterministic: the same call gives the pose the example started from
-    reference = estimate(run.points, run.normals, tool.vertices, tool.faces, viewpoint_origin=run.viewpoint_origin,
-                         free_space=run.free_space, seed=0).pose
-    points = sample_model_points(tool.vertices, tool.faces)
+    reference = estimate(run.points, run.normals, cylinder.vertices, cylinder.faces, viewpoint_origin=run.viewpoint_origin,
+                         free_space=run.free_space, seed=0, contact_offset=run.contact_offset).pose
+    points = sample_model_points(cylinder.vertices, cylinder.faces)
     start = [line for line in lines if line.startswith("start:")][0]
     assert float(start.split("estimator's pose ")[1].split(" mm")[0]) > 5.0  # 1 cm and 10 degrees off
     assert add_s(np.array(record["pose"]), reference, points) < 0.001
@@ -362,8 +357,8 @@ def test_gradient_refine_example_converges_to_the_estimators_pose(simulated_run)
 
 @pytest.mark.parametrize("case", ["missing mesh", "no true pose", "iterations"])
 def test_gradient_refine_bad_input_is_one_line_exit_2(simulated_run, tmp_path, case):
-    folder, _tool = simulated_run
-    run, mesh, extra = folder / "run.npz", folder / "tool.obj", []
+    folder, _cylinder = simulated_run
+    run, mesh, extra = folder / "run.npz", folder / "cylinder.obj", []
     if case == "missing mesh":
         mesh = tmp_path / "absent.obj"
     elif case == "no true pose":

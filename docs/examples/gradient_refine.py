@@ -93,7 +93,7 @@ def main(argv=None) -> int:
     parser.add_argument("--scale", type=float, default=1.0, help="metres per mesh unit (0.001 for a mesh in millimetres)")
     parser.add_argument("--out", help="write the refined pose in estimate-pose's JSON form")
     parser.add_argument("--start", choices=("estimate", "true"), default="estimate", help="pose to perturb (default: the estimator's)")
-    parser.add_argument("--iterations", type=int_at_least(1), default=200)
+    parser.add_argument("--iterations", type=int_at_least(1), default=600)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
