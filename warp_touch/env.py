@@ -135,6 +135,8 @@ class TouchModel:
     fixed_pose: wp.array  # (W,) int32, 1: the object keeps the pose in TouchState.object_pose at resets
     objects: list[ObjectMesh]
     config: TouchConfig
+    holder_hand: HandModel | None = None  # the holding (left) hand, None without a holder
+    holder_data: touch_kernels.HandData | None = None  # its second HandData
 
     @property
     def num_worlds(self) -> int:
@@ -163,6 +165,33 @@ class TouchState:
     boundary: wp.array  # (W, 6) float32, B [m]
     memory: wp.array  # (W, 4) float32, M [m]
     done: wp.array  # (W,) int32
+    # the holding hand (``warp_touch.holder``), None without a holder
+    holder_wrist: wp.array | None = None  # (W,) transform, holder wrist to world
+    holder_bend: wp.array | None = None  # (W, 5) float32, holder finger bends [rad]
+    holder_touch: wp.array | None = None  # (W, 24) float32 in {0, 1}: 20 finger regions (finger-major), 4 palm FSRs
+    holder_contact_point: wp.array | None = None  # (W, 24) vec3, world [m]: the contact of each firing touch state
+    holder_contact_normal: wp.array | None = None  # (W, 24) vec3, estimated outward object normal there
+
+
+def make_state(W: int, config: TouchConfig, device) -> TouchState:
+    """A zeroed :class:`TouchState` of W worlds (identity poses) with ``config``'s capacities."""
+    cfg, dev = config, device
+    C, H = cfg.contact_capacity, cfg.voxel_capacity
+
+    def z(shape, dtype):
+        return wp.zeros(shape, dtype=dtype, device=dev)
+
+    return TouchState(
+        episode=z(W, wp.int32), step=z(W, wp.int32), no_contact=z(W, wp.int32),
+        object_pose=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
+        wrist=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
+        wrist_start=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
+        contacts=memory_kernels.contact_buffer(W, C, dev), voxels=memory_kernels.voxel_memory(W, H, dev),
+        move_fraction=z(W, float), last_action=z(W, wp.int32), finger_bend=z((W, NUM_FINGERS), float),
+        finger_stop=z((W, NUM_FINGERS), wp.int32), touch=z((W, NUM_FINGERS * NUM_REGIONS), float),
+        visits=z((W, NUM_FINGERS), wp.int32), rotation=z((W, 3), float), boundary=z((W, 6), float),
+        memory=z((W, 4), float), done=z(W, wp.int32),
+    )
 
 
 def workspace_planes(center: np.ndarray, radius: np.ndarray, config: TouchConfig) -> np.ndarray:
@@ -201,6 +230,9 @@ class TouchEnv:
         device: Warp device ("cpu", "cuda:0", ...; None = Warp's default).
         hand: the explorer :class:`HandModel` (default: the built-in right hand).
         object_index: optional (W,) ints.
+        holder: a ``warp_touch.holder.HolderConfig`` to add the holding (left) hand to every
+            world, whose scripted expert grasps the object at every reset (``docs/holder.md``);
+            None (the default): no holder, the holder's side is the workspace plane.
     """
 
     def __init__(
@@ -212,6 +244,7 @@ class TouchEnv:
         device=None,
         hand: HandModel | None = None,
         object_index=None,
+        holder=None,
     ):
         if not isinstance(num_worlds, (int, np.integer)) or isinstance(num_worlds, bool) or num_worlds < 1:
             raise InputError(f"num_worlds must be an integer of at least 1, got {num_worlds!r}")
@@ -254,7 +287,7 @@ class TouchEnv:
             objects=list(objects),
             config=cfg,
         )
-        self.state = self._make_state(num_worlds)
+        self.state = make_state(num_worlds, cfg, dev)
         self.num_worlds = num_worlds
         self._place_workspaces(center)
         self._reset = wp.ones(num_worlds, dtype=wp.int32, device=dev)
@@ -265,25 +298,21 @@ class TouchEnv:
         threads = cfg.threads or (os.cpu_count() or 1)
         self._shards = self._make_shards(num_worlds, threads if dev.is_cpu else 1)
         self._pool = ThreadPoolExecutor(len(self._shards)) if len(self._shards) > 1 else None
+        self.holder = None
+        self.holder_report = None
+        if holder is not None:
+            from warp_touch.holder import NUM_HOLDER_TOUCH, Holder
 
-    def _make_state(self, W: int) -> TouchState:
-        cfg, dev = self.config, self.device
-        C, H = cfg.contact_capacity, cfg.voxel_capacity
-
-        def z(shape, dtype):
-            return wp.zeros(shape, dtype=dtype, device=dev)
-
-        return TouchState(
-            episode=z(W, wp.int32), step=z(W, wp.int32), no_contact=z(W, wp.int32),
-            object_pose=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
-            wrist=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
-            wrist_start=wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (W, 1)), dtype=wp.transform, device=dev),
-            contacts=memory_kernels.contact_buffer(W, C, dev), voxels=memory_kernels.voxel_memory(W, H, dev),
-            move_fraction=z(W, float), last_action=z(W, wp.int32), finger_bend=z((W, NUM_FINGERS), float),
-            finger_stop=z((W, NUM_FINGERS), wp.int32), touch=z((W, NUM_FINGERS * NUM_REGIONS), float),
-            visits=z((W, NUM_FINGERS), wp.int32), rotation=z((W, 3), float), boundary=z((W, 6), float),
-            memory=z((W, 4), float), done=z(W, wp.int32),
-        )
+            self.holder = Holder(self, holder, seed)
+            self.model.holder_hand, self.model.holder_data = self.holder.hand, self.holder.data
+            s = self.state
+            s.holder_wrist = wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (num_worlds, 1)), dtype=wp.transform, device=dev)
+            s.holder_bend = wp.array(np.tile(self.holder.hand.finger_s_min.numpy(), (num_worlds, 1)), dtype=float, device=dev)
+            s.holder_touch = wp.zeros((num_worlds, NUM_HOLDER_TOUCH), dtype=float, device=dev)
+            s.holder_contact_point = wp.zeros((num_worlds, NUM_HOLDER_TOUCH), dtype=wp.vec3, device=dev)
+            s.holder_contact_normal = wp.zeros((num_worlds, NUM_HOLDER_TOUCH), dtype=wp.vec3, device=dev)
+            self.holder_report = {"stable": np.zeros(num_worlds, bool), "epsilon": np.zeros(num_worlds),
+                                  "resets": np.zeros(num_worlds, np.int64), "rounds": np.zeros(num_worlds, np.int64)}
 
     @staticmethod
     def _make_shards(W: int, threads: int) -> list[tuple[int, int]]:
@@ -306,10 +335,29 @@ class TouchEnv:
                 fut.result()
 
     def reset(self) -> None:
-        """Start a new episode in every world."""
+        """Start a new episode in every world (with a holder: and its holding adjustment)."""
         self._reset.fill_(1)
         self._run(self._reset, self._actions)
         self._reset.zero_()
+        self._hold(np.ones(self.num_worlds, bool))
+
+    def _hold(self, mask: np.ndarray) -> None:
+        """With a holder: the holding adjustment of the worlds in ``mask`` whose explorers have just
+        reset; its outcome goes into ``holder_report`` ((W,) "stable", "epsilon", "resets" (object
+        poses given up on in the last adjustment), "rounds" (candidate rounds it ran))."""
+        if self.holder is None:
+            return
+        worlds = np.flatnonzero(mask)
+        result = self.holder.grasp(worlds)
+        for key, value in result.items():
+            self.holder_report[key][worlds] = value
+
+    def _require_no_holder(self, what: str) -> None:
+        if self.holder is not None:
+            raise NotImplementedError(
+                f"{what} with a holder is not built yet: the holder is not an obstacle for the explorer "
+                "(docs/holder.md); explore with holder=None"
+            )
 
     def step(self, actions, auto_reset: bool = True) -> wp.array:
         """Apply one action per world; returns ``done`` (W,) int32.
@@ -318,6 +366,7 @@ class TouchEnv:
         With ``auto_reset`` the worlds that were done after the previous step start a new
         episode in this call instead of acting (their action is ignored).
         """
+        self._require_no_holder("stepping")
         actions = self._as_actions(actions)
         if auto_reset:
             wp.copy(self._reset, self.state.done)
@@ -334,6 +383,12 @@ class TouchEnv:
             raise InputError(f"the reset mask must hold {self.num_worlds} booleans, got shape {mask.shape}")
         if not mask.any():
             return
+        self._reset_explorer(mask)
+        self._hold(mask)
+
+    def _reset_explorer(self, mask: np.ndarray) -> None:
+        """The explorer's reset (new object pose unless fixed, approach, first touch) of the worlds
+        in the (W,) boolean ``mask``; the other worlds are skipped."""
         self._reset.assign(mask.astype(np.int32))
         self._actions.fill_(touch_kernels.ACTION_SKIP)
         self._run(self._reset, self._actions)
@@ -343,6 +398,7 @@ class TouchEnv:
         """Place every wrist at ``wrist_poses`` ((W, 7) x y z qx qy qz qw, xyzw, world) and touch
         there without moving: the fingers bend, contacts and observations update, the episode's
         step count stays. The caller is responsible for a pose that does not penetrate."""
+        self._require_no_holder("touching at given wrist poses")
         poses = np.asarray(wrist_poses, dtype=np.float32)
         if poses.shape != (self.num_worlds, 7) or not np.isfinite(poses).all():
             raise InputError(f"wrist poses must be finite ({self.num_worlds}, 7) x y z qx qy qz qw rows")

@@ -1,0 +1,299 @@
+"""The holding hand: the project's left Ability Hand holding the object from the side opposite the
+explorer, and the scripted grasp expert that finds its grasp (the paper's "Holding Adjustment").
+
+Set-up (``docs/holder.md``): both hands start on opposite sides of a randomly posed object, palms
+towards it. The explorer approaches along its palm normal and stops at its first contact
+(``touch_step_kernel``'s reset), then holds still as support. The holder's expert is privileged
+(it knows the mesh and its pose): it draws ``HolderConfig.candidates`` wrist poses per world on
+the far side, each approaching along its palm normal until the hand meets the object and closing
+its fingers, all of them as extra worlds of one batched launch of the same ``touch_step_kernel``
+with the holder's ``HandData`` (the same approach, finger closing and contact recording as the
+explorer's; one implementation). A candidate is kept only where the two hands stay clear of each
+other; among those, the one with the largest Ferrari-Canny epsilon of both hands' contacts
+(``warp_touch.grasp.grasp_epsilon``) wins, and the grasp is stable when that epsilon is > 0
+(force closure). After ``rounds`` rounds without a stable candidate the world resets (a new
+object pose and explorer start) and the holder tries again, at most ``max_poses`` times.
+
+The holder's touch states are 24 per world (its 20 finger FSR regions, finger-major as the
+explorer's, then its 4 palm FSRs): a palm FSR fires where a palm proxy in its area lies within
+the contact band of the object (``contact_tol + converge_tol``), recorded at its nearest proxy.
+Units metres, radians; poses x y z qx qy qz qw (Warp's quaternion order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import warp as wp
+from scipy.spatial import cKDTree
+
+from warp_touch import grasp
+from warp_touch.errors import InputError
+from warp_touch.hand import HandModel
+from warp_touch.kernels import touch as touch_kernels
+
+NUM_PALM_FSRS = 4
+NUM_HOLDER_TOUCH = touch_kernels.NUM_FINGERS * touch_kernels.NUM_REGIONS + NUM_PALM_FSRS
+"""Touch states of the holder: 20 finger FSR regions and 4 palm FSRs (T in B^24)."""
+
+
+@dataclass
+class HolderConfig:
+    """Settings of the holding hand and its scripted grasp expert (units: metres, degrees)."""
+
+    candidates: int = 16
+    """Candidate holder wrist poses per world and round, each an extra world of one launch."""
+    rounds: int = 3
+    """Rounds of candidates per object pose before the world resets with a new object pose."""
+    max_poses: int = 8
+    """Object poses (resets) tried per world before its grasp attempt counts as failed."""
+    cone_deg: float = 45.0
+    """Holder start directions lie within this angle of the side opposite ``explorer_side``."""
+    thumb_rotator: float | None = 0.0
+    """Holder thumb rotator angle [rad]: 0 (the default) keeps the thumb alongside the palm, as the
+    explorer's, so the palm and all five fingers close on the face the palm meets (the opposed
+    thumb, None, stands in front of the palm and stops the approach early; ``docs/holder.md``
+    compares the two); None: its lower limit, the thumb opposing the fingers."""
+    friction: float = grasp.DEFAULT_FRICTION
+    """Coulomb friction coefficient of the grasp's contacts (the epsilon's friction cones)."""
+    hand_clearance: float = 0.02
+    """A candidate is kept only where every proxy of one hand lies at least this far from every
+    proxy of the other (open and closed fingers) [m]: more than the two proxy sets' covering
+    radii (palm proxies 12 mm apart, so no surface point is more than about 8.5 mm from a proxy)
+    together, so no link of one hand can enter a link of the other."""
+    max_object_radius: float = 0.2
+    """Objects whose bounding radius about the centroid exceeds this are too large for the two
+    hands (the hands' open spans together) [m]."""
+
+
+def check_holder_config(config: HolderConfig) -> HolderConfig:
+    """``config`` when its settings are usable, else ``InputError`` naming the setting."""
+    for name in ("candidates", "rounds", "max_poses"):
+        value = getattr(config, name)
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+            raise InputError(f"holder {name} must be an integer of at least 1, got {value!r}")
+    if not 0.0 < config.cone_deg <= 90.0:
+        raise InputError(f"holder cone_deg must lie in (0, 90] degrees, got {config.cone_deg!r}")
+    if not config.friction >= 0.0:
+        raise InputError(f"holder friction must be >= 0, got {config.friction!r}")
+    if not config.hand_clearance >= 0.0 or not config.max_object_radius > 0.0:
+        raise InputError("holder hand_clearance must be >= 0 and max_object_radius > 0 (metres)")
+    return config
+
+
+class Holder:
+    """The holding hand of a ``warp_touch.env.TouchEnv``: its hand model, its ``HandData`` and the
+    scripted grasp expert's candidate worlds (W * K of them, world-major: candidate k of world w
+    is ``w * K + k``), sharing the env's object signed-distance data.
+
+    Built by ``TouchEnv(..., holder=HolderConfig())``; :meth:`grasp` runs the holding adjustment.
+    """
+
+    def __init__(self, env, config: HolderConfig, seed: int):
+        from warp_touch.env import TouchModel, make_state
+
+        self.config = check_holder_config(config)
+        self.env = env
+        m, cfg, dev = env.model, env.config, env.device
+        radius = m.object_radius.numpy()
+        if radius.max() > config.max_object_radius:
+            big = int(np.argmax(radius))
+            name = m.objects[int(m.object_index.numpy()[big])].name
+            raise InputError(f"object {name} (radius {radius[big]:.3f} m) is too large for the two hands: "
+                             f"the holder grasps objects up to {config.max_object_radius} m radius (HolderConfig.max_object_radius)")
+        self.hand = HandModel.build("left", device=dev, thumb_rotator=config.thumb_rotator)
+        self.data = touch_kernels.hand_data(self.hand, dev)
+        W, K = env.num_worlds, config.candidates
+        side = -np.asarray(cfg.explorer_side, dtype=np.float64)
+        # every finger region fires at most once per touch: 20 contacts per candidate
+        self.candidate_config = replace(
+            cfg, explorer_side=tuple(side / np.linalg.norm(side)), start_cone_deg=float(config.cone_deg),
+            contact_capacity=touch_kernels.NUM_FINGERS * touch_kernels.NUM_REGIONS, voxel_capacity=16,
+        )
+        rep = np.repeat(np.arange(W), K)
+        self._rep = rep
+
+        def arr(a, dtype):
+            return wp.array(a, dtype=dtype, device=dev)
+
+        self.model = TouchModel(
+            hand=self.hand, hand_data=self.data, sdf=m.sdf,
+            params=touch_kernels.touch_params(self.candidate_config, seed + 1),
+            object_index=arr(m.object_index.numpy()[rep], wp.int32), object_centroid=m.object_centroid,
+            object_center=wp.zeros(W * K, dtype=wp.vec3, device=dev), object_radius=arr(radius[rep], float),
+            planes=wp.zeros((W * K, 6), dtype=wp.vec4, device=dev), voxel_origin=wp.zeros(W * K, dtype=wp.vec3, device=dev),
+            fixed_pose=wp.ones(W * K, dtype=wp.int32, device=dev), objects=m.objects, config=self.candidate_config,
+        )
+        self.state = make_state(W * K, self.candidate_config, dev)
+        self._reset = wp.zeros(W * K, dtype=wp.int32, device=dev)
+        self._actions = wp.full(W * K, touch_kernels.ACTION_SKIP, dtype=wp.int32, device=dev)
+        self._shards = env._make_shards(W * K, len(env._shards) if dev.is_cpu else 1)
+        palm_region = self.hand.proxy_palm_region.numpy()
+        self._palm = np.flatnonzero(palm_region >= 0)
+        self._palm_region = palm_region[self._palm]
+
+    def _launch(self, worlds: np.ndarray) -> None:
+        """Reset (approach and touch) the candidates of ``worlds`` (indices), one batched launch
+        per shard; the other candidates are skipped."""
+        env, K = self.env, self.config.candidates
+        m = env.model
+        reset = np.zeros(env.num_worlds * K, dtype=np.int32)
+        reset[(worlds[:, None] * K + np.arange(K)).ravel()] = 1
+        self._reset.assign(reset)
+        self.state.object_pose.assign(env.state.object_pose.numpy()[self._rep])
+        self.model.object_center.assign(m.object_center.numpy()[self._rep])
+
+        def run(start, count):
+            touch_kernels.touch_step(self.model, self.state, self._reset, self._actions, start, count)
+
+        if env._pool is None:
+            for start, count in self._shards:
+                run(start, count)
+        else:
+            for fut in [env._pool.submit(run, a, n) for a, n in self._shards]:
+                fut.result()
+
+    def candidate_touches(self) -> dict[str, np.ndarray]:
+        """The candidates' grasps after :meth:`_launch`: "wrist" (W * K, 7), "bend" (W * K, 5),
+        "touch" (W * K, 24) in {0, 1}, "points" and "normals" (W * K, 24, 3) (one contact per
+        firing touch state, zeros elsewhere; normals the object's outward normal estimated from
+        the holder's kinematics)."""
+        s, cfg = self.state, self.candidate_config
+        wrist = s.wrist.numpy().astype(np.float64)
+        bend = s.finger_bend.numpy().astype(np.float64)
+        n_cand = len(wrist)
+        touch = np.zeros((n_cand, NUM_HOLDER_TOUCH))
+        points = np.zeros((n_cand, NUM_HOLDER_TOUCH, 3))
+        normals = np.zeros((n_cand, NUM_HOLDER_TOUCH, 3))
+        count = s.contacts.count.numpy()
+        finger, region = s.contacts.finger.numpy(), s.contacts.region.numpy()
+        cp, cn = s.contacts.point.numpy(), s.contacts.normal.numpy()
+        for c in range(n_cand):
+            slot = finger[c, :count[c]] * touch_kernels.NUM_REGIONS + region[c, :count[c]]
+            touch[c, slot] = 1.0
+            points[c, slot], normals[c, slot] = cp[c, :count[c]], cn[c, :count[c]]
+        # palm FSRs: the nearest palm proxy of each area within the contact band
+        pos, nrm = self.hand.proxy_points_world(wrist[:, :3], wrist[:, 3:], bend)
+        pos, nrm = pos[:, self._palm].astype(np.float64), nrm[:, self._palm].astype(np.float64)
+        X_obj = s.object_pose.numpy().astype(np.float64)
+        local = _to_local(X_obj, pos)
+        obj = np.repeat(self.model.object_index.numpy(), len(self._palm))
+        dist = self.env.model.sdf.query_distance(obj, local.reshape(-1, 3)).reshape(n_cand, -1)
+        band = cfg.contact_tol + cfg.converge_tol
+        for k in range(NUM_PALM_FSRS):
+            d = np.where((self._palm_region == k)[None, :], dist, np.inf)
+            near = np.argmin(d, axis=1)
+            fired = d[np.arange(n_cand), near] <= band
+            slot = 20 + k
+            touch[fired, slot] = 1.0
+            points[fired, slot] = pos[fired, near[fired]]
+            normals[fired, slot] = -nrm[fired, near[fired]]
+        return {"wrist": wrist, "bend": bend, "touch": touch, "points": points, "normals": normals}
+
+    def _clear_of_explorer(self, cand: dict, worlds: np.ndarray) -> np.ndarray:
+        """(len(worlds), K) bool: the candidate's proxies (its bends) stay ``hand_clearance`` from
+        the explorer's proxies at the explorer's bends and open."""
+        env, K = self.env, self.config.candidates
+        ex_wrist = env.state.wrist.numpy()[worlds].astype(np.float64)
+        bends = env.state.finger_bend.numpy()[worlds]
+        open_s = np.broadcast_to(env.model.hand.finger_s_min.numpy(), bends.shape)
+        ex_closed, _ = env.model.hand.proxy_points_world(ex_wrist[:, :3], ex_wrist[:, 3:], bends)
+        ex_open, _ = env.model.hand.proxy_points_world(ex_wrist[:, :3], ex_wrist[:, 3:], open_s)
+        rows = (worlds[:, None] * K + np.arange(K)).ravel()
+        wr = cand["wrist"][rows]
+        hp, _ = self.hand.proxy_points_world(wr[:, :3], wr[:, 3:], cand["bend"][rows])
+        hp = hp.reshape(len(worlds), K, -1, 3)
+        clear = np.zeros((len(worlds), K), dtype=bool)
+        for i in range(len(worlds)):
+            tree = cKDTree(np.concatenate([ex_closed[i], ex_open[i]]))
+            for k in range(K):
+                clear[i, k] = tree.query(hp[i, k], k=1)[0].min() >= self.config.hand_clearance
+        return clear
+
+    def grasp(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
+        """The holding adjustment of ``worlds`` (indices) whose explorers have just reset (approached
+        and touched): candidate rounds, resets with a new object pose where no stable candidate
+        came, up to ``max_poses`` poses. Writes the winners into the env's holder state and
+        returns per world of ``worlds``: "stable" bool, "epsilon" float, "resets" int (object
+        poses given up on), "rounds" int (candidate rounds run)."""
+        env, hc, K = self.env, self.config, self.config.candidates
+        worlds = np.asarray(worlds, dtype=np.int64)
+        out = {"stable": np.zeros(len(worlds), bool), "epsilon": np.zeros(len(worlds)),
+               "resets": np.zeros(len(worlds), np.int64), "rounds": np.zeros(len(worlds), np.int64)}
+        pending = np.ones(len(worlds), bool)
+        best = {}
+        for pose_try in range(hc.max_poses):
+            if pose_try > 0:
+                mask = np.zeros(env.num_worlds, bool)
+                mask[worlds[pending]] = True
+                out["resets"][pending] += 1
+                env._reset_explorer(mask)
+            for _round in range(hc.rounds):
+                todo = worlds[pending]
+                self._launch(todo)
+                out["rounds"][pending] += 1
+                cand = self.candidate_touches()
+                eps = self._epsilon(cand, todo)
+                eps[~self._clear_of_explorer(cand, todo)] = -1.0
+                pick = np.argmax(eps, axis=1)
+                for i, w in enumerate(todo):
+                    j = np.flatnonzero(worlds == w)[0]
+                    e = eps[i, pick[i]]
+                    if e > 0.0:
+                        row = w * K + pick[i]
+                        best[int(w)] = {key: v[row] for key, v in cand.items()}
+                        out["stable"][j], out["epsilon"][j] = True, e
+                        pending[j] = False
+                if not pending.any():
+                    break
+            if not pending.any():
+                break
+        out["resets"][pending] = hc.max_poses  # every pose tried, none held
+        self._store(worlds, best)
+        return out
+
+    def _epsilon(self, cand: dict, worlds: np.ndarray) -> np.ndarray:
+        """(len(worlds), K) Ferrari-Canny epsilon of each candidate with its world's explorer contacts."""
+        env, K = self.env, self.config.candidates
+        pts, nrm, idx = [], [], []
+        count = env.state.contacts.count.numpy()
+        ep, en = env.state.contacts.point.numpy(), env.state.contacts.normal.numpy()
+        center = env.model.object_center.numpy().astype(np.float64)
+        radius = env.model.object_radius.numpy().astype(np.float64)
+        for i, w in enumerate(worlds):
+            for k in range(K):
+                c = w * K + k
+                fired = cand["touch"][c] > 0
+                pts += [ep[w, :count[w]], cand["points"][c, fired]]
+                nrm += [en[w, :count[w]], cand["normals"][c, fired]]
+                idx += [np.full(count[w] + fired.sum(), i * K + k)]
+        eps = grasp.grasp_epsilon(
+            np.concatenate(pts), np.concatenate(nrm), np.repeat(center[worlds], K, axis=0),
+            np.repeat(radius[worlds], K), world=np.concatenate(idx).astype(np.int64), num_worlds=len(worlds) * K,
+            mu=self.config.friction,
+        )
+        return eps.reshape(len(worlds), K)
+
+    def _store(self, worlds: np.ndarray, best: dict) -> None:
+        """Write the chosen grasps of ``worlds`` into the env's holder state (a world without one:
+        identity wrist, open fingers, no touches)."""
+        s = self.env.state
+        wrist, bend = s.holder_wrist.numpy(), s.holder_bend.numpy()
+        touch, points, normals = s.holder_touch.numpy(), s.holder_contact_point.numpy(), s.holder_contact_normal.numpy()
+        wrist[worlds], bend[worlds], touch[worlds] = (0, 0, 0, 0, 0, 0, 1), self.hand.finger_s_min.numpy(), 0.0
+        points[worlds], normals[worlds] = 0.0, 0.0
+        for w, g in best.items():
+            wrist[w], bend[w], touch[w] = g["wrist"], g["bend"], g["touch"]
+            points[w], normals[w] = g["points"], g["normals"]
+        for a, v in ((s.holder_wrist, wrist), (s.holder_bend, bend), (s.holder_touch, touch),
+                     (s.holder_contact_point, points), (s.holder_contact_normal, normals)):
+            a.assign(v)
+
+
+def _to_local(X: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (N, M, 3) world into the frames of poses X (N, 7) (x y z qx qy qz qw)."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_quat(X[:, 3:7]).as_matrix()
+    return np.einsum("nji,nmj->nmi", R, points - X[:, None, :3])
