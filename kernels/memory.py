@@ -7,8 +7,9 @@ one world, so nothing needs atomics.
 - ``ContactBuffer``, capacity C per world: ``point`` (W, C) vec3 world frame [m], ``normal``
   (W, C) vec3 unit (estimated outward normal of the object surface), ``step`` (W, C) int32,
   ``finger`` (W, C) int32 (0 thumb .. 4 pinky), ``region`` (W, C) int32 (0 tip, 1 bottom,
-  2 left, 3 right), ``count`` (W,) int32. Contacts past the capacity are dropped and counted in
-  ``dropped`` (W,) int32.
+  2 left, 3 right), ``on_holder`` (W, C) int32 (1: the sensed surface was the holding hand's, not
+  the object's; ground truth for evaluation only), ``count`` (W,) int32. Contacts past the
+  capacity are dropped and counted in ``dropped`` (W,) int32.
 - ``VoxelMemory``, open addressing with linear probing, H slots per world (H a power of two):
   ``key`` (W, H) int64 (-1 = empty; packs the voxel's integer coordinates relative to the
   world's voxel origin), ``sum`` (W, H) vec3 (sum of contact points [m]), ``count`` (W, H) int32
@@ -37,6 +38,7 @@ class ContactBuffer:
     step: wp.array2d(dtype=wp.int32)  # (W, C) step of the episode
     finger: wp.array2d(dtype=wp.int32)  # (W, C) 0 thumb .. 4 pinky
     region: wp.array2d(dtype=wp.int32)  # (W, C) 0 tip, 1 bottom, 2 left, 3 right
+    on_holder: wp.array2d(dtype=wp.int32)  # (W, C) 1: sensed on the holding hand (ground truth)
     count: wp.array(dtype=wp.int32)  # (W,) contacts kept
     dropped: wp.array(dtype=wp.int32)  # (W,) contacts past the capacity C
 
@@ -59,7 +61,7 @@ def contact_buffer(num_worlds: int, capacity: int, device=None) -> ContactBuffer
     shape = (num_worlds, capacity)
     buf = ContactBuffer()
     buf.point, buf.normal = wp.zeros(shape, dtype=wp.vec3, device=device), wp.zeros(shape, dtype=wp.vec3, device=device)
-    buf.step, buf.finger, buf.region = (wp.zeros(shape, dtype=wp.int32, device=device) for _ in range(3))
+    buf.step, buf.finger, buf.region, buf.on_holder = (wp.zeros(shape, dtype=wp.int32, device=device) for _ in range(4))
     buf.count, buf.dropped = wp.zeros(num_worlds, dtype=wp.int32, device=device), wp.zeros(num_worlds, dtype=wp.int32, device=device)
     return buf
 
@@ -77,7 +79,7 @@ def voxel_memory(num_worlds: int, capacity: int, device=None) -> VoxelMemory:
 
 
 @wp.func
-def contact_append(w: int, buf: ContactBuffer, p: wp.vec3, n: wp.vec3, step: int, finger: int, region: int):
+def contact_append(w: int, buf: ContactBuffer, p: wp.vec3, n: wp.vec3, step: int, finger: int, region: int, on_holder: int):
     """Append one contact to world ``w``'s buffer (or count it as dropped when full)."""
     c = buf.count[w]
     if c < buf.point.shape[1]:
@@ -86,6 +88,7 @@ def contact_append(w: int, buf: ContactBuffer, p: wp.vec3, n: wp.vec3, step: int
         buf.step[w, c] = step
         buf.finger[w, c] = finger
         buf.region[w, c] = region
+        buf.on_holder[w, c] = on_holder
         buf.count[w] = c + 1
     else:
         buf.dropped[w] = buf.dropped[w] + 1

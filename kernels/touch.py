@@ -103,6 +103,49 @@ class TouchParams:
     seed: int
 
 
+HOLDER_EXACT = wp.constant(0.01)
+"""Distances to the holder are exact within this of a holder link's bounding sphere [m]."""
+
+
+@wp.struct
+class HolderGeometry:
+    """The holding hand as an obstacle: its links' collision boxes, posed per world in the object's
+    frame (the object and the holder are both still while the explorer explores).
+
+    Link k's boxes are [link_box_start[k], link_box_start[k + 1]); a world whose ``active`` is 0
+    has no holder (the touch kernel then never reads the other arrays of that world).
+    """
+
+    link_box_start: wp.array(dtype=wp.int32)  # (L + 1,) L = 11 links: palm, then link 1, link 2 per finger
+    box_half: wp.array(dtype=wp.vec3)  # (B,) half extents [m]
+    link_radius: wp.array(dtype=float)  # (L,) bounding-sphere radius of the link's boxes [m]
+    link_center: wp.array2d(dtype=wp.vec3)  # (W, L) bounding-sphere centre, object frame [m]
+    box_inv: wp.array2d(dtype=wp.transform)  # (W, B) object frame to box frame
+    active: wp.array(dtype=wp.int32)  # (W,) 1: the world's holder holds the object
+
+
+@wp.func
+def holder_distance(holder: HolderGeometry, hw: int, p: wp.vec3) -> float:
+    """Distance [m] from ``p`` (object frame) to the holder's links in world ``hw`` (``_BIG`` for
+    ``hw < 0``: no holder). Exact (the least box signed distance) wherever it is below
+    ``HOLDER_EXACT``; beyond, a lower bound (a link's bounding sphere stands in for its boxes)."""
+    d = float(_BIG)
+    if hw < 0:
+        return d
+    for k in range(holder.link_radius.shape[0]):
+        ds = wp.length(p - holder.link_center[hw, k]) - holder.link_radius[k]
+        if ds > HOLDER_EXACT:
+            d = wp.min(d, ds)
+        else:
+            for b in range(holder.link_box_start[k], holder.link_box_start[k + 1]):
+                q = wp.transform_point(holder.box_inv[hw, b], p)
+                h = holder.box_half[b]
+                e = wp.vec3(wp.abs(q[0]) - h[0], wp.abs(q[1]) - h[1], wp.abs(q[2]) - h[2])
+                outside = wp.length(wp.vec3(wp.max(e[0], 0.0), wp.max(e[1], 0.0), wp.max(e[2], 0.0)))
+                d = wp.min(d, outside + wp.min(wp.max(e[0], wp.max(e[1], e[2])), 0.0))
+    return d
+
+
 @wp.func
 def _interp_pose(X: wp.transform, delta: wp.vec3, axis: wp.vec3, angle: float, pivot: wp.vec3, alpha: float) -> wp.transform:
     """Wrist pose after fraction ``alpha`` of a move: translate by alpha * delta and rotate by
@@ -114,13 +157,18 @@ def _interp_pose(X: wp.transform, delta: wp.vec3, axis: wp.vec3, angle: float, p
 
 
 @wp.func
-def _cluster_clearance(hand: HandData, sdf: ObjectSDFData, obj: int, T: wp.transform, k: int, margin: float, exact: bool) -> float:
+def _cluster_clearance(
+    hand: HandData, sdf: ObjectSDFData, holder: HolderGeometry, hw: int, obj: int, T: wp.transform, k: int, margin: float,
+    exact: bool,
+) -> float:
     """A lower bound of (distance - ``margin``) over the sweep proxies of cluster k with the
-    open hand's wrist at T in the object frame [m]: the sphere's grid bound while that clears
+    open hand's wrist at T in the object frame [m], the distance being to the object or to the
+    holder of world ``hw`` (-1: none), whichever is nearer: the sphere's bound while that clears
     the margin, else the proxies' distances (exact within the margin, or with ``exact`` False
-    their grid lower bounds), so a negative value means a proxy may be closer than ``margin``."""
-    gap, _upper = object_distance_bounds(sdf, obj, wp.transform_point(T, hand.sweep_cluster_center[k]))
-    gap = gap - hand.sweep_cluster_radius[k] - margin
+    the object's grid lower bounds), so a negative value means a proxy may be closer than ``margin``."""
+    c = wp.transform_point(T, hand.sweep_cluster_center[k])
+    gap, _upper = object_distance_bounds(sdf, obj, c)
+    gap = wp.min(gap, holder_distance(holder, hw, c)) - hand.sweep_cluster_radius[k] - margin
     if gap >= 0.0:
         return gap
     gap = float(_BIG)
@@ -131,13 +179,13 @@ def _cluster_clearance(hand: HandData, sdf: ObjectSDFData, obj: int, T: wp.trans
             d = object_distance_near(sdf, obj, x, margin, True)
         else:
             d, _up = object_distance_bounds(sdf, obj, x)
-        gap = wp.min(gap, d - margin)
+        gap = wp.min(gap, wp.min(d, holder_distance(holder, hw, x)) - margin)
     return gap
 
 
 @wp.func
 def _bisect_move(
-    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X: wp.transform, delta: wp.vec3, axis: wp.vec3,
+    hand: HandData, sdf: ObjectSDFData, holder: HolderGeometry, hw: int, obj: int, X_obj_inv: wp.transform, X: wp.transform, delta: wp.vec3, axis: wp.vec3,
     angle: float, pivot: wp.vec3, k: int, lo: float, hi: float, exact: bool, params: TouchParams,
 ) -> float:
     """The clear end of [lo, hi] (cluster k clear of ``move_margin`` at fraction lo, not at hi)
@@ -145,7 +193,7 @@ def _bisect_move(
     for _bisect in range(8):
         mid = 0.5 * (lo + hi)
         T_mid = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, mid)
-        if _cluster_clearance(hand, sdf, obj, T_mid, k, params.move_margin, exact) >= 0.0:
+        if _cluster_clearance(hand, sdf, holder, hw, obj, T_mid, k, params.move_margin, exact) >= 0.0:
             lo = mid
         else:
             hi = mid
@@ -154,11 +202,12 @@ def _bisect_move(
 
 @wp.func
 def _sweep_wrist(
-    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X: wp.transform, delta: wp.vec3, axis: wp.vec3,
+    hand: HandData, sdf: ObjectSDFData, holder: HolderGeometry, hw: int, obj: int, X_obj_inv: wp.transform, X: wp.transform, delta: wp.vec3, axis: wp.vec3,
     angle: float, alpha_max: float, params: TouchParams,
 ) -> float:
     """Largest fraction in [0, alpha_max] of the move after which the open hand is clear of the
-    surface by ``move_margin`` (the start pose is taken as clear).
+    surface (the object's, and the links of world ``hw``'s holder unless ``hw`` < 0) by
+    ``move_margin`` (the start pose is taken as clear).
 
     Cluster by cluster: the cluster's proxies move at most ``rate`` per unit fraction (the
     translation plus the rotation times their lever about the pivot). Where its clearance c is
@@ -181,17 +230,18 @@ def _sweep_wrist(
         if rate <= 0.0:
             continue
         alpha = float(0.0)
-        clearance = _cluster_clearance(hand, sdf, obj, T_start, k, params.move_margin, exact)
+        clearance = _cluster_clearance(hand, sdf, holder, hw, obj, T_start, k, params.move_margin, exact)
         samples = int(wp.ceil(rate * best / params.sweep_resolution)) + 1
         for _it in range(samples):
             if alpha + clearance / rate >= best:
                 break
             a = wp.min(alpha + wp.max(clearance, params.sweep_resolution) / rate, best)
             clearance = _cluster_clearance(
-                hand, sdf, obj, X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, a), k, params.move_margin, exact
+                hand, sdf, holder, hw, obj, X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, a), k, params.move_margin,
+                exact,
             )
             if clearance < 0.0:
-                best = _bisect_move(hand, sdf, obj, X_obj_inv, X, delta, axis, angle, pivot, k, alpha, a, exact, params)
+                best = _bisect_move(hand, sdf, holder, hw, obj, X_obj_inv, X, delta, axis, angle, pivot, k, alpha, a, exact, params)
                 last_stop = k
                 break
             alpha = a
@@ -207,9 +257,9 @@ def _sweep_wrist(
         T_best = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, best)
         clear = bool(True)
         for k in range(last_stop):
-            if _cluster_clearance(hand, sdf, obj, T_best, k, params.move_margin, exact) < 0.0:
+            if _cluster_clearance(hand, sdf, holder, hw, obj, T_best, k, params.move_margin, exact) < 0.0:
                 clear = False
-                best = _bisect_move(hand, sdf, obj, X_obj_inv, X, delta, axis, angle, pivot, k, 0.0, best, exact, params)
+                best = _bisect_move(hand, sdf, holder, hw, obj, X_obj_inv, X, delta, axis, angle, pivot, k, 0.0, best, exact, params)
                 T_best = X_obj_inv * _interp_pose(X, delta, axis, angle, pivot, best)
         if clear:
             return best
@@ -224,14 +274,15 @@ def _finger_links(hand: HandData, X_wrist: wp.transform, f: int, s: float):
 
 @wp.func
 def _finger_gap(
-    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s: float,
+    hand: HandData, sdf: ObjectSDFData, holder: HolderGeometry, hw: int, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s: float,
     exact: bool, params: TouchParams, bound: ClusterBounds, bound_at: ClusterBounds,
 ):
     """(min proxy distance to the surface [m], safe bend step, bold bend step [rad], bound,
     bound_at, firing) of finger f at bend s. In the safe step no proxy can reach ``contact_tol``;
     in the bold one no proxy travels more than ``probe_travel`` beyond its own safe distance.
     ``firing[r]`` is the FSR proxy of region r nearest to the surface within the contact band, or
-    -1. With ``exact`` a proxy's distance is the grid's lower bound, or an exact mesh query within
+    -1. Distances are to the object or to world ``hw``'s holder (-1: none), whichever is nearer
+    (``holder_distance``). With ``exact`` a proxy's object distance is the grid's lower bound, or an exact mesh query within
     the contact band; without, the grid's trilinear interpolation (cluster spheres always take
     the grid's lower bound).
 
@@ -261,13 +312,15 @@ def _finger_gap(
             T = T1
             if hand.cluster_link[k] == 2:
                 T = T2
-            gap, _upper = object_distance_bounds(sdf, obj, wp.transform_point(T, hand.cluster_center[k]))
-            gap = gap - hand.cluster_radius[k]
+            c = wp.transform_point(T, hand.cluster_center[k])
+            gap, _upper = object_distance_bounds(sdf, obj, c)
+            gap = wp.min(gap, holder_distance(holder, hw, c)) - hand.cluster_radius[k]
             if gap <= near:
                 resolved = True
                 gap = float(_BIG)
                 for i in range(hand.cluster_start[k], hand.cluster_start[k + 1]):
-                    d = object_distance_near(sdf, obj, wp.transform_point(T, hand.proxy_pos[i]), exact_within, exact)
+                    x = wp.transform_point(T, hand.proxy_pos[i])
+                    d = wp.min(object_distance_near(sdf, obj, x, exact_within, exact), holder_distance(holder, hw, x))
                     gap = wp.min(gap, d)
                     r = hand.proxy_region[i]
                     if r >= 0 and d <= firing_d[r]:
@@ -288,7 +341,7 @@ def _finger_gap(
 
 @wp.func
 def _bracketed_contact(
-    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int,
+    hand: HandData, sdf: ObjectSDFData, holder: HolderGeometry, hw: int, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int,
     lo: float, g_lo: float, firing_lo: wp.vec4i, hi: float, g_hi: float, exact: bool, params: TouchParams, bound: ClusterBounds,
     bound_at: ClusterBounds,
 ):
@@ -300,7 +353,9 @@ def _bracketed_contact(
     for _it in range(12):
         mid = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
         mid = wp.clamp(mid, lo + 0.01 * (hi - lo), hi - 0.01 * (hi - lo))
-        d, _safe, _bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, mid, exact, params, bound, bound_at)
+        d, _safe, _bold, bound, bound_at, firing = _finger_gap(
+            hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, f, mid, exact, params, bound, bound_at
+        )
         g = d - params.contact_tol
         if g > 0.0:
             lo = mid
@@ -322,7 +377,7 @@ def _bracketed_contact(
 
 @wp.func
 def _bend_search(
-    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s_start: float,
+    hand: HandData, sdf: ObjectSDFData, holder: HolderGeometry, hw: int, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, s_start: float,
     exact: bool, params: TouchParams,
 ):
     """Bend finger f from ``s_start`` until it comes within ``contact_tol`` of the surface or
@@ -337,7 +392,7 @@ def _bend_search(
     s_max = hand.finger_s_threshold[f]
     bound = ClusterBounds(-_BIG)
     bound_at = ClusterBounds(0.0)
-    d, safe, bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, exact, params, bound, bound_at)
+    d, safe, bold, bound, bound_at, firing = _finger_gap(hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, f, s, exact, params, bound, bound_at)
     for _it in range(params.max_iterations):
         if d <= params.contact_tol + params.converge_tol:
             return s, STOP_CONTACT, firing
@@ -345,15 +400,17 @@ def _bend_search(
             return s_max, STOP_THRESHOLD, firing
         if safe >= bold:
             s = wp.min(s + safe, s_max)
-            d, safe, bold, bound, bound_at, firing = _finger_gap(hand, sdf, obj, X_obj_inv, X_wrist, f, s, exact, params, bound, bound_at)
+            d, safe, bold, bound, bound_at, firing = _finger_gap(
+                hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, f, s, exact, params, bound, bound_at
+            )
         else:
             s_probe = wp.min(s + bold, s_max)
             d_probe, safe, bold, bound, bound_at, firing_probe = _finger_gap(
-                hand, sdf, obj, X_obj_inv, X_wrist, f, s_probe, exact, params, bound, bound_at
+                hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, f, s_probe, exact, params, bound, bound_at
             )
             if d_probe <= params.contact_tol:
                 s_hit, firing_hit = _bracketed_contact(
-                    hand, sdf, obj, X_obj_inv, X_wrist, f, s, d - params.contact_tol, firing, s_probe, d_probe - params.contact_tol,
+                    hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, f, s, d - params.contact_tol, firing, s_probe, d_probe - params.contact_tol,
                     exact, params, bound, bound_at,
                 )
                 return s_hit, STOP_CONTACT, firing_hit
@@ -365,7 +422,8 @@ def _bend_search(
 
 @wp.func
 def _close_finger(
-    hand: HandData, sdf: ObjectSDFData, obj: int, X_obj_inv: wp.transform, X_wrist: wp.transform, f: int, params: TouchParams,
+    hand: HandData, sdf: ObjectSDFData, holder: HolderGeometry, hw: int, obj: int, X_obj_inv: wp.transform,
+    X_wrist: wp.transform, f: int, params: TouchParams,
 ):
     """Bend finger f from open until an FSR region fires or it reaches its threshold. Returns
     (bend s [rad], stop reason, firing proxies per region at s).
@@ -373,10 +431,10 @@ def _close_finger(
     With ``params.exact_queries`` the search uses exact distances throughout. Without, it uses
     the grid's interpolation near contact, and at a stop at a contact each region's firing proxy
     is checked with an exact distance: a region fires only where that proxy lies within the
-    contact band of the surface (an exact unsigned mesh query), and where every region fails the
+    contact band of the surface (an exact unsigned mesh query, or the holder's exact distance), and where every region fails the
     check the search goes on with exact distances from there."""
     exact = params.exact_queries != 0
-    s, stop, firing = _bend_search(hand, sdf, obj, X_obj_inv, X_wrist, f, hand.finger_s_open[f], exact, params)
+    s, stop, firing = _bend_search(hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, f, hand.finger_s_open[f], exact, params)
     if stop != STOP_CONTACT or exact:
         return s, stop, firing
     _X1, X2 = _finger_links(hand, X_wrist, f, s)
@@ -386,13 +444,15 @@ def _close_finger(
     for r in range(NUM_REGIONS):
         i = firing[r]
         if i >= 0:
-            if object_surface_within(sdf, obj, wp.transform_point(T2, hand.proxy_pos[i]), params.contact_tol + params.converge_tol):
+            x = wp.transform_point(T2, hand.proxy_pos[i])
+            band = params.contact_tol + params.converge_tol
+            if object_surface_within(sdf, obj, x, band) or holder_distance(holder, hw, x) <= band:
                 kept += 1
             else:
                 firing[r] = -1
                 dropped += 1
     if kept == 0 and dropped > 0:
-        return _bend_search(hand, sdf, obj, X_obj_inv, X_wrist, f, s, True, params)
+        return _bend_search(hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, f, s, True, params)
     return s, stop, firing
 
 
@@ -401,6 +461,8 @@ def _touch_finger(
     w: int,
     hand: HandData,
     sdf: ObjectSDFData,
+    holder: HolderGeometry,
+    hw: int,
     obj: int,
     X_obj_inv: wp.transform,
     X_wrist: wp.transform,
@@ -415,9 +477,10 @@ def _touch_finger(
     contacts_io: ContactBuffer,
     voxels_io: VoxelMemory,
 ) -> int:
-    """Close finger f, record its touch states and one contact per firing region, reopen.
+    """Close finger f, record its touch states and one contact per firing region (marked
+    on-holder where world ``hw``'s holder is nearer to the firing proxy than the object), reopen.
     Returns 1 when a region fired."""
-    s, stop, firing = _close_finger(hand, sdf, obj, X_obj_inv, X_wrist, f, params)
+    s, stop, firing = _close_finger(hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, f, params)
     for r in range(NUM_REGIONS):
         touch_out[w, f * NUM_REGIONS + r] = 0.0
     visits_out[w, f] = 0
@@ -435,7 +498,13 @@ def _touch_finger(
                 if fired == 0:
                     first_point = p
                 fired = 1
-                contact_append(w, contacts_io, p, n, step_index, f, r)
+                on_holder = int(0)
+                if hw >= 0:
+                    x = wp.transform_point(X_obj_inv, p)
+                    band = params.contact_tol + params.converge_tol
+                    if holder_distance(holder, hw, x) < object_distance_near(sdf, obj, x, band, True):
+                        on_holder = 1
+                contact_append(w, contacts_io, p, n, step_index, f, r, on_holder)
         if fired == 1:
             visits_out[w, f] = voxel_insert(w, voxels_io, first_point, f, voxel_origin, params.voxel_size)
         else:
@@ -499,6 +568,7 @@ def touch_step_kernel(
     # model
     hand: HandData,
     sdf: ObjectSDFData,
+    holder: HolderGeometry,
     params: TouchParams,
     world_start: int,
     object_index: wp.array(dtype=wp.int32),
@@ -531,7 +601,9 @@ def touch_step_kernel(
 ):
     """One touch step of world ``w = world_start + tid``.
 
-    ``object_index`` (W,) picks the object of each world; ``object_centroid`` (O,) is each
+    ``holder`` is the holding hand of each world, an obstacle and a contact surface like the
+    object wherever ``holder.active[w]`` (not during a reset: the explorer's approach comes
+    before the holder's grasp). ``object_index`` (W,) picks the object of each world; ``object_centroid`` (O,) is each
     object's centroid in its own frame, ``object_center`` (W,) the world point it is placed at
     and ``object_radius`` (W,) its bounding radius about the centroid [m].
 
@@ -559,6 +631,9 @@ def touch_step_kernel(
     if reset_in[w] == 0 and action_in[w] == ACTION_SKIP:
         return
     obj = object_index[w]
+    hw = int(-1)  # the holder of this world, an obstacle while it holds (never during a reset's approach)
+    if reset_in[w] == 0 and holder.active[w] != 0:
+        hw = w
     X_wrist = wrist_io[w]
     step_index = step_io[w]
     X_obj_inv = wp.transform_inverse(object_pose_io[w])
@@ -577,7 +652,7 @@ def touch_step_kernel(
         forward = wp.transform_vector(X_wrist, hand.axes[2])
         delta = forward * params.approach_distance
         X_obj_inv = wp.transform_inverse(X_obj)
-        alpha = _sweep_wrist(hand, sdf, obj, X_obj_inv, X_wrist, delta, forward, 0.0, 1.0, params)
+        alpha = _sweep_wrist(hand, sdf, holder, -1, obj, X_obj_inv, X_wrist, delta, forward, 0.0, 1.0, params)
         X_wrist = _interp_pose(X_wrist, delta, forward, 0.0, wp.vec3(0.0), alpha)
         wrist_start_io[w] = X_wrist
         step_index = 0
@@ -599,7 +674,7 @@ def touch_step_kernel(
             alpha_max = wp.min(1.0, room / params.step_translate)
         else:
             angle = sign * params.step_rotate
-        alpha = _sweep_wrist(hand, sdf, obj, X_obj_inv, X_wrist, delta, axis, angle, alpha_max, params)
+        alpha = _sweep_wrist(hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, delta, axis, angle, alpha_max, params)
         X_wrist = _interp_pose(X_wrist, delta, axis, angle, wp.transform_point(X_wrist, hand.palm_center), alpha)
         step_index = step_index + 1
         move_fraction_out[w] = alpha
@@ -612,7 +687,7 @@ def touch_step_kernel(
     touched = int(0)
     for f in range(NUM_FINGERS):
         touched += _touch_finger(
-            w, hand, sdf, obj, X_obj_inv, X_wrist, f, step_index, params, voxel_origin[w],
+            w, hand, sdf, holder, hw, obj, X_obj_inv, X_wrist, f, step_index, params, voxel_origin[w],
             finger_bend_out, finger_stop_out, touch_out, visits_out, contacts_io, voxels_io,
         )
     if touched > 0:
@@ -733,6 +808,22 @@ def hand_data(hand, device=None, cluster_size: int = 16) -> HandData:
     return d
 
 
+def holder_geometry(num_worlds: int, link_boxes=(), device=None) -> HolderGeometry:
+    """An inactive :class:`HolderGeometry` for W worlds (``warp_touch.holder.Holder.place`` poses
+    and activates it). ``link_boxes``: per link, its boxes' half extents (n_k, 3) [m] and their
+    corners' bounding-sphere radius about the centres ``place`` gets (set here: radius only);
+    empty (the default): no holder."""
+    halves = [np.asarray(h, dtype=np.float32).reshape(-1, 3) for h, _r in link_boxes]
+    g = HolderGeometry()
+    g.link_box_start = wp.array(np.concatenate([[0], np.cumsum([len(h) for h in halves])]).astype(np.int32), dtype=wp.int32, device=device)
+    g.box_half = wp.array(np.concatenate(halves) if halves else np.zeros((0, 3)), dtype=wp.vec3, device=device)
+    g.link_radius = wp.array(np.array([r for _h, r in link_boxes], dtype=np.float32), dtype=float, device=device)
+    g.link_center = wp.zeros((num_worlds, len(halves)), dtype=wp.vec3, device=device)
+    g.box_inv = wp.zeros((num_worlds, g.box_half.shape[0]), dtype=wp.transform, device=device)
+    g.active = wp.zeros(num_worlds, dtype=wp.int32, device=device)
+    return g
+
+
 def touch_params(config, seed: int) -> TouchParams:
     """:class:`TouchParams` from a ``warp_touch.env.TouchConfig``: every field of the config's
     name, except those the kernel takes in another form (the start cone as its cosine, the
@@ -755,7 +846,7 @@ def touch_step(model, state, reset: wp.array, action: wp.array, world_start: int
     launched from threads at once.
 
     Args:
-        model: a ``warp_touch.env.TouchModel`` (its ``hand_data``, ``sdf``, ``params``, the
+        model: a ``warp_touch.env.TouchModel`` (its ``hand_data``, ``sdf``, ``holder_geometry``, ``params``, the
             per-object and per-world placement arrays, ``planes``, ``voxel_origin``,
             ``fixed_pose``).
         state: a ``warp_touch.env.TouchState``, updated in place.
@@ -767,7 +858,7 @@ def touch_step(model, state, reset: wp.array, action: wp.array, world_start: int
         touch_step_kernel,
         dim=model.object_index.shape[0] - world_start if world_count is None else world_count,
         inputs=[
-            model.hand_data, model.sdf.data, model.params, world_start, model.object_index, model.object_centroid,
+            model.hand_data, model.sdf.data, model.holder_geometry, model.params, world_start, model.object_index, model.object_centroid,
             model.object_center, model.object_radius, model.planes, model.voxel_origin, model.fixed_pose, action, reset,
             s.episode, s.step, s.no_contact, s.object_pose, s.wrist, s.wrist_start, s.contacts, s.voxels,
         ],

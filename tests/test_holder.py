@@ -172,7 +172,3 @@ def test_bad_holder_settings_are_refused():
         TouchEnv(_objects()[:1], 1, device="cpu", holder=HolderConfig(candidates=0))
 
 
-def test_exploring_with_the_holder_is_refused_until_it_is_an_obstacle():
-    env = TouchEnv(_objects()[:1], 1, device="cpu", holder=HolderConfig(candidates=2, rounds=1, max_poses=1))
-    with pytest.raises(NotImplementedError, match="not an obstacle"):
-        env.step(np.zeros(1, dtype=np.int64))

@@ -135,6 +135,7 @@ class TouchModel:
     fixed_pose: wp.array  # (W,) int32, 1: the object keeps the pose in TouchState.object_pose at resets
     objects: list[ObjectMesh]
     config: TouchConfig
+    holder_geometry: touch_kernels.HolderGeometry  # the holder's link boxes per world (inactive without a holder)
     holder_hand: HandModel | None = None  # the holding (left) hand, None without a holder
     holder_data: touch_kernels.HandData | None = None  # its second HandData
 
@@ -286,6 +287,7 @@ class TouchEnv:
             fixed_pose=wp.zeros(num_worlds, dtype=wp.int32, device=dev),
             objects=list(objects),
             config=cfg,
+            holder_geometry=touch_kernels.holder_geometry(num_worlds, device=dev),
         )
         self.state = make_state(num_worlds, cfg, dev)
         self.num_worlds = num_worlds
@@ -304,7 +306,8 @@ class TouchEnv:
             from warp_touch.holder import NUM_HOLDER_TOUCH, Holder
 
             self.holder = Holder(self, holder, seed)
-            self.model.holder_hand, self.model.holder_data = self.holder.hand, self.holder.data
+            m = self.model
+            m.holder_hand, m.holder_data, m.holder_geometry = self.holder.hand, self.holder.data, self.holder.geometry
             s = self.state
             s.holder_wrist = wp.array(np.tile([0, 0, 0, 0, 0, 0, 1.0], (num_worlds, 1)), dtype=wp.transform, device=dev)
             s.holder_bend = wp.array(np.tile(self.holder.hand.finger_s_min.numpy(), (num_worlds, 1)), dtype=float, device=dev)
@@ -352,13 +355,6 @@ class TouchEnv:
         for key, value in result.items():
             self.holder_report[key][worlds] = value
 
-    def _require_no_holder(self, what: str) -> None:
-        if self.holder is not None:
-            raise NotImplementedError(
-                f"{what} with a holder is not built yet: the holder is not an obstacle for the explorer "
-                "(docs/holder.md); explore with holder=None"
-            )
-
     def step(self, actions, auto_reset: bool = True) -> wp.array:
         """Apply one action per world; returns ``done`` (W,) int32.
 
@@ -366,9 +362,19 @@ class TouchEnv:
         With ``auto_reset`` the worlds that were done after the previous step start a new
         episode in this call instead of acting (their action is ignored).
         """
-        self._require_no_holder("stepping")
         actions = self._as_actions(actions)
-        if auto_reset:
+        if self.holder is not None:
+            # a world that ended resets with its holding adjustment (explorer reset, then the
+            # holder's grasp) and skips this step's action, as a kernel reset would
+            done = self.state.done.numpy().astype(bool) if auto_reset else np.zeros(self.num_worlds, bool)
+            self.reset_worlds(done)
+            if done.any():
+                a = actions.numpy()
+                a[done] = touch_kernels.ACTION_SKIP
+                self._actions.assign(a)
+                actions = self._actions
+            self._reset.zero_()
+        elif auto_reset:
             wp.copy(self._reset, self.state.done)
         else:
             self._reset.zero_()
@@ -398,7 +404,6 @@ class TouchEnv:
         """Place every wrist at ``wrist_poses`` ((W, 7) x y z qx qy qz qw, xyzw, world) and touch
         there without moving: the fingers bend, contacts and observations update, the episode's
         step count stays. The caller is responsible for a pose that does not penetrate."""
-        self._require_no_holder("touching at given wrist poses")
         poses = np.asarray(wrist_poses, dtype=np.float32)
         if poses.shape != (self.num_worlds, 7) or not np.isfinite(poses).all():
             raise InputError(f"wrist poses must be finite ({self.num_worlds}, 7) x y z qx qy qz qw rows")

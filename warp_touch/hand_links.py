@@ -52,19 +52,21 @@ def _shape_mesh(shape) -> trimesh.Trimesh:
     return mesh.apply_transform(transform)
 
 
-def link_meshes(hand: HandModel) -> dict[str, trimesh.Trimesh]:
-    """{link name: its collision geometry as one triangle mesh in the link's frame [m]} for the
-    ``LINK_NAMES`` links of ``hand``'s URDF."""
+def link_shapes(hand: HandModel) -> dict[str, list[tuple]]:
+    """{link name: its collision shapes (``hand.collision_shapes``' tuples, link frame)} for the
+    ``LINK_NAMES`` links of ``hand``'s URDF that have collision geometry."""
     import newton
 
     builder = newton.ModelBuilder()
     builder.add_urdf(str(hand.urdf_path), floating=False)
     names = [link_label(name) for name in builder.body_label]
-    shapes = collision_shapes(builder)
-    meshes = {}
-    for body, body_shapes in shapes.items():
-        if names[body] in LINK_NAMES:
-            meshes[names[body]] = trimesh.util.concatenate([_shape_mesh(s) for s in body_shapes])
+    return {names[body]: shapes for body, shapes in collision_shapes(builder).items() if names[body] in LINK_NAMES}
+
+
+def link_meshes(hand: HandModel) -> dict[str, trimesh.Trimesh]:
+    """{link name: its collision geometry as one triangle mesh in the link's frame [m]} for the
+    ``LINK_NAMES`` links of ``hand``'s URDF."""
+    meshes = {name: trimesh.util.concatenate([_shape_mesh(s) for s in shapes]) for name, shapes in link_shapes(hand).items()}
     missing = [name for name in LINK_NAMES if name not in meshes]
     if missing:
         raise InputError(f"hand URDF {hand.urdf_path} has no collision geometry on {', '.join(missing)}; "

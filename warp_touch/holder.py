@@ -31,7 +31,10 @@ from scipy.spatial import cKDTree
 from warp_touch import grasp
 from warp_touch.errors import InputError
 from warp_touch.hand import HandModel
+from warp_touch.hand_links import LINK_NAMES, link_shapes
+from warp_touch.kernels import hand as hand_kernels
 from warp_touch.kernels import touch as touch_kernels
+from warp_touch.transforms import matrix_to_transform, transform_to_matrix
 
 NUM_PALM_FSRS = 4
 NUM_HOLDER_TOUCH = touch_kernels.NUM_FINGERS * touch_kernels.NUM_REGIONS + NUM_PALM_FSRS
@@ -104,6 +107,9 @@ class Holder:
                              f"the holder grasps objects up to {config.max_object_radius} m radius (HolderConfig.max_object_radius)")
         self.hand = HandModel.build("left", device=dev, thumb_rotator=config.thumb_rotator)
         self.data = touch_kernels.hand_data(self.hand, dev)
+        self._boxes = link_boxes(self.hand)
+        self.geometry = touch_kernels.holder_geometry(
+            env.num_worlds, [(b["half"], b["radius"]) for b in self._boxes], device=dev)
         W, K = env.num_worlds, config.candidates
         side = -np.asarray(cfg.explorer_side, dtype=np.float64)
         # every finger region fires at most once per touch: 20 contacts per candidate
@@ -124,6 +130,7 @@ class Holder:
             object_center=wp.zeros(W * K, dtype=wp.vec3, device=dev), object_radius=arr(radius[rep], float),
             planes=wp.zeros((W * K, 6), dtype=wp.vec4, device=dev), voxel_origin=wp.zeros(W * K, dtype=wp.vec3, device=dev),
             fixed_pose=wp.ones(W * K, dtype=wp.int32, device=dev), objects=m.objects, config=self.candidate_config,
+            holder_geometry=touch_kernels.holder_geometry(W * K, device=dev),
         )
         self.state = make_state(W * K, self.candidate_config, dev)
         self._reset = wp.zeros(W * K, dtype=wp.int32, device=dev)
@@ -251,7 +258,30 @@ class Holder:
                 break
         out["resets"][pending] = hc.max_poses  # every pose tried, none held
         self._store(worlds, best)
+        self.place(worlds[out["stable"]], worlds[~out["stable"]])
         return out
+
+    def place(self, held: np.ndarray, released: np.ndarray) -> None:
+        """Pose the holder's link boxes of the ``held`` worlds (indices) in their object frames from
+        the state's holder wrist and bends and make them obstacles; ``released`` worlds have none."""
+        g, s = self.geometry, self.env.state
+        active = g.active.numpy()
+        active[released] = 0
+        if len(held):
+            links = wp.empty((len(held), len(LINK_NAMES)), dtype=wp.transform, device=self.env.device)
+            hand_kernels.link_transforms_world(
+                self.hand, wp.array(s.holder_wrist.numpy()[held], dtype=wp.transform, device=self.env.device),
+                wp.array(s.holder_bend.numpy()[held], dtype=float, device=self.env.device), links)
+            obj = transform_to_matrix(s.object_pose.numpy()[held])  # (n, 4, 4) object to world
+            link = np.linalg.inv(obj)[:, None] @ transform_to_matrix(links.numpy())  # (n, L, 4, 4) link to object
+            center, box_inv = g.link_center.numpy(), g.box_inv.numpy()
+            center[held] = np.stack([link[:, k, :3, :3] @ b["center"] + link[:, k, :3, 3] for k, b in enumerate(self._boxes)], 1)
+            box = np.concatenate([link[:, k, None] @ b["X"] for k, b in enumerate(self._boxes)], axis=1)
+            box_inv[held] = matrix_to_transform(np.linalg.inv(box))
+            g.link_center.assign(center)
+            g.box_inv.assign(box_inv)
+            active[held] = 1
+        g.active.assign(active)
 
     def _epsilon(self, cand: dict, worlds: np.ndarray) -> np.ndarray:
         """(len(worlds), K) Ferrari-Canny epsilon of each candidate with its world's explorer contacts."""
@@ -289,6 +319,30 @@ class Holder:
         for a, v in ((s.holder_wrist, wrist), (s.holder_bend, bend), (s.holder_touch, touch),
                      (s.holder_contact_point, points), (s.holder_contact_normal, normals)):
             a.assign(v)
+
+
+def link_boxes(hand: HandModel) -> list[dict]:
+    """Per link of ``LINK_NAMES`` (palm, then link 1 and link 2 of each finger): its collision
+    boxes from ``hand``'s URDF, {"half": (n, 3) half extents [m], "X": (n, 4, 4) box-to-link
+    matrices, "center": (3,) and "radius": bounding sphere of the boxes' corners, link frame}.
+    InputError for a link without collision geometry or with a shape other than a box (the
+    kernels' holder distance is the boxes' exact signed distance)."""
+    shapes = link_shapes(hand)
+    out = []
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+    for name in LINK_NAMES:
+        link = shapes.get(name, [])
+        if not link or any(shape[0] != "box" for shape in link):
+            raise InputError(f"holder hand {hand.urdf_path}: link {name} needs collision geometry made of boxes only "
+                             "(the holder's obstacle distance is exact for boxes); use the built-in left hand")
+        half = np.array([shape[1] for shape in link], dtype=np.float64)
+        X = np.tile(np.eye(4), (len(link), 1, 1))
+        for i, shape in enumerate(link):
+            X[i, :3, :3], X[i, :3, 3] = shape[2], shape[3]
+        pts = np.concatenate([(corners * h) @ x[:3, :3].T + x[:3, 3] for h, x in zip(half, X)])
+        center = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        out.append({"half": half, "X": X, "center": center, "radius": float(np.linalg.norm(pts - center, axis=1).max())})
+    return out
 
 
 def _to_local(X: np.ndarray, points: np.ndarray) -> np.ndarray:
