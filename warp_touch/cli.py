@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--hand-urdf", metavar="PATH", help="load an Ability Hand URDF instead of the built-in description")
+    p.add_argument("--holder", choices=["none", "scripted"], default="none",
+                   help="the holding hand: none (the holder's side is a plane) or scripted (the scripted grasp expert; docs/holder.md)")
     p.add_argument("--out", required=True, metavar="RUN.npz")
     p.add_argument("--plot", metavar="RUN.png")
     p.add_argument("--rrd", metavar="RUN.rrd", help="also write a Rerun recording of the run (needs the viewer extra)")
@@ -118,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--rrd", metavar="RUNS.rrd", help="also write a Rerun recording of every trial (needs the viewer extra)")
+    p.add_argument("--holder", choices=["none", "scripted"], default="none",
+                   help="the holding hand: none (the holder's side is a plane) or scripted (the scripted grasp expert; docs/holder.md)")
     _add_device_arg(p)
     p.set_defaults(target="warp_touch.evaluate:run")
 

@@ -347,13 +347,19 @@ class TouchEnv:
     def _hold(self, mask: np.ndarray) -> None:
         """With a holder: the holding adjustment of the worlds in ``mask`` whose explorers have just
         reset; its outcome goes into ``holder_report`` ((W,) "stable", "epsilon", "resets" (object
-        poses given up on in the last adjustment), "rounds" (candidate rounds it ran))."""
+        poses given up on in the last adjustment), "rounds" (candidate rounds it ran)). A world
+        left without a stable grasp is done and does not act until a reset grasps it."""
         if self.holder is None:
             return
         worlds = np.flatnonzero(mask)
         result = self.holder.grasp(worlds)
         for key, value in result.items():
             self.holder_report[key][worlds] = value
+        failed = worlds[~result["stable"]]
+        if len(failed):  # done: the next step with auto_reset tries again from a new pose
+            done = self.state.done.numpy()
+            done[failed] = 1
+            self.state.done.assign(done)
 
     def step(self, actions, auto_reset: bool = True) -> wp.array:
         """Apply one action per world; returns ``done`` (W,) int32.
@@ -365,12 +371,14 @@ class TouchEnv:
         actions = self._as_actions(actions)
         if self.holder is not None:
             # a world that ended resets with its holding adjustment (explorer reset, then the
-            # holder's grasp) and skips this step's action, as a kernel reset would
+            # holder's grasp) and skips this step's action, as a kernel reset would; a world
+            # without a stable grasp never acts
             done = self.state.done.numpy().astype(bool) if auto_reset else np.zeros(self.num_worlds, bool)
             self.reset_worlds(done)
-            if done.any():
+            skip = done | (self.model.holder_geometry.active.numpy() == 0)
+            if skip.any():
                 a = actions.numpy()
-                a[done] = touch_kernels.ACTION_SKIP
+                a[skip] = touch_kernels.ACTION_SKIP
                 self._actions.assign(a)
                 actions = self._actions
             self._reset.zero_()
@@ -432,7 +440,8 @@ class TouchEnv:
         return a
 
     def contacts(self, world: int) -> dict[str, np.ndarray]:
-        """The contacts of world ``world`` so far this episode (NumPy copies)."""
+        """The contacts of world ``world`` so far this episode (NumPy copies): "points", "normals",
+        "step", "finger", "region" and "on_holder" (1: sensed on the holder; ground truth)."""
         if not isinstance(world, (int, np.integer)) or isinstance(world, bool) or not 0 <= world < self.num_worlds:
             raise InputError(f"world {world!r} is not a world index: pass an integer in [0, {self.num_worlds})")
         c = self.state.contacts
@@ -443,6 +452,7 @@ class TouchEnv:
             "step": c.step.numpy()[world, :n].astype(np.int32),
             "finger": c.finger.numpy()[world, :n].astype(np.int8),
             "region": c.region.numpy()[world, :n].astype(np.int8),
+            "on_holder": c.on_holder.numpy()[world, :n].astype(np.int8),
         }
 
     def dropped(self) -> dict[str, np.ndarray]:

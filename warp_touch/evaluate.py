@@ -13,7 +13,7 @@ import numpy as np
 
 from warp_touch import metrics
 from warp_touch.errors import InputError
-from warp_touch.explore import explore_budgets, parse_budgets
+from warp_touch.explore import explore_budgets, holder_config, parse_budgets
 from warp_touch.explorers import EXPLORERS
 from warp_touch.io import RunData, check_outputs
 from warp_touch.objects import ObjectMesh, objects_from_args
@@ -24,21 +24,28 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None) -> d
     """Estimate the pose of ``obj`` from ``run`` (with the run's free space) and score it against
     the run's true pose.
 
-    Returns a row: object, contacts, steps, iou (coverage, docs/cli.md), voxel_iou, add_s_m,
+    Contacts that lie on the holder (a run with a holding hand) are dropped first, from its
+    recorded pose and bends alone (``warp_touch.holder.holder_keep_mask``); ``holder_dropped``
+    counts them. Returns a row: object, contacts, holder_dropped, steps, iou (coverage, docs/cli.md), voxel_iou, add_s_m,
     auc_add_s, add_m, pose_s (seconds of the estimate), pose (4x4 list) and fit (the estimate's
     ``warp_touch.pose.fit`` verdict as a dict); the pose metrics are None when the run has too
     few contacts for an estimate (the reason is in ``error``).
     """
+    from warp_touch.holder import holder_keep_mask
+
+    keep = holder_keep_mask(run.points, run.holder, run.meta, device)
+    points, normals = run.points[keep], run.normals[keep]
     row = {
         "object": obj.name,
-        "contacts": int(len(run.points)),
+        "contacts": int(len(points)),
+        "holder_dropped": int((~keep).sum()),
         "steps": int(run.meta.get("steps", len(run.wrist_poses) - 1)),
-        "iou": metrics.coverage_iou(run.points, obj.vertices, obj.faces, run.object_pose),
-        "voxel_iou": metrics.voxel_iou(run.points, obj.vertices, obj.faces, run.object_pose),
+        "iou": metrics.coverage_iou(points, obj.vertices, obj.faces, run.object_pose),
+        "voxel_iou": metrics.voxel_iou(points, obj.vertices, obj.faces, run.object_pose),
         "add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None, "fit": None, "error": None,
     }
     try:
-        est = estimate(run.points, run.normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
+        est = estimate(points, normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
                        free_space=run.free_space, seed=seed, device=device, contact_offset=run.contact_offset)
     except InputError as e:
         row["error"] = str(e)
@@ -160,13 +167,15 @@ def run(args) -> int:
         check_rrd_output(args.rrd, "--rrd", inputs=args.mesh or [])
     objects = objects_from_args(args)
     check_distinct(objects)
+    holder = holder_config(args.holder)
     rows = []
     recordings = []
     for explorer in explorers:
         for obj in objects:
             for trial in range(args.trials):
                 seed = args.seed + trial
-                runs = explore_budgets(obj, explorer, budgets, seed, device=args.device, progress=False, policy=args.policy)
+                runs = explore_budgets(obj, explorer, budgets, seed, device=args.device, progress=False, policy=args.policy,
+                                       holder=holder)
                 scored = []
                 for budget, run_data in zip(budgets, runs):
                     row = evaluate_run(run_data, obj, seed=seed, device=args.device)

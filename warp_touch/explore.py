@@ -145,6 +145,7 @@ def explore(
     progress: bool = True,
     policy=None,
     on_step: Callable[[int], None] | None = None,
+    holder=None,
 ) -> RunData:
     """Run ``steps`` actions on ``obj`` in one world and return its contacts.
 
@@ -158,10 +159,14 @@ def explore(
     (``free_space_points``): the hand's own kinematics, no knowledge of the object.
     ``policy``: the checkpoint of ``explorer="policy"`` (``train/train_explorer.py``).
     ``on_step``: called with the step number after each step (progress, ``scripts/soak_explore.py``).
+    ``holder``: a ``warp_touch.holder.HolderConfig`` to explore around the holding hand's scripted
+    grasp (``docs/holder.md``; its pose, bends, contacts and the per-contact on-holder mark go into
+    the run's holder entries and ``meta["holder"]``), or None (no holder).
     """
     if not 1 <= steps <= MAX_STEPS:
         raise InputError(f"--steps must be between 1 and {MAX_STEPS:,}, got {steps}")
-    return explore_budgets(obj, explorer, [steps], seed, object_pose, device, hand, config, progress, policy, on_step)[0]
+    return explore_budgets(obj, explorer, [steps], seed, object_pose, device, hand, config, progress, policy, on_step,
+                           holder)[0]
 
 
 def explore_budgets(
@@ -176,6 +181,7 @@ def explore_budgets(
     progress: bool = True,
     policy=None,
     on_step: Callable[[int], None] | None = None,
+    holder=None,
 ) -> list[RunData]:
     """One run of ``max(budgets)`` actions (``explore``), returned as it stood after each budget:
     the run of ``budgets[i]`` steps holds the contacts, wrist poses and free space recorded up to
@@ -190,11 +196,12 @@ def explore_budgets(
         object_pose = check_object_pose(object_pose)
     config = config or TouchConfig()
     config = dataclasses.replace(config, max_steps=max(config.max_steps, steps))
-    env = TouchEnv([obj], 1, config=config, seed=seed, device=device, hand=hand)
+    env = TouchEnv([obj], 1, config=config, seed=seed, device=device, hand=hand, holder=holder)
     try:
         if object_pose is not None:
             env.set_object_poses(object_pose[None])
         env.reset()
+        held = holder_entries(env, obj)
         agent = make_explorer(explorer, env, seed=seed, policy=policy)
         wrists = np.empty((steps + 1, 7), dtype=np.float32)
         bends = np.empty((steps + 1, 5), dtype=np.float32)
@@ -229,6 +236,8 @@ def explore_budgets(
                 "dropped": dropped,
                 "config": dataclasses.asdict(config),
             }
+            if held is not None:
+                meta["holder"] = held["meta"]
             runs.append(RunData(
                 points=contacts["points"],
                 normals=contacts["normals"],
@@ -243,10 +252,45 @@ def explore_budgets(
                 contact_offset=config.contact_offset,
                 meta=meta,
                 finger_bends=bends[: step + 1].copy(),
+                holder={} if held is None else {**held["arrays"], "on_holder": contacts["on_holder"]},
             ))
         return runs
     finally:
         env.close()
+
+
+def holder_entries(env: TouchEnv, obj: ObjectMesh) -> dict | None:
+    """World 0's holder after its holding adjustment: {"arrays": the run file's holder pose, bends,
+    contacts and normals, "meta": its settings and outcome}; None without a holder. InputError
+    when the scripted grasp found no stable grasp (exploration starts only from one)."""
+    if env.holder is None:
+        return None
+    report = env.holder_report
+    hc = env.holder.config
+    if not report["stable"][0]:
+        raise InputError(f"the scripted holder found no stable grasp of {obj.name} in {hc.max_poses} object poses "
+                         f"({hc.rounds} rounds of {hc.candidates} candidates each); pass a random --object-pose, "
+                         "another --seed, or --holder none")
+    s = env.state
+    fired = s.holder_touch.numpy()[0] > 0
+    arrays = {
+        "holder_wrist_pose": s.holder_wrist.numpy()[0].astype(np.float32),
+        "holder_finger_bends": s.holder_bend.numpy()[0].astype(np.float32),
+        "holder_points": s.holder_contact_point.numpy()[0][fired].astype(np.float32),
+        "holder_normals": s.holder_contact_normal.numpy()[0][fired].astype(np.float32),
+    }
+    meta = {**dataclasses.asdict(hc), "mode": "scripted", "epsilon": float(report["epsilon"][0]),
+            "resets": int(report["resets"][0]), "rounds": int(report["rounds"][0])}
+    return {"arrays": arrays, "meta": meta}
+
+
+def holder_config(mode: str):
+    """The ``HolderConfig`` of ``--holder MODE``: None for "none", the defaults for "scripted"."""
+    from warp_touch.holder import HolderConfig
+
+    if mode not in ("none", "scripted"):
+        raise InputError(f"--holder {mode!r} is not known: use none or scripted")
+    return None if mode == "none" else HolderConfig()
 
 
 def warn_if_no_contact(run_data: RunData, obj: ObjectMesh) -> None:
@@ -309,7 +353,8 @@ def run(args) -> int:
     hand = None
     if args.hand_urdf:
         hand = HandModel.build("right", device=args.device, urdf_path=args.hand_urdf, thumb_rotator=TouchConfig.thumb_rotator)
-    run_data = explore(obj, args.explorer, args.steps, args.seed, pose, device=args.device, hand=hand, policy=args.policy)
+    run_data = explore(obj, args.explorer, args.steps, args.seed, pose, device=args.device, hand=hand, policy=args.policy,
+                       holder=holder_config(args.holder))
     warn_if_no_contact(run_data, obj)
     # the run and its cloud are one result: both are written, or neither
     atomic_write_all({out: run_writer(run_data), out.with_suffix(".ply"): ply_writer(run_data.points, run_data.normals)})
@@ -332,8 +377,9 @@ HAND_POSES_SHOWN = 4
 def plot_run(run_data: RunData, obj: ObjectMesh, path, hand: HandModel | None = None) -> None:
     """Picture of a run, three views: the object at its pose, contacts coloured by step, the
     wrist path and the hand's links (``hand_links``) at the last step and, faded, at
-    ``HAND_POSES_SHOWN - 1`` earlier steps (the palm only for run files without finger bends).
-    ``hand``: the explorer's hand (None: ``hand_for_run``)."""
+    ``HAND_POSES_SHOWN - 1`` earlier steps (the palm only for run files without finger bends),
+    and the holding hand's links at its grasp (steel blue) where the run has a holder, its
+    contacts on the holder marked with crosses. ``hand``: the explorer's hand (None: ``hand_for_run``)."""
     from warp_touch.hand_links import hand_for_run, link_meshes, link_poses, posed_link_vertices
     from warp_touch.metrics import sample_surface
     from warp_touch.plotting import VIEWS, figure_3d, mesh_3d, save_figure, scatter_3d, set_equal_3d
@@ -351,6 +397,16 @@ def plot_run(run_data: RunData, obj: ObjectMesh, path, hand: HandModel | None = 
         meshes = {"base": meshes["base"]}
         poses = {"base": run_data.wrist_poses[shown].astype(np.float64)}
     posed = [posed_link_vertices(meshes, poses, k) for k in range(len(shown))]
+    holder_links = {}
+    if "holder_wrist_pose" in run_data.holder:
+        from warp_touch.holder import HolderConfig
+
+        rotator = run_data.meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
+        holder_hand = HandModel.build("left", device=hand.device, thumb_rotator=rotator)
+        holder_meshes = link_meshes(holder_hand)
+        holder_poses = link_poses(holder_hand, run_data.holder["holder_wrist_pose"][None], run_data.holder["holder_finger_bends"][None])
+        holder_links = {name: (v, holder_meshes[name].faces) for name, v in posed_link_vertices(holder_meshes, holder_poses, 0).items()}
+    on_holder = run_data.holder.get("on_holder", np.zeros(len(run_data.points), np.int8)) > 0
     title = f"{obj.name}: {len(run_data.points)} contacts, {len(wrist) - 1} steps, hand at steps {', '.join(map(str, shown))}"
     fig, axes = figure_3d(len(VIEWS), title=title)
     for ax, view in zip(axes, VIEWS):
@@ -360,9 +416,12 @@ def plot_run(run_data: RunData, obj: ObjectMesh, path, hand: HandModel | None = 
             for name, link_verts in links.items():
                 mesh_3d(ax, link_verts, meshes[name].faces, facecolor="burlywood", alpha=0.35 if last else 0.07,
                         edgecolor="0.45" if last else "none", linewidth=0.15)
+        for link_verts, faces in holder_links.values():
+            mesh_3d(ax, link_verts, faces, facecolor="steelblue", alpha=0.3, edgecolor="0.35", linewidth=0.15)
         scatter_3d(ax, surface, size=0.5, color="0.6", alpha=0.4)
         if len(run_data.points):
-            ax.scatter(*run_data.points.T, c=run_data.step, cmap="viridis", s=6, depthshade=False)
+            ax.scatter(*run_data.points[~on_holder].T, c=run_data.step[~on_holder], cmap="viridis", s=6, depthshade=False)
+            ax.scatter(*run_data.points[on_holder].T, color="tab:red", marker="x", s=12, depthshade=False)
         ax.plot(*wrist.T, color="tab:red", linewidth=1.0)
-        set_equal_3d(ax, np.concatenate([surface, wrist, *posed[-1].values()]), view)
+        set_equal_3d(ax, np.concatenate([surface, wrist, *posed[-1].values(), *(v for v, _ in holder_links.values())]), view)
     save_figure(fig, path)

@@ -8,6 +8,9 @@ bends. Units metres; poses x y z qx qy qz qw (Warp's quaternion order).
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
+
 import numpy as np
 import trimesh
 import warp as wp
@@ -54,11 +57,18 @@ def _shape_mesh(shape) -> trimesh.Trimesh:
 
 def link_shapes(hand: HandModel) -> dict[str, list[tuple]]:
     """{link name: its collision shapes (``hand.collision_shapes``' tuples, link frame)} for the
-    ``LINK_NAMES`` links of ``hand``'s URDF that have collision geometry."""
+    ``LINK_NAMES`` links of ``hand``'s URDF that have collision geometry (read once per URDF
+    file and modification time; do not modify the result)."""
+    path = Path(hand.urdf_path)
+    return _urdf_link_shapes(str(path), path.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=8)
+def _urdf_link_shapes(path: str, _mtime_ns: int) -> dict[str, list[tuple]]:
     import newton
 
     builder = newton.ModelBuilder()
-    builder.add_urdf(str(hand.urdf_path), floating=False)
+    builder.add_urdf(path, floating=False)
     names = [link_label(name) for name in builder.body_label]
     return {names[body]: shapes for body, shapes in collision_shapes(builder).items() if names[body] in LINK_NAMES}
 

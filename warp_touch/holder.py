@@ -161,31 +161,33 @@ class Holder:
             for fut in [env._pool.submit(run, a, n) for a, n in self._shards]:
                 fut.result()
 
-    def candidate_touches(self) -> dict[str, np.ndarray]:
-        """The candidates' grasps after :meth:`_launch`: "wrist" (W * K, 7), "bend" (W * K, 5),
-        "touch" (W * K, 24) in {0, 1}, "points" and "normals" (W * K, 24, 3) (one contact per
+    def candidate_touches(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
+        """The grasps of the candidates of ``worlds`` (indices) after :meth:`_launch`, n = K *
+        len(worlds) rows (candidate k of worlds[i] in row i * K + k): "wrist" (n, 7), "bend"
+        (n, 5), "touch" (n, 24) in {0, 1}, "points" and "normals" (n, 24, 3) (one contact per
         firing touch state, zeros elsewhere; normals the object's outward normal estimated from
         the holder's kinematics)."""
-        s, cfg = self.state, self.candidate_config
-        wrist = s.wrist.numpy().astype(np.float64)
-        bend = s.finger_bend.numpy().astype(np.float64)
-        n_cand = len(wrist)
+        s, cfg, K = self.state, self.candidate_config, self.config.candidates
+        rows = (worlds[:, None] * K + np.arange(K)).ravel()
+        wrist = s.wrist.numpy()[rows].astype(np.float64)
+        bend = s.finger_bend.numpy()[rows].astype(np.float64)
+        n_cand = len(rows)
         touch = np.zeros((n_cand, NUM_HOLDER_TOUCH))
         points = np.zeros((n_cand, NUM_HOLDER_TOUCH, 3))
         normals = np.zeros((n_cand, NUM_HOLDER_TOUCH, 3))
-        count = s.contacts.count.numpy()
-        finger, region = s.contacts.finger.numpy(), s.contacts.region.numpy()
-        cp, cn = s.contacts.point.numpy(), s.contacts.normal.numpy()
-        for c in range(n_cand):
-            slot = finger[c, :count[c]] * touch_kernels.NUM_REGIONS + region[c, :count[c]]
-            touch[c, slot] = 1.0
-            points[c, slot], normals[c, slot] = cp[c, :count[c]], cn[c, :count[c]]
+        count = s.contacts.count.numpy()[rows]
+        used = np.arange(s.contacts.point.shape[1])[None, :] < count[:, None]  # (n, C) filled slots
+        row, col = np.nonzero(used)
+        slot = s.contacts.finger.numpy()[rows][row, col] * touch_kernels.NUM_REGIONS + s.contacts.region.numpy()[rows][row, col]
+        touch[row, slot] = 1.0
+        points[row, slot] = s.contacts.point.numpy()[rows][row, col]
+        normals[row, slot] = s.contacts.normal.numpy()[rows][row, col]
         # palm FSRs: the nearest palm proxy of each area within the contact band
         pos, nrm = self.hand.proxy_points_world(wrist[:, :3], wrist[:, 3:], bend)
         pos, nrm = pos[:, self._palm].astype(np.float64), nrm[:, self._palm].astype(np.float64)
-        X_obj = s.object_pose.numpy().astype(np.float64)
+        X_obj = s.object_pose.numpy()[rows].astype(np.float64)
         local = _to_local(X_obj, pos)
-        obj = np.repeat(self.model.object_index.numpy(), len(self._palm))
+        obj = np.repeat(self.model.object_index.numpy()[rows], len(self._palm))
         dist = self.env.model.sdf.query_distance(obj, local.reshape(-1, 3)).reshape(n_cand, -1)
         band = cfg.contact_tol + cfg.converge_tol
         for k in range(NUM_PALM_FSRS):
@@ -207,9 +209,8 @@ class Holder:
         open_s = np.broadcast_to(env.model.hand.finger_s_min.numpy(), bends.shape)
         ex_closed, _ = env.model.hand.proxy_points_world(ex_wrist[:, :3], ex_wrist[:, 3:], bends)
         ex_open, _ = env.model.hand.proxy_points_world(ex_wrist[:, :3], ex_wrist[:, 3:], open_s)
-        rows = (worlds[:, None] * K + np.arange(K)).ravel()
-        wr = cand["wrist"][rows]
-        hp, _ = self.hand.proxy_points_world(wr[:, :3], wr[:, 3:], cand["bend"][rows])
+        wr = cand["wrist"]
+        hp, _ = self.hand.proxy_points_world(wr[:, :3], wr[:, 3:], cand["bend"])
         hp = hp.reshape(len(worlds), K, -1, 3)
         clear = np.zeros((len(worlds), K), dtype=bool)
         for i in range(len(worlds)):
@@ -240,7 +241,7 @@ class Holder:
                 todo = worlds[pending]
                 self._launch(todo)
                 out["rounds"][pending] += 1
-                cand = self.candidate_touches()
+                cand = self.candidate_touches(todo)
                 eps = self._epsilon(cand, todo)
                 eps[~self._clear_of_explorer(cand, todo)] = -1.0
                 pick = np.argmax(eps, axis=1)
@@ -248,7 +249,7 @@ class Holder:
                     j = np.flatnonzero(worlds == w)[0]
                     e = eps[i, pick[i]]
                     if e > 0.0:
-                        row = w * K + pick[i]
+                        row = i * K + pick[i]
                         best[int(w)] = {key: v[row] for key, v in cand.items()}
                         out["stable"][j], out["epsilon"][j] = True, e
                         pending[j] = False
@@ -293,7 +294,7 @@ class Holder:
         radius = env.model.object_radius.numpy().astype(np.float64)
         for i, w in enumerate(worlds):
             for k in range(K):
-                c = w * K + k
+                c = i * K + k
                 fired = cand["touch"][c] > 0
                 pts += [ep[w, :count[w]], cand["points"][c, fired]]
                 nrm += [en[w, :count[w]], cand["normals"][c, fired]]
@@ -351,3 +352,47 @@ def _to_local(X: np.ndarray, points: np.ndarray) -> np.ndarray:
 
     R = Rotation.from_quat(X[:, 3:7]).as_matrix()
     return np.einsum("nji,nmj->nmi", R, points - X[:, None, :3])
+
+
+DROP_TOLERANCE = 0.003
+"""Contacts within this distance of the holder's link surfaces are taken as sensed on the holder
+[m]: a contact is the firing proxy's position, which lies within the contact band (1.6 mm) of the
+surface it sensed; the rest is margin for the holder's recorded pose."""
+
+
+def hand_distance(hand: HandModel, wrist, bends, points) -> np.ndarray:
+    """(N,) float64 signed distance [m] of world ``points`` (N, 3) to ``hand``'s link collision
+    shapes (``hand.shape_sdf``) with its wrist at ``wrist`` (7,) x y z qx qy qz qw and finger
+    bends ``bends`` (5,) [rad]: what a robot knows of its own hand (description and joint angles)."""
+    from warp_touch.hand import shape_sdf
+    from warp_touch.hand_links import link_poses
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    poses = link_poses(hand, np.asarray(wrist, dtype=np.float64)[None], np.asarray(bends, dtype=np.float64)[None])
+    d = np.full(len(points), np.inf)
+    for name, shapes in link_shapes(hand).items():
+        m = transform_to_matrix(poses[name][0])
+        local = (points - m[:3, 3]) @ m[:3, :3]
+        for shape in shapes:
+            d = np.minimum(d, shape_sdf(shape, local))
+    return d
+
+
+def holder_contact_mask(hand: HandModel, wrist, bends, points, tol: float = DROP_TOLERANCE) -> np.ndarray:
+    """(N,) bool: the contacts ``points`` (N, 3) that lie within ``tol`` of the holder's links at
+    its recorded wrist pose (7,) and bends (5,) (``hand_distance``), to be dropped before a pose
+    estimate; never reads a ground-truth mark."""
+    return hand_distance(hand, wrist, bends, points) <= tol
+
+
+def holder_keep_mask(points, holder: dict, meta: dict, device=None) -> np.ndarray:
+    """(N,) bool: the contacts ``points`` (N, 3) to keep for a pose estimate, dropping those on
+    the holder (``holder_contact_mask``) where the run's ``holder`` entries (``io.HOLDER_RUN_KEYS``)
+    record its wrist pose and bends; all kept otherwise. The holder is the built-in left hand with
+    the thumb rotator ``meta["holder"]`` records (the ``HolderConfig`` default when absent)."""
+    keep = np.ones(len(points), dtype=bool)
+    if "holder_wrist_pose" not in holder or not len(points):
+        return keep
+    rotator = meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
+    hand = HandModel.build("left", device=device, thumb_rotator=rotator)
+    return ~holder_contact_mask(hand, holder["holder_wrist_pose"], holder["holder_finger_bends"], points)

@@ -13,7 +13,10 @@ The ``.npz`` exploration run (every key, dtype, shape and unit: docs/formats.md)
   0 when absent; an extension written by ``warp-touch explore``), ``finger_bends`` (S, 5)
   float32 (the explorer's finger bends s [rad] per step, beside ``wrist_poses``: the fingers'
   stops after each step's closing, open at step 0; ``HandModel.finger_joints`` turns them into
-  joint angles; a replay needs them to pose the fingers)
+  joint angles; a replay needs them to pose the fingers); the holding hand's
+  ``HOLDER_RUN_KEYS``: ``holder_wrist_pose`` (7,) float32 and ``holder_finger_bends`` (5,)
+  float32 (its grasp), ``holder_points`` / ``holder_normals`` (H, 3) float32 (its own contacts),
+  ``on_holder`` (N,) int8 (1: the contact was sensed on the holder; ground truth)
 - ``meta`` str, JSON (version, seed, explorer, object, config)
 
 Every write goes to a temporary file in the target's folder and is renamed over the target only
@@ -41,6 +44,8 @@ UNIT_TOLERANCE = 1e-3
 """Largest accepted | ||n|| - 1 | of a stored normal."""
 
 REQUIRED_RUN_KEYS = ("points", "normals", "step", "finger", "region", "wrist_poses")
+HOLDER_RUN_KEYS = ("holder_wrist_pose", "holder_finger_bends", "holder_points", "holder_normals", "on_holder")
+"""Optional keys of a run explored with a holding hand (``docs/formats.md``)."""
 
 
 @dataclass
@@ -63,6 +68,8 @@ class RunData:
         meta: JSON-serialisable dict.
         finger_bends: (S, 5) float32 finger bends s [rad] per step (rows of ``wrist_poses``),
             thumb .. little, or None (files written before it was recorded).
+        holder: the holding hand's entries {``HOLDER_RUN_KEYS`` name: array} (see
+            :func:`check_holder`), empty for a run without a holder.
     """
 
     points: np.ndarray
@@ -78,6 +85,7 @@ class RunData:
     contact_offset: float = 0.0
     meta: dict = field(default_factory=dict)
     finger_bends: np.ndarray | None = None
+    holder: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -93,6 +101,7 @@ class Cloud:
     free_space: np.ndarray | None = None
     contact_offset: float = 0.0
     meta: dict = field(default_factory=dict)
+    holder: dict = field(default_factory=dict)
 
 
 def _target(path) -> Path:
@@ -263,6 +272,39 @@ def check_contact_offset(value, name: str = "'contact_offset'") -> float:
     return float(a)
 
 
+def check_holder(entries: dict, n: int) -> dict:
+    """The holder entries of a run with ``n`` contacts, validated and converted: the present
+    ones of ``HOLDER_RUN_KEYS`` ({} for none). ``holder_wrist_pose`` (7,) float32 x y z qx qy qz
+    qw (unit quaternion) and ``holder_finger_bends`` (5,) float32 [rad] come together;
+    ``holder_points`` and ``holder_normals`` (H, 3) float32 (unit normals) together and only with
+    the pose; ``on_holder`` (n,) int8 in {0, 1}. InputError (one line) naming the key otherwise."""
+    out = {k: entries[k] for k in HOLDER_RUN_KEYS if entries.get(k) is not None}
+    if not out:
+        return {}
+    if ("holder_wrist_pose" in out) != ("holder_finger_bends" in out):
+        raise InputError("a run file's 'holder_wrist_pose' and 'holder_finger_bends' come together; store both or neither")
+    if ("holder_points" in out) != ("holder_normals" in out):
+        raise InputError("a run file's 'holder_points' and 'holder_normals' come together; store both or neither")
+    if "holder_points" in out and "holder_wrist_pose" not in out:
+        raise InputError("'holder_points' need the holder's 'holder_wrist_pose' and 'holder_finger_bends'; store them too")
+    if "holder_wrist_pose" in out:
+        pose = as_array("holder_wrist_pose", out["holder_wrist_pose"], np.float32, (7,))
+        if abs(np.linalg.norm(pose[3:].astype(np.float64)) - 1.0) > UNIT_TOLERANCE:
+            raise InputError("'holder_wrist_pose' quaternion (qx qy qz qw) is not unit; normalise it")
+        out["holder_wrist_pose"] = pose
+        out["holder_finger_bends"] = as_array("holder_finger_bends", out["holder_finger_bends"], np.float32, (5,))
+    if "holder_points" in out:
+        out["holder_points"] = as_array("holder_points", out["holder_points"], np.float32, (None, 3))
+        out["holder_normals"] = as_array("holder_normals", out["holder_normals"], np.float32, (len(out["holder_points"]), 3))
+        _check_unit("holder_normals", out["holder_normals"])
+    if "on_holder" in out:
+        mark = as_array("on_holder", out["on_holder"], np.int8, (n,))
+        if not np.isin(mark, (0, 1)).all():
+            raise InputError("'on_holder' must hold 0 or 1 per contact (1: sensed on the holder)")
+        out["on_holder"] = mark
+    return out
+
+
 def _validated(run: RunData) -> RunData:
     points = as_array("points", run.points, np.float32, (None, 3))
     n = len(points)
@@ -284,9 +326,11 @@ def _validated(run: RunData) -> RunData:
     if not isinstance(run.meta, dict):
         raise InputError(f"'meta' must be a dict (stored as JSON), not {type(run.meta).__name__}")
     bends = None if run.finger_bends is None else as_array("finger_bends", run.finger_bends, np.float32, (len(wrist), 5))
+    if not isinstance(run.holder, dict):
+        raise InputError(f"the run's holder entries must be a dict of {', '.join(HOLDER_RUN_KEYS)}, not {type(run.holder).__name__}")
     return RunData(points, normals, step, finger, region, wrist, origin, pose,
                    None if run.mesh is None else str(run.mesh), free, check_contact_offset(run.contact_offset), dict(run.meta),
-                   finger_bends=bends)
+                   finger_bends=bends, holder=check_holder(run.holder, n))
 
 
 def write_run(path, run: RunData) -> Path:
@@ -306,6 +350,7 @@ def run_writer(run: RunData) -> Callable[[Path], None]:
     for k in ("viewpoint_origin", "object_pose", "free_space", "finger_bends"):
         if getattr(run, k) is not None:
             arrays[k] = getattr(run, k)
+    arrays.update(run.holder)
     if run.mesh is not None:
         arrays["mesh"] = np.array(run.mesh)
     if run.contact_offset:
@@ -377,7 +422,7 @@ def read_run(path) -> RunData:
                   viewpoint_origin=data.get("viewpoint_origin"), object_pose=data.get("object_pose"),
                   mesh=_string(data, "mesh"), free_space=data.get("free_space"),
                   contact_offset=data.get("contact_offset", 0.0), meta=_meta(data, path),
-                  finger_bends=data.get("finger_bends"))
+                  finger_bends=data.get("finger_bends"), holder={k: data.get(k) for k in HOLDER_RUN_KEYS})
     return _validated(run)
 
 
@@ -554,7 +599,8 @@ def read_cloud(path) -> Cloud:
         cloud = Cloud(points, normals,
                       None if origin is None else as_array("viewpoint_origin", origin, np.float32, (3,)), pose,
                       _string(data, "mesh"), None if free is None else as_array("free_space", free, np.float32, (None, 3)),
-                      check_contact_offset(data.get("contact_offset", 0.0)), _meta(data, path))
+                      check_contact_offset(data.get("contact_offset", 0.0)), _meta(data, path),
+                      check_holder({k: data.get(k) for k in HOLDER_RUN_KEYS}, len(points)))
     else:
         raise InputError(f"{path} has suffix '{path.suffix}'; pass a run file (.npz) or a point cloud with normals (.ply)")
     if len(cloud.points) == 0:

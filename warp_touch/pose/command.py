@@ -3,7 +3,8 @@
 Reads a run file (``.npz``, docs/formats.md) or a ``.ply`` with normals, estimates the
 object's pose with ``warp_touch.pose.estimate`` (using the file's viewpoint origin, free space
 and contact offset when it has them; ``--contact-offset`` overrides the offset) and reports it. With ``--json`` it prints exactly one JSON object
-``{"pose": [[4x4]], "score", "time_s", "add_s_m", "auc_add_s", "add_m", "fit"}``; the metrics are null
+``{"pose": [[4x4]], "score", "time_s", "add_s_m", "auc_add_s", "add_m", "fit", "holder_dropped"}`` (contacts
+on the holding hand, dropped first where the run records its pose); the metrics are null
 unless the file holds the true ``object_pose``; ``fit`` is the verdict of ``warp_touch.pose.fit``
 (accepted, inlier_fraction, median_residual_m, reason). An estimate that fits too few contacts
 is refused (exit 2, nothing written) unless ``--accept-poor-fit`` is given. ``--out`` writes that object, plus the ranked
@@ -12,6 +13,7 @@ hypotheses, atomically; ``--plot`` draws the cloud with the model at the estimat
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import warnings
 
@@ -74,6 +76,14 @@ def run_estimate_pose(args) -> int:
     if args.contact_offset is not None:
         check_contact_offset(args.contact_offset, "--contact-offset")
     cloud = read_cloud(args.run)
+    keep = np.ones(len(cloud.points), dtype=bool)
+    if cloud.holder:  # drop the contacts on the holding hand, from its recorded pose and joint angles
+        from warp_touch.holder import holder_keep_mask
+
+        keep = holder_keep_mask(cloud.points, cloud.holder, cloud.meta, device)
+    if not keep.any():
+        raise InputError(f"every contact of {args.run} lies on the holding hand at its recorded pose; nothing is left to estimate from")
+    cloud = dataclasses.replace(cloud, points=cloud.points[keep], normals=cloud.normals[keep])
     mesh = load_mesh(args.mesh, args.scale)
     offset = cloud.contact_offset if args.contact_offset is None else args.contact_offset
     result = estimate(
@@ -86,6 +96,7 @@ def run_estimate_pose(args) -> int:
             raise InputError(f"{result.fit.reason}; or pass --accept-poor-fit to report the pose anyway")
         warnings.warn(f"{result.fit.reason}; reported anyway (--accept-poor-fit)", stacklevel=1)
     record = pose_record(result.pose, result.score, result.time_s, result.fit, cloud.object_pose, mesh.vertices, mesh.faces)
+    record["holder_dropped"] = int((~keep).sum())
     if args.out:
         write_pose_json(args.out, record, result.ranked)
     if args.plot:
@@ -94,6 +105,8 @@ def run_estimate_pose(args) -> int:
         print(json.dumps(record))
     else:
         print(f"pose (object-to-world):\n{np.array2string(result.pose, precision=5, suppress_small=True)}")
+        if cloud.holder:
+            print(f"dropped {record['holder_dropped']} contacts on the holding hand (its recorded pose and joint angles)")
         print(f"score {result.score:.4f}  time {result.time_s:.3f} s  surface {result.surface}  "
               f"fit {100 * result.fit.inlier_fraction:.0f} % of contacts on the model")
         if record["add_s_m"] is not None:
