@@ -104,7 +104,9 @@ class TouchParams:
 
 
 HOLDER_EXACT = wp.constant(0.01)
-"""Distances to the holder are exact within this of a holder link's bounding sphere [m]."""
+"""Distances to the holder are exact where they are below this [m] (bounding spheres beyond)."""
+HOLDER_NEAR = wp.constant(0.03)
+"""Beyond this distance of a holder link's bounding sphere, the sphere stands in for its boxes [m]."""
 
 
 @wp.struct
@@ -118,6 +120,8 @@ class HolderGeometry:
 
     link_box_start: wp.array(dtype=wp.int32)  # (L + 1,) L = 11 links: palm, then link 1, link 2 per finger
     box_half: wp.array(dtype=wp.vec3)  # (B,) half extents [m]
+    box_radius: wp.array(dtype=float)  # (B,) bounding-sphere radius (|half extents|) [m]
+    box_center: wp.array2d(dtype=wp.vec3)  # (W, B) box centre, object frame [m]
     link_radius: wp.array(dtype=float)  # (L,) bounding-sphere radius of the link's boxes [m]
     link_center: wp.array2d(dtype=wp.vec3)  # (W, L) bounding-sphere centre, object frame [m]
     box_inv: wp.array2d(dtype=wp.transform)  # (W, B) object frame to box frame
@@ -128,21 +132,32 @@ class HolderGeometry:
 def holder_distance(holder: HolderGeometry, hw: int, p: wp.vec3) -> float:
     """Distance [m] from ``p`` (object frame) to the holder's links in world ``hw`` (``_BIG`` for
     ``hw < 0``: no holder). Exact (the least box signed distance) wherever it is below
-    ``HOLDER_EXACT``; beyond, a lower bound (a link's bounding sphere stands in for its boxes)."""
+    ``HOLDER_EXACT``; beyond, a lower bound: a link's bounding sphere stands in for its boxes
+    more than ``HOLDER_NEAR`` away, a box's bounding sphere for the box more than
+    ``HOLDER_EXACT`` away, and a link or box whose sphere is no nearer than the least distance
+    so far is passed over."""
     d = float(_BIG)
     if hw < 0:
         return d
     for k in range(holder.link_radius.shape[0]):
         ds = wp.length(p - holder.link_center[hw, k]) - holder.link_radius[k]
-        if ds > HOLDER_EXACT:
-            d = wp.min(d, ds)
-        else:
-            for b in range(holder.link_box_start[k], holder.link_box_start[k + 1]):
-                q = wp.transform_point(holder.box_inv[hw, b], p)
-                h = holder.box_half[b]
-                e = wp.vec3(wp.abs(q[0]) - h[0], wp.abs(q[1]) - h[1], wp.abs(q[2]) - h[2])
-                outside = wp.length(wp.vec3(wp.max(e[0], 0.0), wp.max(e[1], 0.0), wp.max(e[2], 0.0)))
-                d = wp.min(d, outside + wp.min(wp.max(e[0], wp.max(e[1], e[2])), 0.0))
+        if ds >= d:
+            continue
+        if ds > HOLDER_NEAR:
+            d = ds
+            continue
+        for b in range(holder.link_box_start[k], holder.link_box_start[k + 1]):
+            db = wp.length(p - holder.box_center[hw, b]) - holder.box_radius[b]
+            if db >= d:
+                continue
+            if db > HOLDER_EXACT:
+                d = db
+                continue
+            q = wp.transform_point(holder.box_inv[hw, b], p)
+            h = holder.box_half[b]
+            e = wp.vec3(wp.abs(q[0]) - h[0], wp.abs(q[1]) - h[1], wp.abs(q[2]) - h[2])
+            outside = wp.length(wp.vec3(wp.max(e[0], 0.0), wp.max(e[1], 0.0), wp.max(e[2], 0.0)))
+            d = wp.min(d, outside + wp.min(wp.max(e[0], wp.max(e[1], e[2])), 0.0))
     return d
 
 
@@ -817,6 +832,8 @@ def holder_geometry(num_worlds: int, link_boxes=(), device=None) -> HolderGeomet
     g = HolderGeometry()
     g.link_box_start = wp.array(np.concatenate([[0], np.cumsum([len(h) for h in halves])]).astype(np.int32), dtype=wp.int32, device=device)
     g.box_half = wp.array(np.concatenate(halves) if halves else np.zeros((0, 3)), dtype=wp.vec3, device=device)
+    g.box_radius = wp.array(np.linalg.norm(g.box_half.numpy(), axis=1), dtype=float, device=device)
+    g.box_center = wp.zeros((num_worlds, g.box_half.shape[0]), dtype=wp.vec3, device=device)
     g.link_radius = wp.array(np.array([r for _h, r in link_boxes], dtype=np.float32), dtype=float, device=device)
     g.link_center = wp.zeros((num_worlds, len(halves)), dtype=wp.vec3, device=device)
     g.box_inv = wp.zeros((num_worlds, g.box_half.shape[0]), dtype=wp.transform, device=device)

@@ -22,12 +22,15 @@ from warp_touch.shapes import random_shape
 
 
 def steps_per_second(env: TouchEnv, steps: int, seed: int) -> float:
+    """World steps per second of ``steps`` random actions; with a holder only the worlds that
+    hold act (the others skip), so only theirs count."""
     rng = np.random.default_rng(seed)
     actions = rng.integers(0, 12, (steps, env.num_worlds))
+    acting = env.num_worlds if env.holder is None else int(env.model.holder_geometry.active.numpy().sum())
     t = time.perf_counter()
     for a in actions:
         env.step(a, auto_reset=False)
-    return steps * env.num_worlds / (time.perf_counter() - t)
+    return steps * acting / (time.perf_counter() - t)
 
 
 def main() -> None:

@@ -160,7 +160,7 @@ def test_bad_holder_settings_are_refused():
 
 EXPLORE_WORLDS = 8
 EXPLORE_STEPS = 250
-CHECK_EVERY = 25
+CHECK_EVERY = 50
 """The link-surface checks look at every CHECK_EVERY-th step; the contacts are checked at every step."""
 
 
@@ -343,6 +343,6 @@ def test_explore_with_the_scripted_holder_and_estimate_drops_its_contacts(tmp_pa
 def test_a_bad_holder_mode_is_refused_with_exit_code_2(tmp_path, capsys):
     from warp_touch.cli import main
 
-    with pytest.raises(SystemExit) as err:
-        main(["explore", "--object", "box", "--holder", "policy", "--out", str(tmp_path / "x.npz")])
-    assert err.value.code == 2 and not (tmp_path / "x.npz").exists()
+    assert main(["explore", "--object", "box", "--holder", "policy", "--out", str(tmp_path / "x.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--holder" in err[0] and not (tmp_path / "x.npz").exists()

@@ -366,7 +366,8 @@ class TouchEnv:
 
         ``actions``: (W,) integers in [0, 12) (a wp.array, NumPy array or torch tensor).
         With ``auto_reset`` the worlds that were done after the previous step start a new
-        episode in this call instead of acting (their action is ignored).
+        episode in this call instead of acting (their action is ignored); with a holder that
+        episode starts with its holding adjustment, and a world without a stable grasp never acts.
         """
         actions = self._as_actions(actions)
         if self.holder is not None:

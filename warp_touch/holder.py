@@ -279,8 +279,11 @@ class Holder:
             center[held] = np.stack([link[:, k, :3, :3] @ b["center"] + link[:, k, :3, 3] for k, b in enumerate(self._boxes)], 1)
             box = np.concatenate([link[:, k, None] @ b["X"] for k, b in enumerate(self._boxes)], axis=1)
             box_inv[held] = matrix_to_transform(np.linalg.inv(box))
+            box_center = g.box_center.numpy()
+            box_center[held] = box[..., :3, 3]
             g.link_center.assign(center)
             g.box_inv.assign(box_inv)
+            g.box_center.assign(box_center)
             active[held] = 1
         g.active.assign(active)
 
