@@ -55,9 +55,10 @@ def _hand_sdf(hand, wrist, bend, points):
     return hand_distance(hand, wrist, bend, points)
 
 
-def _object_world(env, w):
+def _object_world(env, w, pose=None):
+    """World ``w``'s object mesh at ``pose`` (4, 4) (default: its current pose)."""
     obj = env.model.objects[int(env.model.object_index.numpy()[w])].to_trimesh()
-    return obj.apply_transform(env.object_pose_matrix(w))
+    return obj.apply_transform(env.object_pose_matrix(w) if pose is None else pose)
 
 
 def test_the_expert_finds_stable_grasps(held):
@@ -204,7 +205,7 @@ def test_no_explorer_link_enters_the_holder_and_no_proxy_the_object(explored):
             pts = _posed_link_points(hand, log["wrist"][t, w], log["bend"][t, w], count=800, seed=t * EXPLORE_WORLDS + w)
             if log["active"][t, w]:
                 worst_holder = min(worst_holder, _hand_sdf(holder, log["holder_wrist"][t, w], log["holder_bend"][t, w], pts).min())
-            obj = _object_world_at(env, w, transform_to_matrix(log["pose"][t, w]))
+            obj = _object_world(env, w, transform_to_matrix(log["pose"][t, w]))
             worst_object = max(worst_object, trimesh.proximity.signed_distance(obj, proxies[w].astype(np.float64)).max())
     assert worst_holder > -1e-3, f"an explorer link is {-1e3 * worst_holder:.2f} mm inside the holder"
     assert worst_object < 1e-3, f"an explorer proxy is {1e3 * worst_object:.2f} mm inside the object"
@@ -255,10 +256,6 @@ def test_seeded_exploration_with_the_holder_is_identical():
     for a, b in zip(*runs):
         np.testing.assert_array_equal(a, b)
 
-
-def _object_world_at(env, w, pose):
-    obj = env.model.objects[int(env.model.object_index.numpy()[w])].to_trimesh()
-    return obj if pose is None else obj.apply_transform(pose)
 
 
 def _holder_run(**holder):
