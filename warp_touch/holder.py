@@ -67,7 +67,7 @@ class HolderConfig:
     together, so no link of one hand can enter a link of the other."""
     max_object_radius: float = 0.2
     """Objects whose bounding radius about the centroid exceeds this are too large for the two
-    hands (the hands' open spans together) [m]."""
+    hands [m]: a set limit of about the two open hands' spans, not derived from their kinematics."""
 
 
 def check_holder_config(config: HolderConfig) -> HolderConfig:
