@@ -1,0 +1,401 @@
+"""The holding hand: the project's left Ability Hand holding the object from the side opposite the
+explorer, and the scripted grasp expert that finds its grasp (the paper's "Holding Adjustment").
+
+Set-up (``docs/holder.md``): both hands start on opposite sides of a randomly posed object, palms
+towards it. The explorer approaches along its palm normal and stops at its first contact
+(``touch_step_kernel``'s reset), then holds still as support. The holder's expert is privileged
+(it knows the mesh and its pose): it draws ``HolderConfig.candidates`` wrist poses per world on
+the far side, each approaching along its palm normal until the hand meets the object and closing
+its fingers, all of them as extra worlds of one batched launch of the same ``touch_step_kernel``
+with the holder's ``HandData`` (the same approach, finger closing and contact recording as the
+explorer's; one implementation). A candidate is kept only where the two hands stay clear of each
+other; among those, the one with the largest Ferrari-Canny epsilon of both hands' contacts
+(``warp_touch.grasp.grasp_epsilon``) wins, and the grasp is stable when that epsilon is > 0
+(force closure). After ``rounds`` rounds without a stable candidate the world resets (a new
+object pose and explorer start) and the holder tries again, at most ``max_poses`` times.
+
+The holder's touch states are 24 per world (its 20 finger FSR regions, finger-major as the
+explorer's, then its 4 palm FSRs): a palm FSR fires where a palm proxy in its area lies within
+the contact band of the object (``contact_tol + converge_tol``), recorded at its nearest proxy.
+Units metres, radians; poses x y z qx qy qz qw (Warp's quaternion order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import warp as wp
+from scipy.spatial import cKDTree
+
+from warp_touch import grasp
+from warp_touch.errors import InputError
+from warp_touch.hand import HandModel
+from warp_touch.hand_links import LINK_NAMES, link_shapes
+from warp_touch.kernels import hand as hand_kernels
+from warp_touch.kernels import touch as touch_kernels
+from warp_touch.transforms import matrix_to_transform, transform_to_matrix
+
+NUM_PALM_FSRS = 4
+NUM_HOLDER_TOUCH = touch_kernels.NUM_FINGERS * touch_kernels.NUM_REGIONS + NUM_PALM_FSRS
+"""Touch states of the holder: 20 finger FSR regions and 4 palm FSRs (T in B^24)."""
+
+
+@dataclass
+class HolderConfig:
+    """Settings of the holding hand and its scripted grasp expert (units: metres, degrees)."""
+
+    candidates: int = 16
+    """Candidate holder wrist poses per world and round, each an extra world of one launch."""
+    rounds: int = 3
+    """Rounds of candidates per object pose before the world resets with a new object pose."""
+    max_poses: int = 8
+    """Object poses (resets) tried per world before its grasp attempt counts as failed."""
+    cone_deg: float = 45.0
+    """Holder start directions lie within this angle of the side opposite ``explorer_side``."""
+    thumb_rotator: float | None = 0.0
+    """Holder thumb rotator angle [rad]: 0 (the default) keeps the thumb alongside the palm, as the
+    explorer's, so the palm and all five fingers close on the face the palm meets (the opposed
+    thumb, None, stands in front of the palm and stops the approach early; ``docs/holder.md``
+    compares the two); None: its lower limit, the thumb opposing the fingers."""
+    friction: float = grasp.DEFAULT_FRICTION
+    """Coulomb friction coefficient of the grasp's contacts (the epsilon's friction cones)."""
+    hand_clearance: float = 0.02
+    """A candidate is kept only where every proxy of one hand lies at least this far from every
+    proxy of the other (open and closed fingers) [m]: more than the two proxy sets' covering
+    radii (palm proxies 12 mm apart, so no surface point is more than about 8.5 mm from a proxy)
+    together, so no link of one hand can enter a link of the other."""
+    max_object_radius: float = 0.2
+    """Objects whose bounding radius about the centroid exceeds this are too large for the two
+    hands [m]: a set limit of about the two open hands' spans, not derived from their kinematics."""
+
+
+def check_holder_config(config: HolderConfig) -> HolderConfig:
+    """``config`` when its settings are usable, else ``InputError`` naming the setting."""
+    for name in ("candidates", "rounds", "max_poses"):
+        value = getattr(config, name)
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
+            raise InputError(f"holder {name} must be an integer of at least 1, got {value!r}")
+    if not 0.0 < config.cone_deg <= 90.0:
+        raise InputError(f"holder cone_deg must lie in (0, 90] degrees, got {config.cone_deg!r}")
+    if not config.friction >= 0.0:
+        raise InputError(f"holder friction must be >= 0, got {config.friction!r}")
+    if not config.hand_clearance >= 0.0 or not config.max_object_radius > 0.0:
+        raise InputError("holder hand_clearance must be >= 0 and max_object_radius > 0 (metres)")
+    return config
+
+
+class Holder:
+    """The holding hand of a ``warp_touch.env.TouchEnv``: its hand model, its ``HandData`` and the
+    scripted grasp expert's candidate worlds (W * K of them, world-major: candidate k of world w
+    is ``w * K + k``), sharing the env's object signed-distance data.
+
+    Built by ``TouchEnv(..., holder=HolderConfig())``; :meth:`grasp` runs the holding adjustment.
+    """
+
+    def __init__(self, env, config: HolderConfig, seed: int):
+        from warp_touch.env import TouchModel, make_state
+
+        self.config = check_holder_config(config)
+        self.env = env
+        m, cfg, dev = env.model, env.config, env.device
+        radius = m.object_radius.numpy()
+        if radius.max() > config.max_object_radius:
+            big = int(np.argmax(radius))
+            name = m.objects[int(m.object_index.numpy()[big])].name
+            raise InputError(f"object {name} (radius {radius[big]:.3f} m) is too large for the two hands: "
+                             f"the holder grasps objects up to {config.max_object_radius} m radius (HolderConfig.max_object_radius)")
+        self.hand = HandModel.build("left", device=dev, thumb_rotator=config.thumb_rotator)
+        self.data = touch_kernels.hand_data(self.hand, dev)
+        self._boxes = link_boxes(self.hand)
+        self.geometry = touch_kernels.holder_geometry(
+            env.num_worlds, [(b["half"], b["radius"]) for b in self._boxes], device=dev)
+        W, K = env.num_worlds, config.candidates
+        side = -np.asarray(cfg.explorer_side, dtype=np.float64)
+        # every finger region fires at most once per touch: 20 contacts per candidate
+        self.candidate_config = replace(
+            cfg, explorer_side=tuple(side / np.linalg.norm(side)), start_cone_deg=float(config.cone_deg),
+            contact_capacity=touch_kernels.NUM_FINGERS * touch_kernels.NUM_REGIONS, voxel_capacity=16,
+        )
+        rep = np.repeat(np.arange(W), K)
+        self._rep = rep
+
+        def arr(a, dtype):
+            return wp.array(a, dtype=dtype, device=dev)
+
+        self.model = TouchModel(
+            hand=self.hand, hand_data=self.data, sdf=m.sdf,
+            params=touch_kernels.touch_params(self.candidate_config, seed + 1),
+            object_index=arr(m.object_index.numpy()[rep], wp.int32), object_centroid=m.object_centroid,
+            object_center=wp.zeros(W * K, dtype=wp.vec3, device=dev), object_radius=arr(radius[rep], float),
+            planes=wp.zeros((W * K, 6), dtype=wp.vec4, device=dev), voxel_origin=wp.zeros(W * K, dtype=wp.vec3, device=dev),
+            fixed_pose=wp.ones(W * K, dtype=wp.int32, device=dev), objects=m.objects, config=self.candidate_config,
+            holder_geometry=touch_kernels.holder_geometry(W * K, device=dev),
+        )
+        self.state = make_state(W * K, self.candidate_config, dev)
+        self._reset = wp.zeros(W * K, dtype=wp.int32, device=dev)
+        self._actions = wp.full(W * K, touch_kernels.ACTION_SKIP, dtype=wp.int32, device=dev)
+        self._shards = env._make_shards(W * K, len(env._shards) if dev.is_cpu else 1)
+        palm_region = self.hand.proxy_palm_region.numpy()
+        self._palm = np.flatnonzero(palm_region >= 0)
+        self._palm_region = palm_region[self._palm]
+
+    def _launch(self, worlds: np.ndarray) -> None:
+        """Reset (approach and touch) the candidates of ``worlds`` (indices), one batched launch
+        per shard; the other candidates are skipped."""
+        env, K = self.env, self.config.candidates
+        m = env.model
+        reset = np.zeros(env.num_worlds * K, dtype=np.int32)
+        reset[(worlds[:, None] * K + np.arange(K)).ravel()] = 1
+        self._reset.assign(reset)
+        self.state.object_pose.assign(env.state.object_pose.numpy()[self._rep])
+        self.model.object_center.assign(m.object_center.numpy()[self._rep])
+
+        def run(start, count):
+            touch_kernels.touch_step(self.model, self.state, self._reset, self._actions, start, count)
+
+        if env._pool is None:
+            for start, count in self._shards:
+                run(start, count)
+        else:
+            for fut in [env._pool.submit(run, a, n) for a, n in self._shards]:
+                fut.result()
+
+    def candidate_touches(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
+        """The grasps of the candidates of ``worlds`` (indices) after :meth:`_launch`, n = K *
+        len(worlds) rows (candidate k of worlds[i] in row i * K + k): "wrist" (n, 7), "bend"
+        (n, 5), "touch" (n, 24) in {0, 1}, "points" and "normals" (n, 24, 3) (one contact per
+        firing touch state, zeros elsewhere; normals the object's outward normal estimated from
+        the holder's kinematics)."""
+        s, cfg, K = self.state, self.candidate_config, self.config.candidates
+        rows = (worlds[:, None] * K + np.arange(K)).ravel()
+        wrist = s.wrist.numpy()[rows].astype(np.float64)
+        bend = s.finger_bend.numpy()[rows].astype(np.float64)
+        n_cand = len(rows)
+        touch = np.zeros((n_cand, NUM_HOLDER_TOUCH))
+        points = np.zeros((n_cand, NUM_HOLDER_TOUCH, 3))
+        normals = np.zeros((n_cand, NUM_HOLDER_TOUCH, 3))
+        count = s.contacts.count.numpy()[rows]
+        used = np.arange(s.contacts.point.shape[1])[None, :] < count[:, None]  # (n, C) filled slots
+        row, col = np.nonzero(used)
+        slot = s.contacts.finger.numpy()[rows][row, col] * touch_kernels.NUM_REGIONS + s.contacts.region.numpy()[rows][row, col]
+        touch[row, slot] = 1.0
+        points[row, slot] = s.contacts.point.numpy()[rows][row, col]
+        normals[row, slot] = s.contacts.normal.numpy()[rows][row, col]
+        # palm FSRs: the nearest palm proxy of each area within the contact band
+        pos, nrm = self.hand.proxy_points_world(wrist[:, :3], wrist[:, 3:], bend)
+        pos, nrm = pos[:, self._palm].astype(np.float64), nrm[:, self._palm].astype(np.float64)
+        X_obj = s.object_pose.numpy()[rows].astype(np.float64)
+        local = _to_local(X_obj, pos)
+        obj = np.repeat(self.model.object_index.numpy()[rows], len(self._palm))
+        dist = self.env.model.sdf.query_distance(obj, local.reshape(-1, 3)).reshape(n_cand, -1)
+        band = cfg.contact_tol + cfg.converge_tol
+        for k in range(NUM_PALM_FSRS):
+            d = np.where((self._palm_region == k)[None, :], dist, np.inf)
+            near = np.argmin(d, axis=1)
+            fired = d[np.arange(n_cand), near] <= band
+            slot = 20 + k
+            touch[fired, slot] = 1.0
+            points[fired, slot] = pos[fired, near[fired]]
+            normals[fired, slot] = -nrm[fired, near[fired]]
+        return {"wrist": wrist, "bend": bend, "touch": touch, "points": points, "normals": normals}
+
+    def _clear_of_explorer(self, cand: dict, worlds: np.ndarray) -> np.ndarray:
+        """(len(worlds), K) bool: the candidate's proxies (its bends) stay ``hand_clearance`` from
+        the explorer's proxies at the explorer's bends and open."""
+        env, K = self.env, self.config.candidates
+        ex_wrist = env.state.wrist.numpy()[worlds].astype(np.float64)
+        bends = env.state.finger_bend.numpy()[worlds]
+        open_s = np.broadcast_to(env.model.hand.finger_s_min.numpy(), bends.shape)
+        ex_closed, _ = env.model.hand.proxy_points_world(ex_wrist[:, :3], ex_wrist[:, 3:], bends)
+        ex_open, _ = env.model.hand.proxy_points_world(ex_wrist[:, :3], ex_wrist[:, 3:], open_s)
+        wr = cand["wrist"]
+        hp, _ = self.hand.proxy_points_world(wr[:, :3], wr[:, 3:], cand["bend"])
+        hp = hp.reshape(len(worlds), K, -1, 3)
+        clear = np.zeros((len(worlds), K), dtype=bool)
+        for i in range(len(worlds)):
+            tree = cKDTree(np.concatenate([ex_closed[i], ex_open[i]]))
+            for k in range(K):
+                clear[i, k] = tree.query(hp[i, k], k=1)[0].min() >= self.config.hand_clearance
+        return clear
+
+    def grasp(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
+        """The holding adjustment of ``worlds`` (indices) whose explorers have just reset (approached
+        and touched): candidate rounds, resets with a new object pose where no stable candidate
+        came, up to ``max_poses`` poses. Writes the winners into the env's holder state and
+        returns per world of ``worlds``: "stable" bool, "epsilon" float, "resets" int (object
+        poses given up on), "rounds" int (candidate rounds run)."""
+        env, hc, K = self.env, self.config, self.config.candidates
+        worlds = np.asarray(worlds, dtype=np.int64)
+        out = {"stable": np.zeros(len(worlds), bool), "epsilon": np.zeros(len(worlds)),
+               "resets": np.zeros(len(worlds), np.int64), "rounds": np.zeros(len(worlds), np.int64)}
+        pending = np.ones(len(worlds), bool)
+        best = {}
+        for pose_try in range(hc.max_poses):
+            if pose_try > 0:
+                mask = np.zeros(env.num_worlds, bool)
+                mask[worlds[pending]] = True
+                out["resets"][pending] += 1
+                env._reset_explorer(mask)
+            for _round in range(hc.rounds):
+                todo = worlds[pending]
+                self._launch(todo)
+                out["rounds"][pending] += 1
+                cand = self.candidate_touches(todo)
+                eps = self._epsilon(cand, todo)
+                eps[~self._clear_of_explorer(cand, todo)] = -1.0
+                pick = np.argmax(eps, axis=1)
+                for i, w in enumerate(todo):
+                    j = np.flatnonzero(worlds == w)[0]
+                    e = eps[i, pick[i]]
+                    if e > 0.0:
+                        row = i * K + pick[i]
+                        best[int(w)] = {key: v[row] for key, v in cand.items()}
+                        out["stable"][j], out["epsilon"][j] = True, e
+                        pending[j] = False
+                if not pending.any():
+                    break
+            if not pending.any():
+                break
+        out["resets"][pending] = hc.max_poses  # every pose tried, none held
+        self._store(worlds, best)
+        self.place(worlds[out["stable"]], worlds[~out["stable"]])
+        return out
+
+    def place(self, held: np.ndarray, released: np.ndarray) -> None:
+        """Pose the holder's link boxes of the ``held`` worlds (indices) in their object frames from
+        the state's holder wrist and bends and make them obstacles; ``released`` worlds have none."""
+        g, s = self.geometry, self.env.state
+        active = g.active.numpy()
+        active[released] = 0
+        if len(held):
+            links = wp.empty((len(held), len(LINK_NAMES)), dtype=wp.transform, device=self.env.device)
+            hand_kernels.link_transforms_world(
+                self.hand, wp.array(s.holder_wrist.numpy()[held], dtype=wp.transform, device=self.env.device),
+                wp.array(s.holder_bend.numpy()[held], dtype=float, device=self.env.device), links)
+            obj = transform_to_matrix(s.object_pose.numpy()[held])  # (n, 4, 4) object to world
+            link = np.linalg.inv(obj)[:, None] @ transform_to_matrix(links.numpy())  # (n, L, 4, 4) link to object
+            center, box_inv = g.link_center.numpy(), g.box_inv.numpy()
+            center[held] = np.stack([link[:, k, :3, :3] @ b["center"] + link[:, k, :3, 3] for k, b in enumerate(self._boxes)], 1)
+            box = np.concatenate([link[:, k, None] @ b["X"] for k, b in enumerate(self._boxes)], axis=1)
+            box_inv[held] = matrix_to_transform(np.linalg.inv(box))
+            box_center = g.box_center.numpy()
+            box_center[held] = box[..., :3, 3]
+            g.link_center.assign(center)
+            g.box_inv.assign(box_inv)
+            g.box_center.assign(box_center)
+            active[held] = 1
+        g.active.assign(active)
+
+    def _epsilon(self, cand: dict, worlds: np.ndarray) -> np.ndarray:
+        """(len(worlds), K) Ferrari-Canny epsilon of each candidate with its world's explorer contacts."""
+        env, K = self.env, self.config.candidates
+        pts, nrm, idx = [], [], []
+        count = env.state.contacts.count.numpy()
+        ep, en = env.state.contacts.point.numpy(), env.state.contacts.normal.numpy()
+        center = env.model.object_center.numpy().astype(np.float64)
+        radius = env.model.object_radius.numpy().astype(np.float64)
+        for i, w in enumerate(worlds):
+            for k in range(K):
+                c = i * K + k
+                fired = cand["touch"][c] > 0
+                pts += [ep[w, :count[w]], cand["points"][c, fired]]
+                nrm += [en[w, :count[w]], cand["normals"][c, fired]]
+                idx += [np.full(count[w] + fired.sum(), i * K + k)]
+        eps = grasp.grasp_epsilon(
+            np.concatenate(pts), np.concatenate(nrm), np.repeat(center[worlds], K, axis=0),
+            np.repeat(radius[worlds], K), world=np.concatenate(idx).astype(np.int64), num_worlds=len(worlds) * K,
+            mu=self.config.friction,
+        )
+        return eps.reshape(len(worlds), K)
+
+    def _store(self, worlds: np.ndarray, best: dict) -> None:
+        """Write the chosen grasps of ``worlds`` into the env's holder state (a world without one:
+        identity wrist, open fingers, no touches)."""
+        s = self.env.state
+        wrist, bend = s.holder_wrist.numpy(), s.holder_bend.numpy()
+        touch, points, normals = s.holder_touch.numpy(), s.holder_contact_point.numpy(), s.holder_contact_normal.numpy()
+        wrist[worlds], bend[worlds], touch[worlds] = (0, 0, 0, 0, 0, 0, 1), self.hand.finger_s_min.numpy(), 0.0
+        points[worlds], normals[worlds] = 0.0, 0.0
+        for w, g in best.items():
+            wrist[w], bend[w], touch[w] = g["wrist"], g["bend"], g["touch"]
+            points[w], normals[w] = g["points"], g["normals"]
+        for a, v in ((s.holder_wrist, wrist), (s.holder_bend, bend), (s.holder_touch, touch),
+                     (s.holder_contact_point, points), (s.holder_contact_normal, normals)):
+            a.assign(v)
+
+
+def link_boxes(hand: HandModel) -> list[dict]:
+    """Per link of ``LINK_NAMES`` (palm, then link 1 and link 2 of each finger): its collision
+    boxes from ``hand``'s URDF, {"half": (n, 3) half extents [m], "X": (n, 4, 4) box-to-link
+    matrices, "center": (3,) and "radius": bounding sphere of the boxes' corners, link frame}.
+    InputError for a link without collision geometry or with a shape other than a box (the
+    kernels' holder distance is the boxes' exact signed distance)."""
+    shapes = link_shapes(hand)
+    out = []
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+    for name in LINK_NAMES:
+        link = shapes.get(name, [])
+        if not link or any(shape[0] != "box" for shape in link):
+            raise InputError(f"holder hand {hand.urdf_path}: link {name} needs collision geometry made of boxes only "
+                             "(the holder's obstacle distance is exact for boxes); use the built-in left hand")
+        half = np.array([shape[1] for shape in link], dtype=np.float64)
+        X = np.tile(np.eye(4), (len(link), 1, 1))
+        for i, shape in enumerate(link):
+            X[i, :3, :3], X[i, :3, 3] = shape[2], shape[3]
+        pts = np.concatenate([(corners * h) @ x[:3, :3].T + x[:3, 3] for h, x in zip(half, X)])
+        center = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        out.append({"half": half, "X": X, "center": center, "radius": float(np.linalg.norm(pts - center, axis=1).max())})
+    return out
+
+
+def _to_local(X: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (N, M, 3) world into the frames of poses X (N, 7) (x y z qx qy qz qw)."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_quat(X[:, 3:7]).as_matrix()
+    return np.einsum("nji,nmj->nmi", R, points - X[:, None, :3])
+
+
+DROP_TOLERANCE = 0.003
+"""Contacts within this distance of the holder's link surfaces are taken as sensed on the holder
+[m]: a contact is the firing proxy's position, which lies within the contact band (1.6 mm) of the
+surface it sensed; the rest is margin for the holder's recorded pose."""
+
+
+def hand_distance(hand: HandModel, wrist, bends, points) -> np.ndarray:
+    """(N,) float64 signed distance [m] of world ``points`` (N, 3) to ``hand``'s link collision
+    shapes (``hand.shape_sdf``) with its wrist at ``wrist`` (7,) x y z qx qy qz qw and finger
+    bends ``bends`` (5,) [rad]: what a robot knows of its own hand (description and joint angles)."""
+    from warp_touch.hand import shape_sdf
+    from warp_touch.hand_links import link_poses
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    poses = link_poses(hand, np.asarray(wrist, dtype=np.float64)[None], np.asarray(bends, dtype=np.float64)[None])
+    d = np.full(len(points), np.inf)
+    for name, shapes in link_shapes(hand).items():
+        m = transform_to_matrix(poses[name][0])
+        local = (points - m[:3, 3]) @ m[:3, :3]
+        for shape in shapes:
+            d = np.minimum(d, shape_sdf(shape, local))
+    return d
+
+
+def holder_contact_mask(hand: HandModel, wrist, bends, points, tol: float = DROP_TOLERANCE) -> np.ndarray:
+    """(N,) bool: the contacts ``points`` (N, 3) that lie within ``tol`` of the holder's links at
+    its recorded wrist pose (7,) and bends (5,) (``hand_distance``), to be dropped before a pose
+    estimate; never reads a ground-truth mark."""
+    return hand_distance(hand, wrist, bends, points) <= tol
+
+
+def holder_keep_mask(points, holder: dict, meta: dict, device=None) -> np.ndarray:
+    """(N,) bool: the contacts ``points`` (N, 3) to keep for a pose estimate, dropping those on
+    the holder (``holder_contact_mask``) where the run's ``holder`` entries (``io.HOLDER_RUN_KEYS``)
+    record its wrist pose and bends; all kept otherwise. The holder is the built-in left hand with
+    the thumb rotator ``meta["holder"]`` records (the ``HolderConfig`` default when absent)."""
+    keep = np.ones(len(points), dtype=bool)
+    if "holder_wrist_pose" not in holder or not len(points):
+        return keep
+    rotator = meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
+    hand = HandModel.build("left", device=device, thumb_rotator=rotator)
+    return ~holder_contact_mask(hand, holder["holder_wrist_pose"], holder["holder_finger_bends"], points)
