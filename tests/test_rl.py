@@ -285,6 +285,12 @@ def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
     torch.save(saved, tmp_path / "narrow.pt")
     with pytest.raises(InputError, match="takes 38 observations, the env's BFTR terms give 34"):
         PolicyExplorer(env, tmp_path / "narrow.pt")
+    capsys.readouterr()
+    for command in (["explore", "--out", str(tmp_path / "narrow.npz")], ["evaluate", "--trials", "1", "--steps", "5"]):
+        assert main([*command, "--object", "box", "--explorer", "policy", "--policy", str(tmp_path / "narrow.pt")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "takes 38 observations" in err[0], err
+    assert not (tmp_path / "narrow.npz").exists()
     sampled = PolicyExplorer(env, ckpt, seed=5)
     expected = torch.multinomial(probs, 1, generator=torch.Generator().manual_seed(5))[:, 0]
     assert torch.equal(sampled.act().long(), expected)
@@ -337,3 +343,56 @@ def test_train_script_rejects_bad_variants(tmp_path):
     with pytest.raises(InputError, match="is a file"):
         train.main(["--out", str(tmp_path / "file"), "--iterations", "1"])
     assert not (tmp_path / "x").exists()
+
+
+def test_a_checkpoint_resumes_to_the_same_next_update(tmp_path, capsys):
+    """Two iterations in one run, or one, a checkpoint, a fresh process state and one more:
+    identical actor, critic and optimiser afterwards (the env's buffers, the short memory and
+    the random state travel in the checkpoint)."""
+    train = _train_module()
+    common = ["--worlds", "4", "--steps-per-env", "6", "--rewards", "TMB", "--objects", "box,cylinder",
+              "--demo-steps", "0", "--max-steps", "9", "--seed", "3"]  # episodes end inside the rollouts
+    assert train.main(["--out", str(tmp_path / "whole"), "--iterations", "2", *common]) == 0
+    assert train.main(["--out", str(tmp_path / "half"), "--iterations", "1", *common]) == 0
+    torch.manual_seed(123)  # the resumed run must not depend on the process's random state
+    assert train.main(["--out", str(tmp_path / "resumed"), "--iterations", "1", "--resume",
+                       str(tmp_path / "half" / "explorer.pt"), *common]) == 0
+    assert "after 1 iterations" in capsys.readouterr().out
+    whole = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "resumed" / "explorer.pt", weights_only=True)
+    half = torch.load(tmp_path / "half" / "explorer.pt", weights_only=True)
+    assert whole["iter"] == resumed["iter"] == 1 and half["iter"] == 0
+    for key in ("actor_state_dict", "critic_state_dict"):
+        assert whole[key].keys() == resumed[key].keys()
+        for name in whole[key]:
+            torch.testing.assert_close(resumed[key][name], whole[key][name], rtol=0, atol=0, msg=name)
+        # and the update did change the parameters
+        assert any(not torch.equal(half[key][n], whole[key][n]) for n in whole[key])
+    for a, b in zip(whole["optimizer_state_dict"]["state"].values(), resumed["optimizer_state_dict"]["state"].values()):
+        torch.testing.assert_close(b["exp_avg"], a["exp_avg"], rtol=0, atol=0)
+    assert torch.equal(whole["infos"]["warp_touch"]["resume"]["env_state"], resumed["infos"]["warp_touch"]["resume"]["env_state"])
+    # the periodic checkpoint is an ordinary, loadable policy
+    assert (tmp_path / "half" / "model_0.pt").is_file()
+    PolicyExplorer(TouchEnv([load_object("box")], 2, seed=0), tmp_path / "half" / "model_0.pt")
+
+
+@pytest.mark.parametrize("ckpt, fragment", [("missing.pt", "does not exist"), ("garbage.pt", "not a readable torch checkpoint"),
+                                            ("plain.pt", "not an explorer checkpoint"), ("other.pt", "trained with obs_terms")])
+def test_resume_from_a_bad_checkpoint_exits_2(tmp_path, ckpt, fragment):
+    import subprocess
+    import sys
+
+    (tmp_path / "garbage.pt").write_bytes(b"PK\x03\x04 truncated")
+    torch.save({"actor_state_dict": {}}, tmp_path / "plain.pt")
+    common = ["--worlds", "2", "--steps-per-env", "2", "--iterations", "1", "--rewards", "TMB", "--objects", "box",
+              "--demo-steps", "0"]
+    if ckpt == "other.pt":
+        train = _train_module()
+        assert train.main(["--out", str(tmp_path / "other"), "--obs", "BFTR", *common]) == 0
+        (tmp_path / "other" / "explorer.pt").rename(tmp_path / "other.pt")
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(ROOT / "train" / "train_explorer.py"), "--out", str(out), *common,
+                           "--resume", str(tmp_path / ckpt)], capture_output=True, text=True, timeout=600)
+    err = [line for line in proc.stderr.strip().splitlines() if not line.startswith("Warp CUDA warning")]  # no GPU here
+    assert proc.returncode == 2 and len(err) == 1 and fragment in err[0], proc.stderr
+    assert not (out / "explorer.pt").exists()

@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +53,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--gamma", type=float, default=RewardConfig.gamma, help="weight of the pose feedback")
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
+    p.add_argument("--resume", default=None, metavar="CKPT",
+                   help="continue from a checkpoint of this script (OUT/model_<it>.pt or explorer.pt) trained with the "
+                        "same settings: --iterations more PPO iterations, continuing exactly where it stopped")
     return p.parse_args(argv)
 
 
@@ -91,16 +95,16 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     import torch
     import warp as wp
-    from rsl_rl.runners import OnPolicyRunner
-
     from warp_touch.env import TouchConfig, TouchEnv
     from warp_touch.explorers import GridExplorer
-    from warp_touch.rl import ExplorerVecEnv, behaviour_clone, collect_demonstrations, train_config
+    from warp_touch.rl import ExplorerRunner, ExplorerVecEnv, behaviour_clone, collect_demonstrations, read_checkpoint, train_config
 
     if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2 or args.demo_steps < 0:
         raise InputError("--worlds and --iterations must be at least 1, --steps-per-env at least 2, --demo-steps at least 0")
     reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta, gamma=args.gamma)
     check_terms(args.obs)
+    if args.resume is not None:
+        read_checkpoint(args.resume)  # a missing or unreadable checkpoint fails before any work
     objects = training_objects(args.objects, args.random_primitives, args.seed, args.generated_shapes)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -113,18 +117,22 @@ def main(argv=None) -> int:
         vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed)
         cfg = train_config(num_steps_per_env=args.steps_per_env)
         device = str(wp.device_to_torch(env.device))
-        runner = OnPolicyRunner(vec, cfg, log_dir=str(out), device=device)
-        clone_accuracy = None
-        if args.demo_steps:
-            obs, actions = collect_demonstrations(vec, GridExplorer(env), args.demo_steps)
-            clone_accuracy = behaviour_clone(runner.alg.actor, obs, actions, seed=args.seed)
-            print(f"warm start: cloned {len(actions)} grid-search actions, {100 * clone_accuracy:.0f} % reproduced")
-            vec.step_log.clear()
-        runner.learn(args.iterations)
         info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
-                "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "seed": args.seed,
-                "demo_steps": args.demo_steps, "clone_accuracy": clone_accuracy}
-        runner.save(str(out / "explorer.pt"), infos={"warp_touch": info})
+                "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,
+                "seed": args.seed, "demo_steps": args.demo_steps, "clone_accuracy": None}
+        runner = ExplorerRunner(vec, cfg, info, log_dir=str(out), device=device)
+        if args.resume is not None:
+            done = runner.resume(args.resume)
+            print(f"resumed from {args.resume} after {done} iterations")
+        elif args.demo_steps:
+            obs, actions = collect_demonstrations(vec, GridExplorer(env), args.demo_steps)
+            info["clone_accuracy"] = behaviour_clone(runner.alg.actor, obs, actions, seed=args.seed)
+            print(f"warm start: cloned {len(actions)} grid-search actions, {100 * info['clone_accuracy']:.0f} % reproduced")
+            vec.step_log.clear()
+        start = time.perf_counter()
+        runner.learn(args.iterations)
+        seconds = time.perf_counter() - start
+        runner.save(str(out / "explorer.pt"))
     finally:
         env.close()
     per_iter = [vec.step_log[i : i + args.steps_per_env] for i in range(0, len(vec.step_log), args.steps_per_env)]
@@ -132,7 +140,9 @@ def main(argv=None) -> int:
     curve = {k: [float(np.mean([s[k] for s in it if k in s])) for it in per_iter] for k in keys}
     atomic_write(out / "curve.json", lambda tmp: Path(tmp).write_text(json.dumps(curve)))
     _plot(curve, out / "curve.png")
-    print(f"trained {args.iterations} iterations on {len(objects)} objects x {args.worlds} worlds -> {out / 'explorer.pt'}, {out / 'curve.png'}")
+    steps = args.iterations * args.steps_per_env * args.worlds
+    print(f"trained {args.iterations} iterations on {len(objects)} objects x {args.worlds} worlds in {seconds:.0f} s "
+          f"({steps / seconds:.0f} env steps per second, PPO updates included) -> {out / 'explorer.pt'}, {out / 'curve.png'}")
     return 0
 
 

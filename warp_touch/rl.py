@@ -22,18 +22,24 @@ policy loader.
 from __future__ import annotations
 
 import dataclasses
+import io
+import time
 from pathlib import Path
+
+import numpy as np
 
 import torch
 import warp as wp
 from rsl_rl.env import VecEnv
 from rsl_rl.models import MLPModel
 from rsl_rl.modules.distribution import Distribution
+from rsl_rl.runners import OnPolicyRunner
 from tensordict import TensorDict
 from torch.distributions import Categorical
 
 from warp_touch.env import NUM_ACTIONS, TouchEnv
 from warp_touch.errors import InputError
+from warp_touch.io import atomic_write
 from warp_touch.observations import check_terms, observe
 from warp_touch.rewards import RewardConfig, RewardManager
 
@@ -137,7 +143,10 @@ class ExplorerVecEnv(VecEnv):
         return TensorDict({OBS_GROUP: observe(self.env, self.obs_terms).clone()}, batch_size=[self.num_envs])
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-        """``actions``: (W, 12) one-hot (or scores: the argmax is taken) or (W,) action indices."""
+        """``actions``: (W, 12) one-hot (or scores: the argmax is taken) or (W,) action indices.
+        Logs ``/perf/env_steps_per_s``: W over the wall time of this step (simulation, reward and
+        resets) [1/s]."""
+        start = time.perf_counter()
         index = actions.argmax(dim=-1) if actions.dim() == 2 else actions.long()
         wrist_before = wp.to_torch(self.env.state.wrist).clone()
         done = wp.to_torch(self.env.step(index.to(torch.int32), auto_reset=False)).clone().bool()
@@ -146,6 +155,7 @@ class ExplorerVecEnv(VecEnv):
         time_outs = done & (wp.to_torch(self.env.state.step) >= self.max_episode_length)
         self.env.reset_worlds(done)
         self.rewards.forget(done)
+        log["/perf/env_steps_per_s"] = self.num_envs / max(time.perf_counter() - start, 1e-9)
         self.step_log.append({"reward": float(reward.mean()), **log})
         return self.get_observations(), reward, done.long(), {"time_outs": time_outs, "log": log}
 
@@ -156,6 +166,113 @@ def dropped_log(env: TouchEnv) -> dict[str, float]:
     the voxel table is too small for the episode length, and the curiosity bonus of the
     visits turned away was 0)."""
     return {f"/dropped/{k}": float(v.mean()) for k, v in env.dropped().items()}
+
+
+def _state_arrays(obj, prefix: str = "") -> dict[str, wp.array]:
+    """The Warp arrays of ``obj`` (a dataclass or Warp struct of arrays, nested) by dotted name."""
+    names = [f.name for f in dataclasses.fields(obj)] if dataclasses.is_dataclass(obj) else list(obj._cls.vars)
+    out = {}
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, wp.array):
+            out[prefix + name] = value
+        else:
+            out.update(_state_arrays(value, f"{prefix}{name}."))
+    return out
+
+
+def training_state(vec: ExplorerVecEnv) -> dict:
+    """What a resumed training needs beyond the models and the optimiser: every buffer of the
+    env's state (``TouchState``, contacts and voxel table included; compressed ``.npz`` bytes as
+    a uint8 tensor), the reward's short memory and torch's CPU random state."""
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **{k: a.numpy() for k, a in _state_arrays(vec.env.state).items()})
+    memory = vec.rewards.memory
+    return {"env_state": torch.frombuffer(bytearray(buffer.getvalue()), dtype=torch.uint8),
+            "memory": {"position": memory.position.clone(), "rotation": memory.rotation.clone(),
+                       "action": memory.action.clone(), "slot": memory.slot},
+            "torch_rng": torch.get_rng_state()}
+
+
+def restore_training_state(vec: ExplorerVecEnv, state: dict) -> None:
+    """Put back what :func:`training_state` saved (same env settings, objects and world count);
+    InputError when its buffers do not fit this env."""
+    arrays = _state_arrays(vec.env.state)
+    saved = np.load(io.BytesIO(state["env_state"].numpy().tobytes()))
+    if set(saved.files) != set(arrays) or any(saved[k].shape != tuple(a.numpy().shape) for k, a in arrays.items()):
+        raise InputError("the checkpoint's env state does not fit this env: resume with the settings it was trained with "
+                         "(--worlds, --objects, --max-steps and the buffer sizes)")
+    for k, a in arrays.items():
+        a.assign(saved[k])
+    memory = vec.rewards.memory
+    if memory.action.shape != state["memory"]["action"].shape:
+        raise InputError("the checkpoint's short memory does not fit this reward: resume with the --rewards settings it was trained with")
+    memory.position.copy_(state["memory"]["position"])
+    memory.rotation.copy_(state["memory"]["rotation"])
+    memory.action.copy_(state["memory"]["action"])
+    memory.slot = int(state["memory"]["slot"])
+    torch.set_rng_state(state["torch_rng"])
+
+
+class ExplorerRunner(OnPolicyRunner):
+    """rsl-rl's ``OnPolicyRunner`` whose checkpoints are written atomically (a temporary file
+    renamed over the path: an interrupted save leaves the previous checkpoint intact) and carry
+    ``infos["warp_touch"]``: ``info`` (the settings, given at construction) and ``resume``
+    (:func:`training_state`), so any checkpoint resumes to the very next update
+    (:meth:`resume`)."""
+
+    def __init__(self, env: ExplorerVecEnv, train_cfg: dict, info: dict, log_dir: str | None = None,
+                 device: str = "cpu") -> None:
+        super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+        self.info = info
+
+    def save(self, path: str, infos: dict | None = None) -> None:
+        saved = self.alg.save()
+        saved["iter"] = self.current_learning_iteration
+        saved["infos"] = {"warp_touch": {**self.info, "resume": training_state(self.env)}, **(infos or {})}
+        atomic_write(path, lambda tmp: torch.save(saved, tmp))
+        self.logger.save_model(path, self.current_learning_iteration)
+
+    def resume(self, path) -> int:
+        """Load a checkpoint of this training (models, optimiser, env state, random state) so
+        that the next ``learn`` continues exactly where it stopped. Returns the iterations done;
+        InputError when the file is missing, unreadable, not a checkpoint of this script, or
+        one of other settings (state terms, reward, objects, worlds)."""
+        saved = read_checkpoint(path)
+        info = saved["infos"]["warp_touch"]
+        if "resume" not in info or "critic_state_dict" not in saved or "optimizer_state_dict" not in saved:
+            raise InputError(f"{path} holds no training state to resume from: pass a checkpoint written by train/train_explorer.py")
+        for key in ("obs_terms", "reward", "objects", "num_worlds", "actor"):
+            if info.get(key) != self.info.get(key):
+                raise InputError(f"{path} was trained with {key} {info.get(key)!r}, this run has {self.info.get(key)!r}: "
+                                 "resume with the settings it was trained with")
+        try:
+            self.alg.load(saved, None, strict=True)
+        except (RuntimeError, KeyError, ValueError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise InputError(f"{path}: its models do not fit this run ({first}): resume with the settings it was trained with") from None
+        restore_training_state(self.env, info["resume"])
+        self.current_learning_iteration = int(saved["iter"]) + 1
+        return self.current_learning_iteration
+
+
+def read_checkpoint(path) -> dict:
+    """The dict of a checkpoint of ``train/train_explorer.py`` (tensors and plain data only);
+    InputError when the file is missing, a folder, unreadable or holds no ``warp_touch`` settings
+    and actor."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"checkpoint {path} does not exist: train one with train/train_explorer.py")
+    if not path.is_file():
+        raise InputError(f"checkpoint {path} is a folder: pass its explorer.pt")
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # any unreadable file: torch raises pickle, zip and runtime errors alike
+        raise InputError(f"{path} is not a readable torch checkpoint ({type(e).__name__}): pass a checkpoint of train/train_explorer.py") from None
+    info = saved.get("infos", {}).get("warp_touch") if isinstance(saved, dict) and isinstance(saved.get("infos"), dict) else None
+    if not isinstance(info, dict) or "actor_state_dict" not in saved:
+        raise InputError(f"{path} is not an explorer checkpoint of train/train_explorer.py (no warp_touch settings or actor)")
+    return saved
 
 
 def collect_demonstrations(vec: ExplorerVecEnv, explorer, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -219,18 +336,8 @@ def train_config(hidden_dims=(128, 128), num_steps_per_env: int = 32, learning_r
 def load_policy(path, device=None):
     """(actor MLPModel in eval mode, obs_terms) from a checkpoint of ``train/train_explorer.py``;
     InputError when the file is missing or not such a checkpoint."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"policy checkpoint {path} does not exist: train one with train/train_explorer.py")
-    if not path.is_file():
-        raise InputError(f"policy checkpoint {path} is a folder: pass its explorer.pt")
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # any unreadable file: torch raises pickle, zip and runtime errors alike
-        raise InputError(f"{path} is not a readable torch checkpoint ({type(e).__name__}): pass a checkpoint of train/train_explorer.py") from None
-    info = saved.get("infos", {}).get("warp_touch") if isinstance(saved, dict) and isinstance(saved.get("infos"), dict) else None
-    if info is None or "actor_state_dict" not in saved:
-        raise InputError(f"{path} is not an explorer checkpoint of train/train_explorer.py (no warp_touch settings or actor)")
+    saved = read_checkpoint(path)
+    info = saved["infos"]["warp_touch"]
     state, obs_terms, actor_cfg = saved["actor_state_dict"], info.get("obs_terms"), info.get("actor")
     if not isinstance(state, dict) or "mlp.0.weight" not in state or not isinstance(actor_cfg, dict):
         raise InputError(f"{path} is not an explorer checkpoint of train/train_explorer.py (its actor has no MLP)")
