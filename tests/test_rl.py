@@ -396,3 +396,57 @@ def test_resume_from_a_bad_checkpoint_exits_2(tmp_path, ckpt, fragment):
     err = [line for line in proc.stderr.strip().splitlines() if not line.startswith("Warp CUDA warning")]  # no GPU here
     assert proc.returncode == 2 and len(err) == 1 and fragment in err[0], proc.stderr
     assert not (out / "explorer.pt").exists()
+
+
+def test_pose_gain_matches_a_numpy_reference():
+    """D at every C-th step: the AUC of ADD-S of the estimate then less that of the episode's
+    previous estimate, computed here by hand (brute-force ADD-S, the one-case AUC 1 - d / 10 cm)
+    from the estimates the reward's settings give; zero at the other steps and again from zero
+    after an episode starts anew."""
+    from warp_touch.metrics import AUC_MAX_THRESHOLD
+    from warp_touch.pose import estimate
+    from warp_touch.rewards import FAST_POSE
+
+    env = TouchEnv([load_object("cylinder"), load_object("box")], 2, seed=1, config=TouchConfig(no_contact_limit=1000))
+    manager = RewardManager(env, RewardConfig(terms="TD", pose_every=3, alpha=0.0, gamma=2.0), seed=4, pose_config=FAST_POSE)
+    env.reset()
+    agent = GridExplorer(env)
+    start = env.state.wrist_start.numpy()
+    last = np.zeros(2)
+    for t in range(1, 10):
+        wrist = wp.to_torch(env.state.wrist).clone()
+        action = agent.act()
+        done = env.step(action, auto_reset=False).numpy()
+        assert not done.any()
+        reward, log = manager.compute(wrist, torch.as_tensor(action, dtype=torch.int64))
+        expected = np.zeros(2)
+        if t % 3 == 0:
+            for w in range(2):
+                obj, c = env.model.objects[w], env.contacts(w)
+                est = estimate(c["points"], c["normals"], obj.vertices, obj.faces, viewpoint_origin=start[w, :3], seed=4,
+                               config=FAST_POSE, contact_offset=env.config.contact_offset)
+                p = sample_model_points(obj.vertices, obj.faces)
+                truth = env.object_pose_matrix(w)
+                a, b = p @ est.pose[:3, :3].T + est.pose[:3, 3], p @ truth[:3, :3].T + truth[:3, 3]
+                d = np.sqrt(((a[:, None] - b[None]) ** 2).sum(axis=2)).min(axis=1).mean()
+                auc = 1.0 - min(d, AUC_MAX_THRESHOLD) / AUC_MAX_THRESHOLD
+                expected[w] = 2.0 * (auc - last[w])
+                last[w] = auc
+        np.testing.assert_allclose(reward.numpy(), expected, atol=1e-6, err_msg=f"step {t}")
+        assert abs(log["/reward/pose_gain"] - expected.mean()) < 1e-6
+    assert (last > 0).all()  # both worlds had an estimate
+    # a new episode in world 0: its next gain is counted from zero again, world 1's from its last
+    manager.forget(torch.tensor([True, False]))
+    assert manager.last_auc[0] == 0.0 and manager.last_auc[1] == pytest.approx(last[1])
+    env.close()
+
+
+def test_training_with_the_pose_gain_logs_it(tmp_path):
+    train = _train_module()
+    out = tmp_path / "run"
+    assert train.main(["--out", str(out), "--worlds", "2", "--iterations", "1", "--steps-per-env", "6", "--rewards", "TMBD",
+                       "--pose-every", "3", "--pose-fast", "--objects", "box", "--demo-steps", "0"]) == 0
+    curve = json.loads((out / "curve.json").read_text())
+    assert "/reward/pose_gain" in curve and "/perf/env_steps_per_s" in curve and curve["/perf/env_steps_per_s"][0] > 0
+    info = torch.load(out / "explorer.pt", weights_only=True)["infos"]["warp_touch"]
+    assert info["pose_fast"] is True and info["reward"]["terms"] == "TMBD" and info["reward"]["pose_every"] == 3

@@ -24,7 +24,7 @@ from warp_touch.cli import OneLineParser, int_at_least
 from warp_touch.errors import InputError
 from warp_touch.io import atomic_write
 from warp_touch.observations import check_terms
-from warp_touch.rewards import RewardConfig
+from warp_touch.rewards import FAST_POSE, RewardConfig
 
 DEFAULT_OBJECTS = "box,cube,flat_box,cylinder,disc,sphere"
 
@@ -40,9 +40,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--worlds", type=int, default=64)
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per PPO iteration")
-    p.add_argument("--rewards", default="TMBP", help="reward variant: T plus any of M, B, P")
+    p.add_argument("--rewards", default="TMBP", help="reward variant: T plus any of M, B, P, D (D: the pose gain every C steps)")
     p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M (and A, the last action, beyond the paper)")
-    p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback every C steps of an episode")
+    p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback (P) or pose gain (D) every C steps of an episode")
+    p.add_argument("--pose-fast", action="store_true",
+                   help="estimate the pose reward with warp_touch.rewards.FAST_POSE (about 4 times cheaper, docs/train.md)")
     p.add_argument("--max-steps", type=int, default=400, help="episode horizon")
     p.add_argument("--exact-queries", action="store_true",
                    help="exact mesh queries near the surface in the simulator (default: the grid alone, faster; docs/sim.md)")
@@ -114,11 +116,12 @@ def main(argv=None) -> int:
     config = TouchConfig(max_steps=args.max_steps, exact_queries=args.exact_queries)
     env = TouchEnv(objects, args.worlds, config=config, seed=args.seed, device=args.device)
     try:
-        vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed)
+        vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed, pose_config=FAST_POSE if args.pose_fast else None)
         cfg = train_config(num_steps_per_env=args.steps_per_env)
         device = str(wp.device_to_torch(env.device))
         info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
                 "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,
+                "pose_fast": args.pose_fast,
                 "seed": args.seed, "demo_steps": args.demo_steps, "clone_accuracy": None}
         runner = ExplorerRunner(vec, cfg, info, log_dir=str(out), device=device)
         if args.resume is not None:

@@ -16,10 +16,15 @@ and the step's reward is R_t = mean_f R_f + gamma * R_P. The terms:
 - P, :func:`pose_feedback` (W,): AUC of ADD-S of ``warp_touch.pose.estimate`` on the
   episode's contacts so far, against the simulator's object pose, every ``pose_every`` steps of
   an episode (0 at the other steps).
+- D, the dense pose gain (W,): at every ``pose_every``-th step of an episode, the AUC of ADD-S
+  of the estimate then (:func:`pose_feedback`) less that of the episode's previous estimate (0
+  before the first), so an episode's gains sum to its last estimate's AUC; 0 at the other steps.
+  Beyond the paper, which pays P every 50 steps because an estimate took it 7 to 15 s: with
+  estimates of 0.1 to 0.4 s, C = 5 pays each few touches by what they taught the estimator.
 
 A reward variant is a string of the letters in use, as the paper names its ablations: "TMBP"
-(all), "TMB", "TB", "TM". Without B, beta counts 0; without M, no step is a repeat; without P,
-gamma counts 0. Each term's contribution is logged per step (``RewardManager.compute``).
+(all), "TMB", "TB", "TM"; "TMBD" the dense pose gain. Without B, beta counts 0; without M, no
+step is a repeat; without P or D, gamma counts 0. Each term's contribution is logged per step (``RewardManager.compute``).
 """
 
 from __future__ import annotations
@@ -33,9 +38,26 @@ import warp as wp
 from warp_touch.env import NUM_FINGERS, NUM_REGIONS, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.metrics import add_s, auc_add_s, sample_model_points
-from warp_touch.pose import estimate
+from warp_touch.pose import PoseConfig, estimate
+from warp_touch.pose.estimator import Stage
 
-TERMS = "TMBP"
+TERMS = "TMBPD"
+
+FAST_POSE = PoseConfig(
+    grid_viewpoints=20,
+    grid_inplane=8,
+    stages=(
+        Stage(keep=0, coverage_keep=0, iterations=3, sigma_point=0.010, sigma_normal=0.5, exact=False, all_points=False),
+        Stage(keep=64, coverage_keep=0, iterations=4, sigma_point=0.006, sigma_normal=0.4, exact=False, all_points=False),
+        Stage(keep=12, coverage_keep=4, iterations=4, sigma_point=0.004, sigma_normal=0.35, exact=False, all_points=True),
+        Stage(keep=3, coverage_keep=1, iterations=4, sigma_point=0.002, sigma_normal=0.25, exact=True, all_points=True),
+        Stage(keep=1, coverage_keep=0, iterations=5, sigma_point=0.0015, sigma_normal=0.25, exact=True, all_points=True),
+    ),
+)
+"""A cheaper estimate for the pose reward (``--pose-fast`` of the training): a coarser rotation
+grid (20 x 8 against 42 x 12 starts) and fewer hypotheses and iterations per stage than
+``PoseConfig``'s defaults; cost and agreement with the default are measured by
+``scripts/bench_pose_reward.py`` (``docs/train.md``)."""
 
 
 @dataclass(frozen=True)
@@ -43,7 +65,7 @@ class RewardConfig:
     """Weights and settings of the reward (units: metres, radians, steps)."""
 
     terms: str = "TMBP"
-    """The reward variant: letters of T (touch), M (short memory), B (curiosity), P (pose)."""
+    """The reward variant: letters of T (touch), M (short memory), B (curiosity), P (pose), D (pose gain)."""
     alpha: float = 1.0
     """Touch reward per touching finger."""
     beta: float = 1.0
@@ -53,13 +75,13 @@ class RewardConfig:
     history: int = 10
     """k: the (pose, action) pairs of this many last steps form the short memory."""
     gamma: float = 1.0
-    """Weight of the pose feedback R_P."""
+    """Weight of the pose feedback R_P and of the pose gain D."""
     pose_every: int = 50
-    """C: the pose feedback is computed at every C-th step of an episode."""
+    """C: the pose feedback (P) and the pose gain (D) are computed at every C-th step of an episode."""
 
     def __post_init__(self):
         if not self.terms or "T" not in self.terms or set(self.terms) - set(TERMS):
-            raise InputError(f"reward terms {self.terms!r}: use T and any of M, B, P (e.g. TMBP, TMB, TB, TM)")
+            raise InputError(f"reward terms {self.terms!r}: use T and any of M, B, P, D (e.g. TMBP, TMB, TB, TM, TMBD)")
         if self.history < 1 or self.pose_every < 1:
             raise InputError(f"history and pose_every must be at least 1, got {self.history} and {self.pose_every}")
 
@@ -147,7 +169,10 @@ class RewardManager:
         self.pose_config = pose_config
         tc = env.config
         self.memory = ShortMemory(env.num_worlds, self.config.history, tc.step_translate, tc.step_rotate, wp.device_to_torch(env.device))
-        self.model_points = [sample_model_points(o.vertices, o.faces) for o in env.model.objects] if "P" in self.config.terms else []
+        pose = "P" in self.config.terms or "D" in self.config.terms
+        self.model_points = [sample_model_points(o.vertices, o.faces) for o in env.model.objects] if pose else []
+        self.last_auc = torch.zeros(env.num_worlds)
+        """(W,) AUC of ADD-S of each world's last estimate this episode (D), 0 before the first."""
 
     def compute(self, wrist_before: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """(rewards (W,) float32, log {"/reward/<term>": mean contribution per world}) of this step."""
@@ -163,12 +188,21 @@ class RewardManager:
             fingers["short_memory"] = torch.where(rep[:, None], c.short_memory_penalty * r_t, torch.zeros_like(r_t))
         terms = {k: v.mean(dim=1) for k, v in fingers.items()}
         reward = sum(terms.values())
-        if "P" in c.terms:
+        if "P" in c.terms or "D" in c.terms:
             step = wp.to_torch(env.state.step)
             due = np.flatnonzero(((step > 0) & (step % c.pose_every == 0)).cpu().numpy())
-            terms["pose"] = c.gamma * pose_feedback(env, due, self.model_points, self.seed, self.pose_config).to(reward.device)
-            reward = reward + terms["pose"]
+            auc = pose_feedback(env, due, self.model_points, self.seed, self.pose_config)
+            if "P" in c.terms:
+                terms["pose"] = c.gamma * auc.to(reward.device)
+                reward = reward + terms["pose"]
+            if "D" in c.terms:
+                gain = torch.zeros_like(auc)
+                gain[due] = auc[due] - self.last_auc[due]
+                self.last_auc[due] = auc[due]
+                terms["pose_gain"] = c.gamma * gain.to(reward.device)
+                reward = reward + terms["pose_gain"]
         return reward, {f"/reward/{k}": float(v.mean()) for k, v in terms.items()}
 
     def forget(self, mask: torch.Tensor) -> None:
         self.memory.forget(mask)
+        self.last_auc[mask.cpu()] = 0.0

@@ -184,14 +184,14 @@ def _state_arrays(obj, prefix: str = "") -> dict[str, wp.array]:
 def training_state(vec: ExplorerVecEnv) -> dict:
     """What a resumed training needs beyond the models and the optimiser: every buffer of the
     env's state (``TouchState``, contacts and voxel table included; compressed ``.npz`` bytes as
-    a uint8 tensor), the reward's short memory and torch's CPU random state."""
+    a uint8 tensor), the reward's short memory and last pose AUCs, and torch's CPU random state."""
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **{k: a.numpy() for k, a in _state_arrays(vec.env.state).items()})
     memory = vec.rewards.memory
     return {"env_state": torch.frombuffer(bytearray(buffer.getvalue()), dtype=torch.uint8),
             "memory": {"position": memory.position.clone(), "rotation": memory.rotation.clone(),
                        "action": memory.action.clone(), "slot": memory.slot},
-            "torch_rng": torch.get_rng_state()}
+            "last_auc": vec.rewards.last_auc.clone(), "torch_rng": torch.get_rng_state()}
 
 
 def restore_training_state(vec: ExplorerVecEnv, state: dict) -> None:
@@ -211,6 +211,7 @@ def restore_training_state(vec: ExplorerVecEnv, state: dict) -> None:
     memory.rotation.copy_(state["memory"]["rotation"])
     memory.action.copy_(state["memory"]["action"])
     memory.slot = int(state["memory"]["slot"])
+    vec.rewards.last_auc.copy_(state["last_auc"])
     torch.set_rng_state(state["torch_rng"])
 
 
@@ -242,7 +243,7 @@ class ExplorerRunner(OnPolicyRunner):
         info = saved["infos"]["warp_touch"]
         if "resume" not in info or "critic_state_dict" not in saved or "optimizer_state_dict" not in saved:
             raise InputError(f"{path} holds no training state to resume from: pass a checkpoint written by train/train_explorer.py")
-        for key in ("obs_terms", "reward", "objects", "num_worlds", "actor"):
+        for key in ("obs_terms", "reward", "pose_fast", "objects", "num_worlds", "actor"):
             if info.get(key) != self.info.get(key):
                 raise InputError(f"{path} was trained with {key} {info.get(key)!r}, this run has {self.info.get(key)!r}: "
                                  "resume with the settings it was trained with")
