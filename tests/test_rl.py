@@ -450,3 +450,46 @@ def test_training_with_the_pose_gain_logs_it(tmp_path):
     assert "/reward/pose_gain" in curve and "/perf/env_steps_per_s" in curve and curve["/perf/env_steps_per_s"][0] > 0
     info = torch.load(out / "explorer.pt", weights_only=True)["infos"]["warp_touch"]
     assert info["pose_fast"] is True and info["reward"]["terms"] == "TMBD" and info["reward"]["pose_every"] == 3
+
+
+def test_a_recurrent_policy_trains_resumes_and_carries_its_memory(tmp_path):
+    """--rnn gru: PPO trains a GRU actor-critic, a checkpoint resumes to the identical next
+    update, and PolicyExplorer keeps each world's hidden state across steps and zeroes it on
+    that world's reset only."""
+    train = _train_module()
+    common = ["--worlds", "8", "--steps-per-env", "5", "--rewards", "TMB", "--objects", "box,sphere", "--demo-steps", "0",
+              "--max-steps", "7", "--rnn", "gru", "--obs", "BFTRMA"]
+    assert train.main(["--out", str(tmp_path / "whole"), "--iterations", "2", *common]) == 0
+    assert train.main(["--out", str(tmp_path / "half"), "--iterations", "1", *common]) == 0
+    assert train.main(["--out", str(tmp_path / "resumed"), "--iterations", "1", "--resume",
+                       str(tmp_path / "half" / "explorer.pt"), *common]) == 0
+    whole = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "resumed" / "explorer.pt", weights_only=True)
+    assert "rnn.rnn.weight_hh_l0" in whole["actor_state_dict"]
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name in whole[key]:
+            torch.testing.assert_close(resumed[key][name], whole[key][name], rtol=0, atol=0, msg=name)
+    env = TouchEnv([load_object("box"), load_object("sphere")], 2, seed=0)
+    env.reset()
+    explorer = PolicyExplorer(env, tmp_path / "whole" / "explorer.pt", seed=1)
+    obs = [observe(env, "BFTRMA").clone()]
+    first = explorer.logits()
+    explorer.reset(np.array([False, False]))
+    # the same observations, one step later: the logits differ (memory) ...
+    second = explorer.logits()
+    assert not torch.allclose(first, second)
+    # ... and after a reset of world 0 alone, world 0 sees them as fresh, world 1 goes on
+    explorer.reset(np.array([True, False]))
+    third = explorer.logits()
+    torch.testing.assert_close(third[0], first[0])
+    assert not torch.allclose(third[1], second[1])
+    # a NumPy-free check of the hidden state: a GRU cell step by hand from zero reproduces the first logits
+    actor = explorer.actor
+    with torch.inference_mode():
+        h = actor.rnn.rnn(actor.obs_normalizer(obs[0]).unsqueeze(0))[0].squeeze(0)
+        torch.testing.assert_close(actor.mlp(h), first)
+    acts = explorer.act()
+    assert acts.shape == (2,) and acts.dtype == torch.int32
+    env.close()
+    with pytest.raises(InputError, match="--demo-steps 0"):
+        train.main(["--out", str(tmp_path / "x"), "--rnn", "gru"])

@@ -42,6 +42,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per PPO iteration")
     p.add_argument("--rewards", default="TMBP", help="reward variant: T plus any of M, B, P, D (D: the pose gain every C steps)")
     p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M (and A, the last action, beyond the paper)")
+    p.add_argument("--rnn", choices=("gru", "lstm"), default=None,
+                   help="recurrent actor and critic (rsl-rl RNNModel, 64 units before the MLP); needs --demo-steps 0")
     p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback (P) or pose gain (D) every C steps of an episode")
     p.add_argument("--pose-fast", action="store_true",
                    help="estimate the pose reward with warp_touch.rewards.FAST_POSE (about 4 times cheaper, docs/train.md)")
@@ -103,6 +105,8 @@ def main(argv=None) -> int:
 
     if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2 or args.demo_steps < 0:
         raise InputError("--worlds and --iterations must be at least 1, --steps-per-env at least 2, --demo-steps at least 0")
+    if args.rnn and args.demo_steps:
+        raise InputError("--rnn trains from scratch: pass --demo-steps 0 (the warm start clones a memoryless actor)")
     reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta, gamma=args.gamma)
     check_terms(args.obs)
     if args.resume is not None:
@@ -117,7 +121,7 @@ def main(argv=None) -> int:
     env = TouchEnv(objects, args.worlds, config=config, seed=args.seed, device=args.device)
     try:
         vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed, pose_config=FAST_POSE if args.pose_fast else None)
-        cfg = train_config(num_steps_per_env=args.steps_per_env)
+        cfg = train_config(num_steps_per_env=args.steps_per_env, rnn=args.rnn)
         device = str(wp.device_to_torch(env.device))
         info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
                 "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,

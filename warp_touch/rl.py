@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import warp as wp
 from rsl_rl.env import VecEnv
-from rsl_rl.models import MLPModel
+from rsl_rl.models import MLPModel, RNNModel
 from rsl_rl.modules.distribution import Distribution
 from rsl_rl.runners import OnPolicyRunner
 from tensordict import TensorDict
@@ -108,8 +108,18 @@ class _ArgmaxOneHot(torch.nn.Module):
 
 
 def actor_logits(actor: MLPModel, observations: torch.Tensor) -> torch.Tensor:
-    """(N, 12) action logits of an rsl-rl actor on (N, D) observations, normalised as it does."""
-    return actor.mlp(actor.obs_normalizer(observations))
+    """(N, 12) action logits of an rsl-rl actor on (N, D) observations, normalised as it does. A
+    recurrent actor (``RNNModel``) takes the N rows as one step of N worlds and advances its
+    hidden state (reset per world with ``actor.reset(dones)``)."""
+    latent = actor.obs_normalizer(observations)
+    if getattr(actor, "is_recurrent", False):
+        latent = actor.rnn(latent).squeeze(0)
+    return actor.mlp(latent)
+
+
+def observation_width(actor: MLPModel) -> int:
+    """The observation width D an actor (MLP or recurrent) takes."""
+    return actor.rnn.rnn.input_size if getattr(actor, "is_recurrent", False) else actor.mlp[0].in_features
 
 
 class ExplorerVecEnv(VecEnv):
@@ -230,7 +240,9 @@ class ExplorerRunner(OnPolicyRunner):
     def save(self, path: str, infos: dict | None = None) -> None:
         saved = self.alg.save()
         saved["iter"] = self.current_learning_iteration
-        saved["infos"] = {"warp_touch": {**self.info, "resume": training_state(self.env)}, **(infos or {})}
+        resume = training_state(self.env)
+        resume["hidden"] = {name: _hidden(model) for name, model in (("actor", self.alg.actor), ("critic", self.alg.critic))}
+        saved["infos"] = {"warp_touch": {**self.info, "resume": resume}, **(infos or {})}
         atomic_write(path, lambda tmp: torch.save(saved, tmp))
         self.logger.save_model(path, self.current_learning_iteration)
 
@@ -253,8 +265,21 @@ class ExplorerRunner(OnPolicyRunner):
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise InputError(f"{path}: its models do not fit this run ({first}): resume with the settings it was trained with") from None
         restore_training_state(self.env, info["resume"])
+        for name, model in (("actor", self.alg.actor), ("critic", self.alg.critic)):
+            if getattr(model, "is_recurrent", False):
+                hidden = info["resume"]["hidden"][name]
+                model.reset(None, tuple(hidden) if isinstance(hidden, list) else hidden)
         self.current_learning_iteration = int(saved["iter"]) + 1
         return self.current_learning_iteration
+
+
+def _hidden(model):
+    """A recurrent model's hidden state (a tensor, or a list of two for an LSTM; None before
+    its first step), None for an MLP."""
+    if not getattr(model, "is_recurrent", False):
+        return None
+    hidden = model.get_hidden_state()
+    return list(hidden) if isinstance(hidden, tuple) else hidden
 
 
 def read_checkpoint(path) -> dict:
@@ -314,17 +339,25 @@ def behaviour_clone(actor: MLPModel, observations: torch.Tensor, actions: torch.
 
 
 def train_config(hidden_dims=(128, 128), num_steps_per_env: int = 32, learning_rate: float = 3e-4,
-                 entropy_coef: float = 0.01, save_interval: int = 50) -> dict:
+                 entropy_coef: float = 0.01, save_interval: int = 50, rnn: str | None = None,
+                 rnn_hidden_dim: int = 64) -> dict:
     """The ``OnPolicyRunner`` config: an MLP actor with :class:`CategoricalDistribution` and an
-    MLP critic on the "policy" observations, PPO with an adaptive learning rate."""
+    MLP critic on the "policy" observations, PPO with an adaptive learning rate. With ``rnn``
+    ("gru" or "lstm") both are rsl-rl ``RNNModel``s: a one-layer recurrent cell of
+    ``rnn_hidden_dim`` units before the MLP, trained through PPO's trajectory mini-batches."""
     mlp = {"hidden_dims": list(hidden_dims), "activation": "elu", "obs_normalization": True}
+    if rnn is not None:
+        if rnn not in ("gru", "lstm"):
+            raise InputError(f"--rnn {rnn!r}: use gru or lstm")
+        mlp.update(rnn_type=rnn, rnn_hidden_dim=rnn_hidden_dim, rnn_num_layers=1)
+    model = "rsl_rl.models.RNNModel" if rnn is not None else "rsl_rl.models.MLPModel"
     return {
         "num_steps_per_env": num_steps_per_env,
         "save_interval": save_interval,
         "obs_groups": {"actor": [OBS_GROUP], "critic": [OBS_GROUP]},
-        "actor": {"class_name": "rsl_rl.models.MLPModel", **mlp,
+        "actor": {"class_name": model, **mlp,
                   "distribution_cfg": {"class_name": "warp_touch.rl:CategoricalDistribution"}},
-        "critic": {"class_name": "rsl_rl.models.MLPModel", **mlp},
+        "critic": {"class_name": model, **mlp},
         "algorithm": {"class_name": "rsl_rl.algorithms.PPO", "num_learning_epochs": 4, "num_mini_batches": 4,
                       "clip_param": 0.2, "gamma": 0.99, "lam": 0.95, "value_loss_coef": 1.0,
                       "entropy_coef": entropy_coef, "learning_rate": learning_rate, "max_grad_norm": 1.0,
@@ -342,15 +375,17 @@ def load_policy(path, device=None):
     state, obs_terms, actor_cfg = saved["actor_state_dict"], info.get("obs_terms"), info.get("actor")
     if not isinstance(state, dict) or "mlp.0.weight" not in state or not isinstance(actor_cfg, dict):
         raise InputError(f"{path} is not an explorer checkpoint of train/train_explorer.py (its actor has no MLP)")
+    recurrent = "rnn.rnn.weight_ih_l0" in state
     try:
         check_terms(obs_terms)
     except InputError as e:
         raise InputError(f"{path}: {e}; pass a checkpoint of train/train_explorer.py") from None
     actor_cfg = {k: v for k, v in actor_cfg.items() if k != "class_name"}
-    dim = state["mlp.0.weight"].shape[1]  # the observation width the actor was trained on
+    # the observation width the actor was trained on
+    dim = state["rnn.rnn.weight_ih_l0" if recurrent else "mlp.0.weight"].shape[1]
     obs = TensorDict({OBS_GROUP: torch.zeros(1, dim)}, batch_size=[1])
     try:
-        actor = MLPModel(obs, {"actor": [OBS_GROUP]}, "actor", NUM_ACTIONS, **actor_cfg)
+        actor = (RNNModel if recurrent else MLPModel)(obs, {"actor": [OBS_GROUP]}, "actor", NUM_ACTIONS, **actor_cfg)
         actor.load_state_dict(state)
     except (RuntimeError, TypeError, ValueError, KeyError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
@@ -366,25 +401,30 @@ class PolicyExplorer:
     actions), or with ``greedy`` takes the most likely action (the paper's
     a_t = argmax_a pi(a | s_t)).
 
-    Sampling is the default because the policy has no memory: where its most likely move is
-    blocked by the object, the state does not change and the greedy policy repeats the move
-    for the rest of the episode (``docs/train.md``)."""
+    Sampling is the default because a policy without memory, where its most likely move is
+    blocked by the object, sees the same state again and the greedy policy repeats the move
+    for the rest of the episode (``docs/train.md``). A recurrent policy (``--rnn gru``) carries
+    its hidden state across steps, per world, and :meth:`reset` zeroes it for the worlds that
+    start anew."""
 
     def __init__(self, env: TouchEnv, checkpoint, seed: int = 0, greedy: bool = False):
         self.env = env
         self.greedy = greedy
         self.actor, self.obs_terms = load_policy(checkpoint, env.device)
-        width, trained = observe(env, self.obs_terms).shape[1], self.actor.mlp[0].in_features
+        width, trained = observe(env, self.obs_terms).shape[1], observation_width(self.actor)
         if width != trained:
             raise InputError(f"{checkpoint}: its actor takes {trained} observations, the env's {self.obs_terms} terms give "
                              f"{width}: use a checkpoint trained with this hand and state terms")
         self.generator = torch.Generator(device=wp.device_to_torch(env.device)).manual_seed(seed)
 
     def reset(self, mask) -> None:
-        pass
+        if getattr(self.actor, "is_recurrent", False):
+            with torch.inference_mode():  # the hidden state was made under inference mode
+                self.actor.reset(torch.as_tensor(np.asarray(mask, dtype=bool), device=self.generator.device))
 
     def logits(self) -> torch.Tensor:
-        """(W, 12) action logits of the current observations."""
+        """(W, 12) action logits of the current observations (a recurrent actor advances its
+        hidden state: call once per step)."""
         with torch.inference_mode():
             return actor_logits(self.actor, observe(self.env, self.obs_terms))
 
