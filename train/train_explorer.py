@@ -57,6 +57,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--gamma", type=float, default=RewardConfig.gamma, help="weight of the pose feedback")
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
+    p.add_argument("--save-interval", type=int_at_least(1), default=50, metavar="N",
+                   help="write OUT/model_<it>.pt every N iterations (each a loadable policy and a resume point)")
     p.add_argument("--resume", default=None, metavar="CKPT",
                    help="continue from a checkpoint of this script (OUT/model_<it>.pt or explorer.pt) trained with the "
                         "same settings: --iterations more PPO iterations, continuing exactly where it stopped")
@@ -121,7 +123,7 @@ def main(argv=None) -> int:
     env = TouchEnv(objects, args.worlds, config=config, seed=args.seed, device=args.device)
     try:
         vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed, pose_config=FAST_POSE if args.pose_fast else None)
-        cfg = train_config(num_steps_per_env=args.steps_per_env, rnn=args.rnn)
+        cfg = train_config(num_steps_per_env=args.steps_per_env, rnn=args.rnn, save_interval=args.save_interval)
         device = str(wp.device_to_torch(env.device))
         info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
                 "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,
