@@ -46,7 +46,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="recurrent actor and critic (rsl-rl RNNModel, 64 units before the MLP); needs --demo-steps 0")
     p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback (P) or pose gain (D) every C steps of an episode")
     p.add_argument("--pose-fast", action="store_true",
-                   help="estimate the pose reward with warp_touch.rewards.FAST_POSE (about 4 times cheaper, docs/train.md)")
+                   help="estimate the pose reward with warp_touch.rewards.FAST_POSE (2.5 to 4 times cheaper, docs/train.md)")
     p.add_argument("--max-steps", type=int, default=400, help="episode horizon")
     p.add_argument("--exact-queries", action="store_true",
                    help="exact mesh queries near the surface in the simulator (default: the grid alone, faster; docs/sim.md)")
