@@ -179,11 +179,14 @@ def dropped_log(env: TouchEnv) -> dict[str, float]:
 
 
 def _state_arrays(obj, prefix: str = "") -> dict[str, wp.array]:
-    """The Warp arrays of ``obj`` (a dataclass or Warp struct of arrays, nested) by dotted name."""
+    """The Warp arrays of ``obj`` (a dataclass or Warp struct of arrays, nested; fields that are
+    None, such as the holder's without a holder, skipped) by dotted name."""
     names = [f.name for f in dataclasses.fields(obj)] if dataclasses.is_dataclass(obj) else list(obj._cls.vars)
     out = {}
     for name in names:
         value = getattr(obj, name)
+        if value is None:
+            continue
         if isinstance(value, wp.array):
             out[prefix + name] = value
         else:
