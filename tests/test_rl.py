@@ -285,6 +285,12 @@ def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
     torch.save(saved, tmp_path / "narrow.pt")
     with pytest.raises(InputError, match="takes 38 observations, the env's BFTR terms give 34"):
         PolicyExplorer(env, tmp_path / "narrow.pt")
+    capsys.readouterr()
+    for command in (["explore", "--out", str(tmp_path / "narrow.npz")], ["evaluate", "--trials", "1", "--steps", "5"]):
+        assert main([*command, "--object", "box", "--explorer", "policy", "--policy", str(tmp_path / "narrow.pt")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "takes 38 observations" in err[0], err
+    assert not (tmp_path / "narrow.npz").exists()
     sampled = PolicyExplorer(env, ckpt, seed=5)
     expected = torch.multinomial(probs, 1, generator=torch.Generator().manual_seed(5))[:, 0]
     assert torch.equal(sampled.act().long(), expected)
@@ -337,3 +343,153 @@ def test_train_script_rejects_bad_variants(tmp_path):
     with pytest.raises(InputError, match="is a file"):
         train.main(["--out", str(tmp_path / "file"), "--iterations", "1"])
     assert not (tmp_path / "x").exists()
+
+
+def test_a_checkpoint_resumes_to_the_same_next_update(tmp_path, capsys):
+    """Two iterations in one run, or one, a checkpoint, a fresh process state and one more:
+    identical actor, critic and optimiser afterwards (the env's buffers, the short memory and
+    the random state travel in the checkpoint)."""
+    train = _train_module()
+    common = ["--worlds", "4", "--steps-per-env", "6", "--rewards", "TMB", "--objects", "box,cylinder",
+              "--demo-steps", "0", "--max-steps", "9", "--seed", "3"]  # episodes end inside the rollouts
+    assert train.main(["--out", str(tmp_path / "whole"), "--iterations", "2", *common]) == 0
+    assert train.main(["--out", str(tmp_path / "half"), "--iterations", "1", *common]) == 0
+    torch.manual_seed(123)  # the resumed run must not depend on the process's random state
+    assert train.main(["--out", str(tmp_path / "resumed"), "--iterations", "1", "--resume",
+                       str(tmp_path / "half" / "explorer.pt"), *common]) == 0
+    assert "after 1 iterations" in capsys.readouterr().out
+    whole = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "resumed" / "explorer.pt", weights_only=True)
+    half = torch.load(tmp_path / "half" / "explorer.pt", weights_only=True)
+    assert whole["iter"] == resumed["iter"] == 1 and half["iter"] == 0
+    for key in ("actor_state_dict", "critic_state_dict"):
+        assert whole[key].keys() == resumed[key].keys()
+        for name in whole[key]:
+            torch.testing.assert_close(resumed[key][name], whole[key][name], rtol=0, atol=0, msg=name)
+        # and the update did change the parameters
+        assert any(not torch.equal(half[key][n], whole[key][n]) for n in whole[key])
+    for a, b in zip(whole["optimizer_state_dict"]["state"].values(), resumed["optimizer_state_dict"]["state"].values()):
+        torch.testing.assert_close(b["exp_avg"], a["exp_avg"], rtol=0, atol=0)
+    assert torch.equal(whole["infos"]["warp_touch"]["resume"]["env_state"], resumed["infos"]["warp_touch"]["resume"]["env_state"])
+    # the periodic checkpoint is an ordinary, loadable policy
+    assert (tmp_path / "half" / "model_0.pt").is_file()
+    PolicyExplorer(TouchEnv([load_object("box")], 2, seed=0), tmp_path / "half" / "model_0.pt")
+
+
+@pytest.mark.parametrize("ckpt, fragment", [("missing.pt", "does not exist"), ("garbage.pt", "not a readable torch checkpoint"),
+                                            ("plain.pt", "not an explorer checkpoint"), ("other.pt", "trained with obs_terms")])
+def test_resume_from_a_bad_checkpoint_exits_2(tmp_path, ckpt, fragment):
+    import subprocess
+    import sys
+
+    (tmp_path / "garbage.pt").write_bytes(b"PK\x03\x04 truncated")
+    torch.save({"actor_state_dict": {}}, tmp_path / "plain.pt")
+    common = ["--worlds", "2", "--steps-per-env", "2", "--iterations", "1", "--rewards", "TMB", "--objects", "box",
+              "--demo-steps", "0"]
+    if ckpt == "other.pt":
+        train = _train_module()
+        assert train.main(["--out", str(tmp_path / "other"), "--obs", "BFTR", *common]) == 0
+        (tmp_path / "other" / "explorer.pt").rename(tmp_path / "other.pt")
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(ROOT / "train" / "train_explorer.py"), "--out", str(out), *common,
+                           "--resume", str(tmp_path / ckpt)], capture_output=True, text=True, timeout=600)
+    err = [line for line in proc.stderr.strip().splitlines() if not line.startswith("Warp CUDA warning")]  # no GPU here
+    assert proc.returncode == 2 and len(err) == 1 and fragment in err[0], proc.stderr
+    assert not (out / "explorer.pt").exists()
+
+
+def test_pose_gain_matches_a_numpy_reference():
+    """D at every C-th step: the AUC of ADD-S of the estimate then less that of the episode's
+    previous estimate, computed here by hand (brute-force ADD-S, the one-case AUC 1 - d / 10 cm)
+    from the estimates the reward's settings give; zero at the other steps and again from zero
+    after an episode starts anew."""
+    from warp_touch.metrics import AUC_MAX_THRESHOLD
+    from warp_touch.pose import estimate
+    from warp_touch.rewards import FAST_POSE
+
+    env = TouchEnv([load_object("cylinder"), load_object("box")], 2, seed=1, config=TouchConfig(no_contact_limit=1000))
+    manager = RewardManager(env, RewardConfig(terms="TD", pose_every=3, alpha=0.0, gamma=2.0), seed=4, pose_config=FAST_POSE)
+    env.reset()
+    agent = GridExplorer(env)
+    start = env.state.wrist_start.numpy()
+    last = np.zeros(2)
+    for t in range(1, 10):
+        wrist = wp.to_torch(env.state.wrist).clone()
+        action = agent.act()
+        done = env.step(action, auto_reset=False).numpy()
+        assert not done.any()
+        reward, log = manager.compute(wrist, torch.as_tensor(action, dtype=torch.int64))
+        expected = np.zeros(2)
+        if t % 3 == 0:
+            for w in range(2):
+                obj, c = env.model.objects[w], env.contacts(w)
+                est = estimate(c["points"], c["normals"], obj.vertices, obj.faces, viewpoint_origin=start[w, :3], seed=4,
+                               config=FAST_POSE, contact_offset=env.config.contact_offset)
+                p = sample_model_points(obj.vertices, obj.faces)
+                truth = env.object_pose_matrix(w)
+                a, b = p @ est.pose[:3, :3].T + est.pose[:3, 3], p @ truth[:3, :3].T + truth[:3, 3]
+                d = np.sqrt(((a[:, None] - b[None]) ** 2).sum(axis=2)).min(axis=1).mean()
+                auc = 1.0 - min(d, AUC_MAX_THRESHOLD) / AUC_MAX_THRESHOLD
+                expected[w] = 2.0 * (auc - last[w])
+                last[w] = auc
+        np.testing.assert_allclose(reward.numpy(), expected, atol=1e-6, err_msg=f"step {t}")
+        assert abs(log["/reward/pose_gain"] - expected.mean()) < 1e-6
+    assert (last > 0).all()  # both worlds had an estimate
+    # a new episode in world 0: its next gain is counted from zero again, world 1's from its last
+    manager.forget(torch.tensor([True, False]))
+    assert manager.last_auc[0] == 0.0 and manager.last_auc[1] == pytest.approx(last[1])
+    env.close()
+
+
+def test_training_with_the_pose_gain_logs_it(tmp_path):
+    train = _train_module()
+    out = tmp_path / "run"
+    assert train.main(["--out", str(out), "--worlds", "2", "--iterations", "1", "--steps-per-env", "6", "--rewards", "TMBD",
+                       "--pose-every", "3", "--pose-fast", "--objects", "box", "--demo-steps", "0"]) == 0
+    curve = json.loads((out / "curve.json").read_text())
+    assert "/reward/pose_gain" in curve and "/perf/env_steps_per_s" in curve and curve["/perf/env_steps_per_s"][0] > 0
+    info = torch.load(out / "explorer.pt", weights_only=True)["infos"]["warp_touch"]
+    assert info["pose_fast"] is True and info["reward"]["terms"] == "TMBD" and info["reward"]["pose_every"] == 3
+
+
+def test_a_recurrent_policy_trains_resumes_and_carries_its_memory(tmp_path):
+    """--rnn gru: PPO trains a GRU actor-critic, a checkpoint resumes to the identical next
+    update, and PolicyExplorer keeps each world's hidden state across steps and zeroes it on
+    that world's reset only."""
+    train = _train_module()
+    common = ["--worlds", "8", "--steps-per-env", "5", "--rewards", "TMB", "--objects", "box,sphere", "--demo-steps", "0",
+              "--max-steps", "7", "--rnn", "gru", "--obs", "BFTRMA"]
+    assert train.main(["--out", str(tmp_path / "whole"), "--iterations", "2", *common]) == 0
+    assert train.main(["--out", str(tmp_path / "half"), "--iterations", "1", *common]) == 0
+    assert train.main(["--out", str(tmp_path / "resumed"), "--iterations", "1", "--resume",
+                       str(tmp_path / "half" / "explorer.pt"), *common]) == 0
+    whole = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "resumed" / "explorer.pt", weights_only=True)
+    assert "rnn.rnn.weight_hh_l0" in whole["actor_state_dict"]
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name in whole[key]:
+            torch.testing.assert_close(resumed[key][name], whole[key][name], rtol=0, atol=0, msg=name)
+    env = TouchEnv([load_object("box"), load_object("sphere")], 2, seed=0)
+    env.reset()
+    explorer = PolicyExplorer(env, tmp_path / "whole" / "explorer.pt", seed=1)
+    obs = [observe(env, "BFTRMA").clone()]
+    first = explorer.logits()
+    explorer.reset(np.array([False, False]))
+    # the same observations, one step later: the logits differ (memory) ...
+    second = explorer.logits()
+    assert not torch.allclose(first, second)
+    # ... and after a reset of world 0 alone, world 0 sees them as fresh, world 1 goes on
+    explorer.reset(np.array([True, False]))
+    third = explorer.logits()
+    torch.testing.assert_close(third[0], first[0])
+    assert not torch.allclose(third[1], second[1])
+    # a NumPy-free check of the hidden state: a GRU cell step by hand from zero reproduces the first logits
+    actor = explorer.actor
+    with torch.inference_mode():
+        h = actor.rnn.rnn(actor.obs_normalizer(obs[0]).unsqueeze(0))[0].squeeze(0)
+        torch.testing.assert_close(actor.mlp(h), first)
+    acts = explorer.act()
+    assert acts.shape == (2,) and acts.dtype == torch.int32
+    env.close()
+    with pytest.raises(InputError, match="--demo-steps 0"):
+        train.main(["--out", str(tmp_path / "x"), "--rnn", "gru"])

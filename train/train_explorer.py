@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from warp_touch.cli import OneLineParser, int_at_least
 from warp_touch.errors import InputError
 from warp_touch.io import atomic_write
 from warp_touch.observations import check_terms
-from warp_touch.rewards import RewardConfig
+from warp_touch.rewards import FAST_POSE, RewardConfig
 
 DEFAULT_OBJECTS = "box,cube,flat_box,cylinder,disc,sphere"
 
@@ -39,9 +40,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--worlds", type=int, default=64)
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per PPO iteration")
-    p.add_argument("--rewards", default="TMBP", help="reward variant: T plus any of M, B, P")
+    p.add_argument("--rewards", default="TMBP", help="reward variant: T plus any of M, B, P, D (D: the pose gain every C steps)")
     p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M (and A, the last action, beyond the paper)")
-    p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback every C steps of an episode")
+    p.add_argument("--rnn", choices=("gru", "lstm"), default=None,
+                   help="recurrent actor and critic (rsl-rl RNNModel, 64 units before the MLP); needs --demo-steps 0")
+    p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback (P) or pose gain (D) every C steps of an episode")
+    p.add_argument("--pose-fast", action="store_true",
+                   help="estimate the pose reward with warp_touch.rewards.FAST_POSE (2.5 to 4 times cheaper, docs/train.md)")
     p.add_argument("--max-steps", type=int, default=400, help="episode horizon")
     p.add_argument("--exact-queries", action="store_true",
                    help="exact mesh queries near the surface in the simulator (default: the grid alone, faster; docs/sim.md)")
@@ -52,6 +57,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--gamma", type=float, default=RewardConfig.gamma, help="weight of the pose feedback")
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
+    p.add_argument("--save-interval", type=int_at_least(1), default=50, metavar="N",
+                   help="write OUT/model_<it>.pt every N iterations (each a loadable policy and a resume point)")
+    p.add_argument("--resume", default=None, metavar="CKPT",
+                   help="continue from a checkpoint of this script (OUT/model_<it>.pt or explorer.pt) trained with the "
+                        "same settings: --iterations more PPO iterations, continuing exactly where it stopped")
     return p.parse_args(argv)
 
 
@@ -91,16 +101,18 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     import torch
     import warp as wp
-    from rsl_rl.runners import OnPolicyRunner
-
     from warp_touch.env import TouchConfig, TouchEnv
     from warp_touch.explorers import GridExplorer
-    from warp_touch.rl import ExplorerVecEnv, behaviour_clone, collect_demonstrations, train_config
+    from warp_touch.rl import ExplorerRunner, ExplorerVecEnv, behaviour_clone, collect_demonstrations, read_checkpoint, train_config
 
     if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2 or args.demo_steps < 0:
         raise InputError("--worlds and --iterations must be at least 1, --steps-per-env at least 2, --demo-steps at least 0")
+    if args.rnn and args.demo_steps:
+        raise InputError("--rnn trains from scratch: pass --demo-steps 0 (the warm start clones a memoryless actor)")
     reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta, gamma=args.gamma)
     check_terms(args.obs)
+    if args.resume is not None:
+        read_checkpoint(args.resume)  # a missing or unreadable checkpoint fails before any work
     objects = training_objects(args.objects, args.random_primitives, args.seed, args.generated_shapes)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -110,21 +122,26 @@ def main(argv=None) -> int:
     config = TouchConfig(max_steps=args.max_steps, exact_queries=args.exact_queries)
     env = TouchEnv(objects, args.worlds, config=config, seed=args.seed, device=args.device)
     try:
-        vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed)
-        cfg = train_config(num_steps_per_env=args.steps_per_env)
+        vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed, pose_config=FAST_POSE if args.pose_fast else None)
+        cfg = train_config(num_steps_per_env=args.steps_per_env, rnn=args.rnn, save_interval=args.save_interval)
         device = str(wp.device_to_torch(env.device))
-        runner = OnPolicyRunner(vec, cfg, log_dir=str(out), device=device)
-        clone_accuracy = None
-        if args.demo_steps:
-            obs, actions = collect_demonstrations(vec, GridExplorer(env), args.demo_steps)
-            clone_accuracy = behaviour_clone(runner.alg.actor, obs, actions, seed=args.seed)
-            print(f"warm start: cloned {len(actions)} grid-search actions, {100 * clone_accuracy:.0f} % reproduced")
-            vec.step_log.clear()
-        runner.learn(args.iterations)
         info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
-                "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "seed": args.seed,
-                "demo_steps": args.demo_steps, "clone_accuracy": clone_accuracy}
-        runner.save(str(out / "explorer.pt"), infos={"warp_touch": info})
+                "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,
+                "pose_fast": args.pose_fast,
+                "seed": args.seed, "demo_steps": args.demo_steps, "clone_accuracy": None}
+        runner = ExplorerRunner(vec, cfg, info, log_dir=str(out), device=device)
+        if args.resume is not None:
+            done = runner.resume(args.resume)
+            print(f"resumed from {args.resume} after {done} iterations")
+        elif args.demo_steps:
+            obs, actions = collect_demonstrations(vec, GridExplorer(env), args.demo_steps)
+            info["clone_accuracy"] = behaviour_clone(runner.alg.actor, obs, actions, seed=args.seed)
+            print(f"warm start: cloned {len(actions)} grid-search actions, {100 * info['clone_accuracy']:.0f} % reproduced")
+            vec.step_log.clear()
+        start = time.perf_counter()
+        runner.learn(args.iterations)
+        seconds = time.perf_counter() - start
+        runner.save(str(out / "explorer.pt"))
     finally:
         env.close()
     per_iter = [vec.step_log[i : i + args.steps_per_env] for i in range(0, len(vec.step_log), args.steps_per_env)]
@@ -132,7 +149,9 @@ def main(argv=None) -> int:
     curve = {k: [float(np.mean([s[k] for s in it if k in s])) for it in per_iter] for k in keys}
     atomic_write(out / "curve.json", lambda tmp: Path(tmp).write_text(json.dumps(curve)))
     _plot(curve, out / "curve.png")
-    print(f"trained {args.iterations} iterations on {len(objects)} objects x {args.worlds} worlds -> {out / 'explorer.pt'}, {out / 'curve.png'}")
+    steps = args.iterations * args.steps_per_env * args.worlds
+    print(f"trained {args.iterations} iterations on {len(objects)} objects x {args.worlds} worlds in {seconds:.0f} s "
+          f"({steps / seconds:.0f} env steps per second, PPO updates included) -> {out / 'explorer.pt'}, {out / 'curve.png'}")
     return 0
 
 
