@@ -313,11 +313,21 @@ def test_malformed_holder_keys_are_one_line_errors(tmp_path, bad, message):
     assert not (tmp_path / "never.npz").exists()
 
 
-def test_explore_with_the_scripted_holder_and_estimate_drops_its_contacts(tmp_path, capsys):
+def test_explore_with_the_scripted_holder_and_estimate_drops_its_contacts(tmp_path, capsys, monkeypatch):
     import json
 
     from warp_touch.cli import main
     from warp_touch.io import read_run
+    from warp_touch.pose import command
+
+    clouds = []
+
+    def recording_estimate(points, normals, *args, **kwargs):
+        clouds.append((np.array(points), np.array(normals)))
+        return estimate(points, normals, *args, **kwargs)
+
+    estimate = command.estimate
+    monkeypatch.setattr(command, "estimate", recording_estimate)
 
     out = tmp_path / "held.npz"
     code = main(["explore", "--object", "box", "--holder", "scripted", "--steps", "40", "--seed", "1",
@@ -335,6 +345,14 @@ def test_explore_with_the_scripted_holder_and_estimate_drops_its_contacts(tmp_pa
     hand = HandModel.build("left", device="cpu", thumb_rotator=run.meta["holder"]["thumb_rotator"])
     keep = ~holder_contact_mask(hand, run.holder["holder_wrist_pose"], run.holder["holder_finger_bends"], run.points)
     assert record["holder_dropped"] == int((~keep).sum()) >= int(run.holder["on_holder"].sum())
+    # the estimate saw the explorer's kept contacts and then the holder's own, unless told not to
+    holder_points, holder_normals = run.holder["holder_points"], run.holder["holder_normals"]
+    assert record["holder_contacts"] == len(holder_points) > 0
+    np.testing.assert_array_equal(clouds[-1][0], np.concatenate([run.points[keep], holder_points]))
+    np.testing.assert_array_equal(clouds[-1][1], np.concatenate([run.normals[keep], holder_normals]))
+    code = main(["estimate-pose", str(out), "--mesh", str(mesh), "--json", "--accept-poor-fit", "--no-holder-contacts"])
+    assert code == 0 and json.loads(capsys.readouterr().out)["holder_contacts"] == 0
+    np.testing.assert_array_equal(clouds[-1][0], run.points[keep])
 
 
 def test_a_bad_holder_mode_is_refused_with_exit_code_2(tmp_path, capsys):

@@ -105,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="report the pose even when too few contacts lie on the posed model (docs/pose.md)")
     p.add_argument("--out", metavar="POSE.json")
     p.add_argument("--plot", metavar="PNG")
+    p.add_argument("--no-holder-contacts", action="store_true",
+                   help="leave the holding hand's own recorded contacts out of the estimate (docs/holder.md)")
     _add_device_arg(p)
     p.set_defaults(target="warp_touch.pose.command:run_estimate_pose")
 
@@ -122,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rrd", metavar="RUNS.rrd", help="also write a Rerun recording of every trial (needs the viewer extra)")
     p.add_argument("--holder", choices=["none", "scripted"], default="none",
                    help="the holding hand: none (the holder's side is a plane) or scripted (the scripted grasp expert; docs/holder.md)")
+    p.add_argument("--no-holder-contacts", action="store_true",
+                   help="estimate from the explorer's contacts alone, not the holder's own (docs/holder.md)")
     _add_device_arg(p)
     p.set_defaults(target="warp_touch.evaluate:run")
 

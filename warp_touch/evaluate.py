@@ -20,28 +20,32 @@ from warp_touch.objects import ObjectMesh, objects_from_args
 from warp_touch.pose import estimate
 
 
-def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None) -> dict:
+def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None, holder_contacts: bool = True) -> dict:
     """Estimate the pose of ``obj`` from ``run`` (with the run's free space) and score it against
     the run's true pose.
 
     Contacts that lie on the holder (a run with a holding hand) are dropped first, from its
     recorded pose and bends alone (``warp_touch.holder.holder_keep_mask``); ``holder_dropped``
-    counts them. Returns a row: object, contacts, holder_dropped, steps, iou (coverage, docs/cli.md), voxel_iou, add_s_m,
+    counts them. With ``holder_contacts`` the holder's own recorded contacts join the estimate
+    (``warp_touch.holder.estimation_cloud``; ``holder_contacts`` in the row counts them; the
+    coverage figures stay the explorer's). Returns a row: object, contacts, holder_dropped,
+    holder_contacts, steps, iou (coverage, docs/cli.md), voxel_iou, add_s_m,
     auc_add_s, add_m, pose_s (seconds of the estimate), pose (4x4 list) and fit (the estimate's
     ``warp_touch.pose.fit`` verdict as a dict); the pose metrics are None when the run has too
     few contacts for an estimate (the reason is in ``error``).
     """
-    from warp_touch.holder import holder_keep_mask
+    from warp_touch.holder import estimation_cloud
 
-    keep = holder_keep_mask(run.points, run.holder, run.meta, device)
-    points, normals = run.points[keep], run.normals[keep]
+    points, normals, keep, added = estimation_cloud(run.points, run.normals, run.holder, run.meta, holder_contacts, device)
+    explorer = run.points[keep]
     row = {
         "object": obj.name,
-        "contacts": int(len(points)),
+        "contacts": int(len(explorer)),
         "holder_dropped": int((~keep).sum()),
+        "holder_contacts": added,
         "steps": int(run.meta.get("steps", len(run.wrist_poses) - 1)),
-        "iou": metrics.coverage_iou(points, obj.vertices, obj.faces, run.object_pose),
-        "voxel_iou": metrics.voxel_iou(points, obj.vertices, obj.faces, run.object_pose),
+        "iou": metrics.coverage_iou(explorer, obj.vertices, obj.faces, run.object_pose),
+        "voxel_iou": metrics.voxel_iou(explorer, obj.vertices, obj.faces, run.object_pose),
         "add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None, "fit": None, "error": None,
     }
     try:
@@ -178,7 +182,7 @@ def run(args) -> int:
                                        holder=holder)
                 scored = []
                 for budget, run_data in zip(budgets, runs):
-                    row = evaluate_run(run_data, obj, seed=seed, device=args.device)
+                    row = evaluate_run(run_data, obj, seed=seed, device=args.device, holder_contacts=not args.no_holder_contacts)
                     row.update(explorer=explorer, trial=trial, budget=budget)
                     rows.append(row)
                     if row["error"] is not None:

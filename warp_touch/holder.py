@@ -399,3 +399,20 @@ def holder_keep_mask(points, holder: dict, meta: dict, device=None) -> np.ndarra
     rotator = meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
     hand = HandModel.build("left", device=device, thumb_rotator=rotator)
     return ~holder_contact_mask(hand, holder["holder_wrist_pose"], holder["holder_finger_bends"], points)
+
+
+def estimation_cloud(points, normals, holder: dict, meta: dict, holder_contacts: bool = True, device=None):
+    """The contacts a pose estimate of a run uses: the explorer's ``points`` / ``normals`` (N, 3)
+    less those on the holder (``holder_keep_mask``), then, when ``holder_contacts`` is set and the
+    run records them, the holder's own contacts (``holder_points`` / ``holder_normals``: its
+    touch states' contacts at its grasp, normals from its kinematics, the convention of the
+    explorer's). Returns points (M, 3), normals (M, 3), keep (N,) bool (the explorer's contacts
+    kept) and the number of holder contacts added."""
+    keep = holder_keep_mask(points, holder, meta, device)
+    points, normals = points[keep], normals[keep]
+    added = 0
+    if holder_contacts and "holder_points" in holder and len(holder["holder_points"]):
+        points = np.concatenate([points, holder["holder_points"].astype(points.dtype)])
+        normals = np.concatenate([normals, holder["holder_normals"].astype(normals.dtype)])
+        added = len(holder["holder_points"])
+    return points, normals, keep, added

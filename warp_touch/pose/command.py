@@ -76,14 +76,15 @@ def run_estimate_pose(args) -> int:
     if args.contact_offset is not None:
         check_contact_offset(args.contact_offset, "--contact-offset")
     cloud = read_cloud(args.run)
-    keep = np.ones(len(cloud.points), dtype=bool)
-    if cloud.holder:  # drop the contacts on the holding hand, from its recorded pose and joint angles
-        from warp_touch.holder import holder_keep_mask
+    keep, added = np.ones(len(cloud.points), dtype=bool), 0
+    if cloud.holder:  # drop the contacts on the holding hand (its recorded pose and joint angles), add its own
+        from warp_touch.holder import estimation_cloud
 
-        keep = holder_keep_mask(cloud.points, cloud.holder, cloud.meta, device)
-    if not keep.any():
-        raise InputError(f"every contact of {args.run} lies on the holding hand at its recorded pose; nothing is left to estimate from")
-    cloud = dataclasses.replace(cloud, points=cloud.points[keep], normals=cloud.normals[keep])
+        points, normals, keep, added = estimation_cloud(cloud.points, cloud.normals, cloud.holder, cloud.meta,
+                                                        holder_contacts=not args.no_holder_contacts, device=device)
+        if not keep.any():
+            raise InputError(f"every contact of {args.run} lies on the holding hand at its recorded pose; nothing is left to estimate from")
+        cloud = dataclasses.replace(cloud, points=points, normals=normals)
     mesh = load_mesh(args.mesh, args.scale)
     offset = cloud.contact_offset if args.contact_offset is None else args.contact_offset
     result = estimate(
@@ -97,6 +98,7 @@ def run_estimate_pose(args) -> int:
         warnings.warn(f"{result.fit.reason}; reported anyway (--accept-poor-fit)", stacklevel=1)
     record = pose_record(result.pose, result.score, result.time_s, result.fit, cloud.object_pose, mesh.vertices, mesh.faces)
     record["holder_dropped"] = int((~keep).sum())
+    record["holder_contacts"] = added
     if args.out:
         write_pose_json(args.out, record, result.ranked)
     if args.plot:
@@ -106,7 +108,8 @@ def run_estimate_pose(args) -> int:
     else:
         print(f"pose (object-to-world):\n{np.array2string(result.pose, precision=5, suppress_small=True)}")
         if cloud.holder:
-            print(f"dropped {record['holder_dropped']} contacts on the holding hand (its recorded pose and joint angles)")
+            print(f"dropped {record['holder_dropped']} contacts on the holding hand (its recorded pose and joint angles); "
+                  f"added its own {added} contacts")
         print(f"score {result.score:.4f}  time {result.time_s:.3f} s  surface {result.surface}  "
               f"fit {100 * result.fit.inlier_fraction:.0f} % of contacts on the model")
         if record["add_s_m"] is not None:
