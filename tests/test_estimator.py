@@ -220,8 +220,8 @@ def test_cli_prints_one_json_object_and_writes_pose(tmp_path, capsys):
     rc = main(["estimate-pose", str(tmp_path / "run.npz"), "--mesh", str(mesh_path), "--json", "--out", str(out), "--plot", str(plot)])
     assert rc == 0
     record = json.loads(capsys.readouterr().out)
-    assert set(record) == {"pose", "score", "time_s", "add_s_m", "auc_add_s", "add_m", "fit", "holder_dropped"}
-    assert record["holder_dropped"] == 0  # no holder in the run
+    assert set(record) == {"pose", "score", "time_s", "add_s_m", "auc_add_s", "add_m", "fit", "holder_dropped", "holder_contacts"}
+    assert record["holder_dropped"] == record["holder_contacts"] == 0  # no holder in the run
     assert np.array(record["pose"]).shape == (4, 4) and record["fit"]["accepted"] is True
     assert record["add_s_m"] < 0.005 and record["auc_add_s"] == pytest.approx(1.0 - record["add_s_m"] / 0.1)
     saved = json.loads(out.read_text())
