@@ -213,10 +213,9 @@ class Holder:
         hp, _ = self.hand.proxy_points_world(wr[:, :3], wr[:, 3:], cand["bend"])
         hp = hp.reshape(len(worlds), K, -1, 3)
         clear = np.zeros((len(worlds), K), dtype=bool)
-        for i in range(len(worlds)):
-            tree = cKDTree(np.concatenate([ex_closed[i], ex_open[i]]))
-            for k in range(K):
-                clear[i, k] = tree.query(hp[i, k], k=1)[0].min() >= self.config.hand_clearance
+        for i in range(len(worlds)):  # one tree and one query per world, all its candidates at once
+            gap = cKDTree(np.concatenate([ex_closed[i], ex_open[i]])).query(hp[i].reshape(-1, 3), k=1)[0]
+            clear[i] = gap.reshape(K, -1).min(axis=1) >= self.config.hand_clearance
         return clear
 
     def grasp(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
@@ -245,14 +244,12 @@ class Holder:
                 eps = self._epsilon(cand, todo)
                 eps[~self._clear_of_explorer(cand, todo)] = -1.0
                 pick = np.argmax(eps, axis=1)
-                for i, w in enumerate(todo):
-                    j = np.flatnonzero(worlds == w)[0]
-                    e = eps[i, pick[i]]
-                    if e > 0.0:
-                        row = i * K + pick[i]
-                        best[int(w)] = {key: v[row] for key, v in cand.items()}
-                        out["stable"][j], out["epsilon"][j] = True, e
-                        pending[j] = False
+                e = eps[np.arange(len(todo)), pick]
+                held = np.flatnonzero(e > 0.0)  # positions in todo; np.flatnonzero(pending)[held] in worlds
+                for i in held:
+                    best[int(todo[i])] = {key: v[i * K + pick[i]] for key, v in cand.items()}
+                j = np.flatnonzero(pending)[held]
+                out["stable"][j], out["epsilon"][j], pending[j] = True, e[held], False
                 if not pending.any():
                     break
             if not pending.any():
