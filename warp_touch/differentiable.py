@@ -31,7 +31,7 @@ import warp as wp
 from warp_touch import kernels
 from warp_touch.kernels import pose_loss as pose_loss_kernels
 from warp_touch.kernels import pose_tape
-from warp_touch.pose.estimator import PoseConfig, PoseModel, free_balls
+from warp_touch.pose.estimator import PoseConfig, PoseModel, free_balls, term_scales, term_weights
 from warp_touch.pose.fit import downsample_cloud
 
 
@@ -86,8 +86,8 @@ class LossSetup:
             free=wp.array(free.astype(np.float32), dtype=wp.vec4, device=device),
             ray_origin=no_rays,
             ray_target=no_rays,
-            sigma=(st.sigma_point, st.sigma_normal, config.sigma_free, config.sigma_depth),
-            weight=(config.weight_point / len(points), config.weight_normal / len(points), config.weight_free / max(len(free), 1), 0.0),
+            sigma=term_scales(config, st),
+            weight=term_weights(config, len(points), len(free))[:3] + (0.0,),
             exact=st.exact,
             max_dist=config.exact_max_dist,
             contact_offset=(1.0 - config.offset_along_normal) * contact_offset,

@@ -138,6 +138,19 @@ class PoseConfig:
     )
 
 
+def term_weights(config: PoseConfig, n_points: int, n_free: int, n_rays: int = 0) -> tuple:
+    """The four loss terms' weights (point, normal, free, depth) for ``n_points`` contacts,
+    ``n_free`` free balls and ``n_rays`` depth rays: each term's config weight over its count,
+    so a term's loss is a mean."""
+    return (config.weight_point / n_points, config.weight_normal / n_points,
+            config.weight_free / max(n_free, 1), config.weight_depth / max(n_rays, 1))
+
+
+def term_scales(config: PoseConfig, stage) -> tuple:
+    """The four loss terms' scales of ``stage`` (point [m], normal, free [m], depth [m])."""
+    return (stage.sigma_point, stage.sigma_normal, config.sigma_free, config.sigma_depth)
+
+
 @dataclass
 class PoseEstimate:
     """Result of ``estimate``.
@@ -352,13 +365,8 @@ class _Problem:
         n, n_free = self.counts[subset], self.n_free[subset]
         rays = (self.ray_origin, self.ray_target) if stage.exact and self.n_rays else (self.empty_rays, self.empty_rays)
         n_rays = self.n_rays if stage.exact else 0
-        weight = (
-            c.weight_point / n,
-            c.weight_normal / n,
-            c.weight_free / max(n_free, 1),
-            c.weight_depth / max(n_rays, 1),
-        )
-        sigma = (stage.sigma_point, stage.sigma_normal, c.sigma_free, c.sigma_depth)
+        weight = term_weights(c, n, n_free, n_rays)
+        sigma = term_scales(c, stage)
 
         def launch(part):
             r, t = part
