@@ -19,6 +19,9 @@ NumPy, float64, on the host. Conventions (``docs/grasp.md``):
   origin is not strictly inside the hull, when there are fewer than 7 wrenches or when the
   wrenches do not span the 6-D wrench space (a flat hull): no Qhull error escapes.
 - Force closure: epsilon > 0 (``force_closure``).
+- The signed distance (``wrench_distance``, ``grasp_distance``): the origin's distance to the
+  hull's nearest facet plane, negative outside; epsilon is its positive part. It ranks grasps
+  that are not yet force closure (the holder's expert).
 
 Batched over grasps by a world index per contact (``grasp_epsilon``): the wrenches of all
 contacts are formed in one vectorised pass, then Qhull runs once per world (a Python loop; one
@@ -110,8 +113,57 @@ def contact_wrenches(
     return np.concatenate([f, torque], axis=2)
 
 
+def wrench_distance(wrenches) -> float:
+    """Signed Ferrari-Canny distance of a set of wrenches: the origin's distance to the nearest
+    facet plane of their convex hull, positive when the origin lies inside the hull (then it is
+    epsilon), negative outside (minus its distance beyond the facet plane it is farthest beyond),
+    0 on the boundary. The holder's expert ranks grasps that are not yet force closure by it.
+
+    A hull that does not span 6-D (fewer than 7 wrenches, or the smallest singular value of the
+    centred wrenches below ``HULL_TOLERANCE`` of the largest) is flat: a facet plane runs through
+    its affine span, so the distance is minus the larger of the origin's distance to that span
+    and its signed distance beyond the hull within the span (never positive: a flat hull holds no
+    ball). One wrench: minus its norm.
+
+    Args:
+        wrenches: (M, 6) wrenches (``contact_wrenches`` reshaped to (N * edges, 6)), M >= 1.
+
+    Returns:
+        the signed distance (wrench units); ``-inf`` for no wrenches.
+    """
+    w = _wrenches(wrenches)
+    if len(w) == 0:
+        return -np.inf
+    mean = w.mean(axis=0)
+    _, s, vt = np.linalg.svd(w - mean, full_matrices=False)
+    rank = int((s > HULL_TOLERANCE * max(1.0, s[0])).sum())
+    if rank == 6:
+        return -float(_facets(w)[:, 6].max())  # a . 0 + b of every facet: the origin's excess
+    basis = vt[:rank]  # (rank, 6) orthonormal basis of the hull's affine span
+    origin = -mean @ basis.T  # the origin's projection, span coordinates
+    off = float(np.linalg.norm(-mean - origin @ basis))  # the origin's distance to the span
+    coords = (w - mean) @ basis.T
+    if rank == 0:
+        beyond = -np.inf
+    elif rank == 1:
+        beyond = float(max(coords[:, 0].min() - origin[0], origin[0] - coords[:, 0].max()))
+    else:
+        eq = _facets(coords)
+        beyond = float((eq[:, :-1] @ origin + eq[:, -1]).max())
+    return -max(off, beyond)
+
+
+def _facets(points: np.ndarray) -> np.ndarray:
+    """(F, D + 1) facet equations (a, b) of the convex hull of ``points`` (M, D) that span D-D:
+    a . x + b <= 0 inside, a a unit outward normal. Joggled input (perturbed by about 1e-11 of
+    the points' size): simplicial facets, no precision errors on the many coplanar edge
+    wrenches, faster than Qhull's facet merging."""
+    return ConvexHull(points, qhull_options="QJ").equations
+
+
 def wrench_epsilon(wrenches) -> float:
-    """Ferrari-Canny epsilon of a set of wrenches: the largest origin-centred ball in their convex hull.
+    """Ferrari-Canny epsilon of a set of wrenches: the largest origin-centred ball in their convex
+    hull, the positive part of :func:`wrench_distance`.
 
     Args:
         wrenches: (M, 6) wrenches (``contact_wrenches`` reshaped to (N * edges, 6)).
@@ -120,26 +172,15 @@ def wrench_epsilon(wrenches) -> float:
         epsilon >= 0 (0 when the origin is not strictly inside the hull, for fewer than 7
         wrenches and for wrenches that do not span 6-D).
     """
-    w = np.asarray(wrenches, dtype=np.float64)
-    if w.ndim != 2 or w.shape[1] != 6 or not np.all(np.isfinite(w)):
-        raise InputError(f"wrenches have shape {w.shape} or are not finite; pass finite (M, 6) wrenches")
+    w = _wrenches(wrenches)
     if len(w) < 7:
         return 0.0
     # all wrenches on one side of a coordinate plane: the origin is not strictly inside the hull
     # (a cheap first test, the common case of contacts that all push one way)
     if (w.max(axis=0) <= HULL_TOLERANCE).any() or (w.min(axis=0) >= -HULL_TOLERANCE).any():
         return 0.0
-    centred = w - w.mean(axis=0)
-    s = np.linalg.svd(centred, compute_uv=False)
-    if s[-1] <= HULL_TOLERANCE * max(1.0, s[0]):
-        return 0.0
-    # joggled input (perturbed by about 1e-11 of the wrenches' size): simplicial facets, no
-    # precision errors on the many coplanar edge wrenches, faster than Qhull's facet merging
-    hull = ConvexHull(w, qhull_options="QJ")
-    # facet equations: unit outward normal a and offset b, a . x + b <= 0 inside; the origin's
-    # distance to a facet's plane is -b, negative when the origin lies outside that facet
-    distance = -hull.equations[:, 6].max()
-    return float(distance) if distance > HULL_TOLERANCE else 0.0
+    distance = wrench_distance(w)
+    return distance if distance > HULL_TOLERANCE else 0.0
 
 
 def grasp_epsilon(points, normals, center, radius, world=None, num_worlds: int | None = None,
@@ -162,6 +203,20 @@ def grasp_epsilon(points, normals, center, radius, world=None, num_worlds: int |
     Returns:
         (W,) float64 epsilon per world (0 for a world without force closure, or without contacts).
     """
+    return _per_world(wrench_epsilon, 0.0, points, normals, center, radius, world, num_worlds, mu, edges)
+
+
+def grasp_distance(points, normals, center, radius, world=None, num_worlds: int | None = None,
+                   mu: float = DEFAULT_FRICTION, edges: int = CONE_EDGES) -> np.ndarray:
+    """Signed Ferrari-Canny distance (:func:`wrench_distance`) of one grasp per world, arguments as
+    :func:`grasp_epsilon` (whose epsilon is its positive part). Returns (W,) float64, ``-inf``
+    for a world without contacts."""
+    return _per_world(wrench_distance, -np.inf, points, normals, center, radius, world, num_worlds, mu, edges)
+
+
+def _per_world(metric, empty: float, points, normals, center, radius, world, num_worlds, mu, edges) -> np.ndarray:
+    """``metric`` of each world's edge wrenches (``grasp_epsilon``'s arguments), ``empty`` for a
+    world without contacts."""
     p = _points(points)
     n = np.asarray(normals, dtype=np.float64)
     if n.shape != p.shape:
@@ -193,19 +248,26 @@ def grasp_epsilon(points, normals, center, radius, world=None, num_worlds: int |
     idx = world[keep]
     c_rows = c[idx] if c.ndim == 2 else c
     wrenches = contact_wrenches(p[keep], n[keep], c_rows, r[idx] if r.ndim == 1 else r, mu, edges)
-    epsilon = np.zeros(num_worlds, dtype=np.float64)
+    value = np.full(num_worlds, empty, dtype=np.float64)
     order = np.argsort(idx, kind="stable")
     starts = np.searchsorted(idx[order], np.arange(num_worlds + 1))
     for w in range(num_worlds):
         rows = order[starts[w]:starts[w + 1]]
         if len(rows):
-            epsilon[w] = wrench_epsilon(wrenches[rows].reshape(-1, 6))
-    return epsilon
+            value[w] = metric(wrenches[rows].reshape(-1, 6))
+    return value
 
 
 def force_closure(epsilon) -> np.ndarray:
     """Force closure per grasp: epsilon > 0. ``epsilon`` scalar or (W,); returns bool of the same shape."""
     return np.asarray(epsilon) > 0.0
+
+
+def _wrenches(wrenches) -> np.ndarray:
+    w = np.asarray(wrenches, dtype=np.float64)
+    if w.ndim != 2 or w.shape[1] != 6 or not np.all(np.isfinite(w)):
+        raise InputError(f"wrenches have shape {w.shape} or are not finite; pass finite (M, 6) wrenches")
+    return w
 
 
 def _points(points) -> np.ndarray:
