@@ -232,7 +232,7 @@ class TouchEnv:
         hand: the explorer :class:`HandModel` (default: the built-in right hand).
         object_index: optional (W,) ints.
         holder: a ``warp_touch.holder.HolderConfig`` to add the holding (left) hand to every
-            world, whose scripted expert grasps the object at every reset (``docs/holder.md``);
+            world, whose holding adjustment grasps the object at every reset (``docs/holder.md``);
             None (the default): no holder, the holder's side is the workspace plane.
     """
 
@@ -315,7 +315,8 @@ class TouchEnv:
             s.holder_contact_point = wp.zeros((num_worlds, NUM_HOLDER_TOUCH), dtype=wp.vec3, device=dev)
             s.holder_contact_normal = wp.zeros((num_worlds, NUM_HOLDER_TOUCH), dtype=wp.vec3, device=dev)
             self.holder_report = {"stable": np.zeros(num_worlds, bool), "epsilon": np.zeros(num_worlds),
-                                  "resets": np.zeros(num_worlds, np.int64), "rounds": np.zeros(num_worlds, np.int64)}
+                                  "resets": np.zeros(num_worlds, np.int64), "rounds": np.zeros(num_worlds, np.int64),
+                                  "steps": np.zeros(num_worlds, np.int64)}
 
     @staticmethod
     def _make_shards(W: int, threads: int) -> list[tuple[int, int]]:
@@ -347,7 +348,8 @@ class TouchEnv:
     def _hold(self, mask: np.ndarray) -> None:
         """With a holder: the holding adjustment of the worlds in ``mask`` whose explorers have just
         reset; its outcome goes into ``holder_report`` ((W,) "stable", "epsilon", "resets" (object
-        poses given up on in the last adjustment), "rounds" (candidate rounds it ran)). A world
+        poses given up on in the last adjustment), "rounds" (holder starts it ran), "steps"
+        (holder actions it took until the stable grasp)). A world
         left without a stable grasp is done and does not act until a reset grasps it."""
         if self.holder is None:
             return

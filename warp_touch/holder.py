@@ -1,22 +1,35 @@
 """The holding hand: the project's left Ability Hand holding the object from the side opposite the
-explorer, and the scripted grasp expert that finds its grasp (the paper's "Holding Adjustment").
+explorer, and the holding adjustment that brings it to a stable grasp (the paper's "Holding
+Adjustment").
 
 Set-up (``docs/holder.md``): both hands start on opposite sides of a randomly posed object, palms
 towards it. The explorer approaches along its palm normal and stops at its first contact
-(``touch_step_kernel``'s reset), then holds still as support. The holder's expert is privileged
-(it knows the mesh and its pose): it draws ``HolderConfig.candidates`` wrist poses per world on
-the far side, each approaching along its palm normal until the hand meets the object and closing
-its fingers, all of them as extra worlds of one batched launch of the same ``touch_step_kernel``
-with the holder's ``HandData`` (the same approach, finger closing and contact recording as the
-explorer's; one implementation). A candidate is kept only where the two hands stay clear of each
-other; among those, the one with the largest Ferrari-Canny epsilon of both hands' contacts
-(``warp_touch.grasp.grasp_epsilon``) wins, and the grasp is stable when that epsilon is > 0
-(force closure). After ``rounds`` rounds without a stable candidate the world resets (a new
-object pose and explorer start) and the holder tries again, at most ``max_poses`` times.
+(``touch_step_kernel``'s reset), then holds still as support. The holder starts at a random wrist
+pose on the far side (a direction within ``HolderConfig.cone_deg`` of the side opposite the
+explorer, random roll), approaches along its palm normal until it meets the object and closes its
+fingers (the same kernel's reset of a holder world, with the holder's ``HandData``). Then, until
+its grasp is stable, a chooser picks one of its 12 actions (the explorer's: 1 cm translations
+and 0.1 rad rotations of the wrist, clipped against the object) and the holder world steps
+(move, then every finger closes until an FSR fires: the same kernel), up to
+``HolderConfig.adjust_steps`` actions per start; then a new start (``rounds`` starts per object
+pose), then a new object pose (``max_poses``). The grasp is stable when the Ferrari-Canny epsilon
+of both hands' contacts (``warp_touch.grasp``) is > 0 (force closure) and the two hands stay
+``hand_clearance`` apart. The choosers (``HolderConfig.mode``):
 
-The holder's touch states are 24 per world (its 20 finger FSR regions, finger-major as the
-explorer's, then its 4 palm FSRs): a palm FSR fires where a palm proxy in its area lies within
-the contact band of the object (``contact_tol + converge_tol``), recorded at its nearest proxy.
+- ``"scripted"``, the expert (privileged: the mesh and the pose): a one-step lookahead that
+  simulates each of the 12 actions from the holder's current state as 12 extra worlds of the
+  same launch and takes the one whose outcome has the largest signed Ferrari-Canny distance
+  (``grasp.grasp_distance``; outcomes that break the hands' clearance are excluded unless all
+  do). It can label any state, so it records demonstrations and relabels DAgger's states.
+- ``"naive"``, the baseline: closes along its palm normal from each start and never adjusts.
+- ``"policy"``, the imitation-trained MLP (``warp_touch.holder_policy``) on the holder's own
+  observation (``holder_observation``: F, R, T, 32 floats).
+
+The holder's worlds are ``SLOTS`` per env world, world-major: slot 0 of world w (``w * SLOTS``)
+is its holder, slots 1..12 the expert's lookahead of actions 0..11. The holder's touch states are
+24 per world (its 20 finger FSR regions, finger-major as the explorer's, then its 4 palm FSRs):
+a palm FSR fires where a palm proxy in its area lies within the contact band of the object
+(``contact_tol + converge_tol``), recorded at its nearest proxy.
 Units metres, radians; poses x y z qx qy qz qw (Warp's quaternion order).
 """
 
@@ -27,6 +40,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import warp as wp
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from warp_touch import grasp
 from warp_touch.errors import InputError
@@ -39,16 +53,26 @@ from warp_touch.transforms import matrix_to_transform, transform_to_matrix
 NUM_PALM_FSRS = 4
 NUM_HOLDER_TOUCH = touch_kernels.NUM_FINGERS * touch_kernels.NUM_REGIONS + NUM_PALM_FSRS
 """Touch states of the holder: 20 finger FSR regions and 4 palm FSRs (T in B^24)."""
+NUM_HOLDER_ACTIONS = int(touch_kernels.NUM_ACTIONS)
+SLOTS = 1 + NUM_HOLDER_ACTIONS
+"""Holder worlds per env world: the holder itself, then the expert's lookahead of each action."""
+MODES = ("scripted", "naive", "policy")
 
 
 @dataclass
 class HolderConfig:
-    """Settings of the holding hand and its scripted grasp expert (units: metres, degrees)."""
+    """Settings of the holding hand and its holding adjustment (units: metres, degrees)."""
 
-    candidates: int = 16
-    """Candidate holder wrist poses per world and round, each an extra world of one launch."""
+    mode: str = "scripted"
+    """Who picks the holder's actions: "scripted" (the expert's one-step lookahead), "naive"
+    (close along the palm normal, no adjustment) or "policy" (the imitation-trained policy)."""
+    policy: object = None
+    """With mode "policy": a policy file (``train/train_holder.py``), None for the shipped one,
+    or a ``warp_touch.holder_policy.HolderPolicy`` (training passes its current network)."""
+    adjust_steps: int = 12
+    """Holder actions per start before the attempt starts again from a new start pose."""
     rounds: int = 3
-    """Rounds of candidates per object pose before the world resets with a new object pose."""
+    """Starts per object pose before the world resets with a new object pose."""
     max_poses: int = 8
     """Object poses (resets) tried per world before its grasp attempt counts as failed."""
     cone_deg: float = 45.0
@@ -61,7 +85,7 @@ class HolderConfig:
     friction: float = grasp.DEFAULT_FRICTION
     """Coulomb friction coefficient of the grasp's contacts (the epsilon's friction cones)."""
     hand_clearance: float = 0.02
-    """A candidate is kept only where every proxy of one hand lies at least this far from every
+    """A grasp counts only where every proxy of one hand lies at least this far from every
     proxy of the other (open and closed fingers) [m]: more than the two proxy sets' covering
     radii (palm proxies 12 mm apart, so no surface point is more than about 8.5 mm from a proxy)
     together, so no link of one hand can enter a link of the other."""
@@ -72,10 +96,16 @@ class HolderConfig:
 
 def check_holder_config(config: HolderConfig) -> HolderConfig:
     """``config`` when its settings are usable, else ``InputError`` naming the setting."""
-    for name in ("candidates", "rounds", "max_poses"):
+    if config.mode not in MODES:
+        raise InputError(f"holder mode {config.mode!r} is not known: use one of {', '.join(MODES)}")
+    if config.policy is not None and config.mode != "policy":
+        raise InputError(f"a holder policy was given with holder mode {config.mode!r}: it is used only with mode policy "
+                         "(--holder-policy needs --holder policy)")
+    for name in ("adjust_steps", "rounds", "max_poses"):
         value = getattr(config, name)
-        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
-            raise InputError(f"holder {name} must be an integer of at least 1, got {value!r}")
+        least = 0 if name == "adjust_steps" else 1
+        if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < least:
+            raise InputError(f"holder {name} must be an integer of at least {least}, got {value!r}")
     if not 0.0 < config.cone_deg <= 90.0:
         raise InputError(f"holder cone_deg must lie in (0, 90] degrees, got {config.cone_deg!r}")
     if not config.friction >= 0.0:
@@ -85,12 +115,28 @@ def check_holder_config(config: HolderConfig) -> HolderConfig:
     return config
 
 
+def holder_observation(wrist, wrist_start, bend, touch, axes) -> np.ndarray:
+    """The holder's observation, the paper's F, R, T: (N, 32) float32 of its finger bends ``bend``
+    (N, 5) [rad], its wrist rotation relative to its start (the rotation vector of
+    ``q_start^-1 q`` on the action axes right, up, forward, as the explorer's R) from its wrist
+    poses ``wrist`` and ``wrist_start`` (N, 7) x y z qx qy qz qw, and its touch states ``touch``
+    (N, 24) in {0, 1}. ``axes`` (3, 3): the action axes in the wrist frame, one per row."""
+    wrist, wrist_start = np.asarray(wrist, dtype=np.float64), np.asarray(wrist_start, dtype=np.float64)
+    rel = Rotation.from_quat(wrist_start[:, 3:7]).inv() * Rotation.from_quat(wrist[:, 3:7])
+    rotation = rel.as_rotvec() @ np.asarray(axes, dtype=np.float64).T
+    return np.concatenate([np.asarray(bend, dtype=np.float64), rotation, np.asarray(touch, dtype=np.float64)], axis=1).astype(np.float32)
+
+
 class Holder:
-    """The holding hand of a ``warp_touch.env.TouchEnv``: its hand model, its ``HandData`` and the
-    scripted grasp expert's candidate worlds (W * K of them, world-major: candidate k of world w
-    is ``w * K + k``), sharing the env's object signed-distance data.
+    """The holding hand of a ``warp_touch.env.TouchEnv``: its hand model, its ``HandData``, its
+    worlds (``SLOTS`` per env world, world-major: slot 0 the holder, slots 1..12 the expert's
+    lookahead) sharing the env's object signed-distance data, and its chooser.
 
     Built by ``TouchEnv(..., holder=HolderConfig())``; :meth:`grasp` runs the holding adjustment.
+    For training (``train/train_holder.py``): where ``record`` is a list, every state in which a
+    chooser acts appends (observations (n, 32), the expert's actions (n,)); in mode "policy"
+    ``expert_share`` is the probability that the expert's action is taken instead of the
+    policy's (DAgger's mixing; 0 by default).
     """
 
     def __init__(self, env, config: HolderConfig, seed: int):
@@ -105,14 +151,23 @@ class Holder:
             name = m.objects[int(m.object_index.numpy()[big])].name
             raise InputError(f"object {name} (radius {radius[big]:.3f} m) is too large for the two hands: "
                              f"the holder grasps objects up to {config.max_object_radius} m radius (HolderConfig.max_object_radius)")
+        self.policy = None
+        if config.mode == "policy":
+            from warp_touch.holder_policy import HolderPolicy, load_holder_policy
+
+            self.policy = config.policy if isinstance(config.policy, HolderPolicy) else load_holder_policy(config.policy)
+        self.record = None
+        self.expert_share = 0.0
+        self._rng = np.random.default_rng([seed, 2])
         self.hand = HandModel.build("left", device=dev, thumb_rotator=config.thumb_rotator)
         self.data = touch_kernels.hand_data(self.hand, dev)
+        self._axes = self.data.axes.numpy().astype(np.float64)
         self._boxes = link_boxes(self.hand)
         self.geometry = touch_kernels.holder_geometry(
             env.num_worlds, [(b["half"], b["radius"]) for b in self._boxes], device=dev)
-        W, K = env.num_worlds, config.candidates
+        W, K = env.num_worlds, SLOTS
         side = -np.asarray(cfg.explorer_side, dtype=np.float64)
-        # every finger region fires at most once per touch: 20 contacts per candidate
+        # every finger region fires at most once per touch: 20 contacts per holder world and step
         self.candidate_config = replace(
             cfg, explorer_side=tuple(side / np.linalg.norm(side)), start_cone_deg=float(config.cone_deg),
             contact_capacity=touch_kernels.NUM_FINGERS * touch_kernels.NUM_REGIONS, voxel_capacity=16,
@@ -140,41 +195,50 @@ class Holder:
         self._palm = np.flatnonzero(palm_region >= 0)
         self._palm_region = palm_region[self._palm]
 
-    def _launch(self, worlds: np.ndarray) -> None:
-        """Reset (approach and touch) the candidates of ``worlds`` (indices), one batched launch
-        per shard; the other candidates are skipped."""
-        env, K = self.env, self.config.candidates
-        m = env.model
-        reset = np.zeros(env.num_worlds * K, dtype=np.int32)
-        reset[(worlds[:, None] * K + np.arange(K)).ravel()] = 1
+    def _launch(self, rows: np.ndarray, actions: np.ndarray | None = None) -> None:
+        """One batched launch (per shard) of the holder worlds ``rows`` (indices into the W *
+        SLOTS worlds); the others are skipped. ``actions`` None: each starts (a random far-side
+        start pose, the approach, the fingers closing: the kernel's reset); else ``actions``
+        (len(rows),) in [0, 12): each steps (move, fingers closing), its contacts restarted so
+        that they are this step's."""
+        env, n = self.env, self.env.num_worlds * SLOTS
+        m, s = env.model, self.state
+        reset = np.zeros(n, dtype=np.int32)
+        act = np.full(n, touch_kernels.ACTION_SKIP, dtype=np.int32)
+        if actions is None:
+            reset[rows] = 1
+        else:
+            act[rows] = actions
+            count = s.contacts.count.numpy()
+            count[rows] = 0
+            s.contacts.count.assign(count)
         self._reset.assign(reset)
-        self.state.object_pose.assign(env.state.object_pose.numpy()[self._rep])
+        self._actions.assign(act)
+        s.object_pose.assign(env.state.object_pose.numpy()[self._rep])
         self.model.object_center.assign(m.object_center.numpy()[self._rep])
 
         def run(start, count):
-            touch_kernels.touch_step(self.model, self.state, self._reset, self._actions, start, count)
+            touch_kernels.touch_step(self.model, s, self._reset, self._actions, start, count)
 
         if env._pool is None:
             for start, count in self._shards:
                 run(start, count)
         else:
-            for fut in [env._pool.submit(run, a, n) for a, n in self._shards]:
+            for fut in [env._pool.submit(run, a, c) for a, c in self._shards]:
                 fut.result()
 
-    def candidate_touches(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
-        """The grasps of the candidates of ``worlds`` (indices) after :meth:`_launch`, n = K *
-        len(worlds) rows (candidate k of worlds[i] in row i * K + k): "wrist" (n, 7), "bend"
-        (n, 5), "touch" (n, 24) in {0, 1}, "points" and "normals" (n, 24, 3) (one contact per
-        firing touch state, zeros elsewhere; normals the object's outward normal estimated from
-        the holder's kinematics)."""
-        s, cfg, K = self.state, self.candidate_config, self.config.candidates
-        rows = (worlds[:, None] * K + np.arange(K)).ravel()
+    def touches(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """The grasps of the holder worlds ``rows`` (n indices into the W * SLOTS worlds) after
+        their last launch: "wrist" and "wrist_start" (n, 7), "bend" (n, 5), "touch" (n, 24) in
+        {0, 1}, "points" and "normals" (n, 24, 3) (one contact per firing touch state, zeros
+        elsewhere; normals the object's outward normal estimated from the holder's kinematics)."""
+        s, cfg = self.state, self.candidate_config
         wrist = s.wrist.numpy()[rows].astype(np.float64)
         bend = s.finger_bend.numpy()[rows].astype(np.float64)
-        n_cand = len(rows)
-        touch = np.zeros((n_cand, NUM_HOLDER_TOUCH))
-        points = np.zeros((n_cand, NUM_HOLDER_TOUCH, 3))
-        normals = np.zeros((n_cand, NUM_HOLDER_TOUCH, 3))
+        n_rows = len(rows)
+        touch = np.zeros((n_rows, NUM_HOLDER_TOUCH))
+        points = np.zeros((n_rows, NUM_HOLDER_TOUCH, 3))
+        normals = np.zeros((n_rows, NUM_HOLDER_TOUCH, 3))
         count = s.contacts.count.numpy()[rows]
         used = np.arange(s.contacts.point.shape[1])[None, :] < count[:, None]  # (n, C) filled slots
         row, col = np.nonzero(used)
@@ -188,46 +252,125 @@ class Holder:
         X_obj = s.object_pose.numpy()[rows].astype(np.float64)
         local = _to_local(X_obj, pos)
         obj = np.repeat(self.model.object_index.numpy()[rows], len(self._palm))
-        dist = self.env.model.sdf.query_distance(obj, local.reshape(-1, 3)).reshape(n_cand, -1)
+        dist = self.env.model.sdf.query_distance(obj, local.reshape(-1, 3)).reshape(n_rows, -1)
         band = cfg.contact_tol + cfg.converge_tol
         for k in range(NUM_PALM_FSRS):
             d = np.where((self._palm_region == k)[None, :], dist, np.inf)
             near = np.argmin(d, axis=1)
-            fired = d[np.arange(n_cand), near] <= band
+            fired = d[np.arange(n_rows), near] <= band
             slot = 20 + k
             touch[fired, slot] = 1.0
             points[fired, slot] = pos[fired, near[fired]]
             normals[fired, slot] = -nrm[fired, near[fired]]
-        return {"wrist": wrist, "bend": bend, "touch": touch, "points": points, "normals": normals}
+        return {"wrist": wrist, "wrist_start": s.wrist_start.numpy()[rows].astype(np.float64), "bend": bend,
+                "touch": touch, "points": points, "normals": normals}
 
-    def _clear_of_explorer(self, cand: dict, worlds: np.ndarray) -> np.ndarray:
-        """(len(worlds), K) bool: the candidate's proxies (its bends) stay ``hand_clearance`` from
-        the explorer's proxies at the explorer's bends and open."""
-        env, K = self.env, self.config.candidates
-        ex_wrist = env.state.wrist.numpy()[worlds].astype(np.float64)
-        bends = env.state.finger_bend.numpy()[worlds]
-        open_s = np.broadcast_to(env.model.hand.finger_s_min.numpy(), bends.shape)
-        ex_closed, _ = env.model.hand.proxy_points_world(ex_wrist[:, :3], ex_wrist[:, 3:], bends)
-        ex_open, _ = env.model.hand.proxy_points_world(ex_wrist[:, :3], ex_wrist[:, 3:], open_s)
-        wr = cand["wrist"]
-        hp, _ = self.hand.proxy_points_world(wr[:, :3], wr[:, 3:], cand["bend"])
-        hp = hp.reshape(len(worlds), K, -1, 3)
-        clear = np.zeros((len(worlds), K), dtype=bool)
-        for i in range(len(worlds)):  # one tree and one query per world, all its candidates at once
-            gap = cKDTree(np.concatenate([ex_closed[i], ex_open[i]])).query(hp[i].reshape(-1, 3), k=1)[0]
-            clear[i] = gap.reshape(K, -1).min(axis=1) >= self.config.hand_clearance
-        return clear
+    def _hand_gap(self, grasps: dict, worlds: np.ndarray) -> np.ndarray:
+        """(n,) least distance [m] from the holder's proxies of grasp row i (its bends) to the
+        explorer's proxies of env world ``worlds[i]`` (at the explorer's bends and open); the
+        hands are clear of each other where it is at least ``hand_clearance``."""
+        env = self.env
+        gaps = np.zeros(len(worlds))
+        wr = grasps["wrist"]
+        hp, _ = self.hand.proxy_points_world(wr[:, :3], wr[:, 3:], grasps["bend"])
+        ex_wrist = env.state.wrist.numpy().astype(np.float64)
+        bends = env.state.finger_bend.numpy()
+        open_s = env.model.hand.finger_s_min.numpy()
+        for w in np.unique(worlds):  # one tree and one query per world, all its rows at once
+            i = np.flatnonzero(worlds == w)
+            closed, _ = env.model.hand.proxy_points_world(ex_wrist[w, :3], ex_wrist[w, 3:], bends[w])
+            opened, _ = env.model.hand.proxy_points_world(ex_wrist[w, :3], ex_wrist[w, 3:], open_s)
+            gap = cKDTree(np.concatenate([closed, opened]).reshape(-1, 3)).query(hp[i].reshape(-1, 3), k=1)[0]
+            gaps[i] = gap.reshape(len(i), -1).min(axis=1)
+        return gaps
+
+    def _quality(self, grasps: dict, worlds: np.ndarray) -> np.ndarray:
+        """(n,) signed Ferrari-Canny distance (``grasp.grasp_distance``) of grasp row i's touch
+        states' contacts with the explorer's contacts of env world ``worlds[i]``; its positive
+        part is the grasp's epsilon."""
+        env = self.env
+        pts, nrm, idx = [], [], []
+        count = env.state.contacts.count.numpy()
+        ep, en = env.state.contacts.point.numpy(), env.state.contacts.normal.numpy()
+        center = env.model.object_center.numpy().astype(np.float64)
+        radius = env.model.object_radius.numpy().astype(np.float64)
+        for i, w in enumerate(worlds):
+            fired = grasps["touch"][i] > 0
+            pts += [ep[w, :count[w]], grasps["points"][i, fired]]
+            nrm += [en[w, :count[w]], grasps["normals"][i, fired]]
+            idx += [np.full(count[w] + fired.sum(), i)]
+        return grasp.grasp_distance(
+            np.concatenate(pts), np.concatenate(nrm), center[worlds], radius[worlds],
+            world=np.concatenate(idx).astype(np.int64), num_worlds=len(worlds), mu=self.config.friction,
+        )
+
+    def observation(self, grasps: dict) -> np.ndarray:
+        """(n, 32) the holder's observation (``holder_observation``) of ``touches`` rows."""
+        return holder_observation(grasps["wrist"], grasps["wrist_start"], grasps["bend"], grasps["touch"], self._axes)
+
+    def expert_outcomes(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
+        """The expert's one-step lookahead from the current holder (slot 0) of env ``worlds`` (n
+        indices): each of the 12 actions simulated in its lookahead slot (one launch). Returns
+        "quality" (n, 12) the outcomes' signed distance, "gap" (n, 12) their hands' gap [m],
+        "moved" (n, 12) bool (the move was not blocked outright), and "action" (n,) the expert's
+        choice: the largest quality among the outcomes that keep the hands' clearance and move
+        (a blocked move would leave the holder where it is), else among those that keep the
+        clearance, else the largest gap (away from the explorer); the move that undoes the
+        holder's last one is never chosen (a greedy lookahead would swing between two poses)."""
+        worlds = np.asarray(worlds, dtype=np.int64)
+        n, s = len(worlds), self.state
+        here = worlds * SLOTS
+        ahead = (here[:, None] + 1 + np.arange(NUM_HOLDER_ACTIONS)).ravel()
+        for a in (s.wrist, s.wrist_start, s.step):  # the lookahead slots start from the holder's state
+            v = a.numpy()
+            v[ahead] = np.repeat(v[here], NUM_HOLDER_ACTIONS, axis=0)
+            a.assign(v)
+        self._launch(ahead, np.tile(np.arange(NUM_HOLDER_ACTIONS), n))
+        grasps = self.touches(ahead)
+        on = np.repeat(worlds, NUM_HOLDER_ACTIONS)
+        quality = self._quality(grasps, on).reshape(n, NUM_HOLDER_ACTIONS)
+        gap = self._hand_gap(grasps, on).reshape(n, NUM_HOLDER_ACTIONS)
+        moved = (s.move_fraction.numpy()[ahead] > 0.0).reshape(n, NUM_HOLDER_ACTIONS)
+        last = s.last_action.numpy()[here]
+        undo = (last[:, None] >= 0) & (np.arange(NUM_HOLDER_ACTIONS)[None, :] == (last[:, None] ^ 1))
+        gap = np.where(undo, -np.inf, gap)
+        clear = gap >= self.config.hand_clearance
+        valid = clear & moved
+        score = np.where(valid, quality, -np.inf)
+        score = np.where(valid.any(axis=1, keepdims=True), score, np.where(clear, quality, -np.inf))
+        score = np.where(clear.any(axis=1, keepdims=True), score, gap)
+        return {"quality": quality, "gap": gap, "moved": moved, "action": np.argmax(score, axis=1)}
+
+    def _choose(self, worlds: np.ndarray, grasps: dict) -> np.ndarray:
+        """The actions (n,) of the holders of env ``worlds`` in their current ``grasps``
+        (``touches`` of their slot 0), by the configured chooser; records demonstrations."""
+        expert = None
+        if self.config.mode == "scripted" or self.record is not None or self.expert_share > 0.0:
+            expert = self.expert_outcomes(worlds)["action"]
+        obs = self.observation(grasps)
+        if self.record is not None:
+            self.record.append((obs, expert))
+        if self.config.mode == "scripted":
+            return expert
+        action = self.policy.act(obs)
+        if self.expert_share > 0.0:
+            take = self._rng.random(len(worlds)) < self.expert_share
+            action[take] = expert[take]
+        return action
 
     def grasp(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
         """The holding adjustment of ``worlds`` (indices) whose explorers have just reset (approached
-        and touched): candidate rounds, resets with a new object pose where no stable candidate
-        came, up to ``max_poses`` poses. Writes the winners into the env's holder state and
-        returns per world of ``worlds``: "stable" bool, "epsilon" float, "resets" int (object
-        poses given up on), "rounds" int (candidate rounds run)."""
-        env, hc, K = self.env, self.config, self.config.candidates
+        and touched): per start, the holder's approach and up to ``adjust_steps`` chosen actions
+        until its grasp is stable; ``rounds`` starts per object pose, then a reset with a new
+        object pose, up to ``max_poses`` poses. Writes the stable grasps into the env's holder
+        state and returns per world of ``worlds``: "stable" bool, "epsilon" float, "resets" int
+        (object poses given up on), "rounds" int (starts run), "steps" int (holder actions taken,
+        all starts and poses, until the stable grasp)."""
+        env, hc = self.env, self.config
         worlds = np.asarray(worlds, dtype=np.int64)
         out = {"stable": np.zeros(len(worlds), bool), "epsilon": np.zeros(len(worlds)),
-               "resets": np.zeros(len(worlds), np.int64), "rounds": np.zeros(len(worlds), np.int64)}
+               "resets": np.zeros(len(worlds), np.int64), "rounds": np.zeros(len(worlds), np.int64),
+               "steps": np.zeros(len(worlds), np.int64)}
         pending = np.ones(len(worlds), bool)
         best = {}
         for pose_try in range(hc.max_poses):
@@ -237,19 +380,22 @@ class Holder:
                 out["resets"][pending] += 1
                 env._reset_explorer(mask)
             for _round in range(hc.rounds):
-                todo = worlds[pending]
-                self._launch(todo)
-                out["rounds"][pending] += 1
-                cand = self.candidate_touches(todo)
-                eps = self._epsilon(cand, todo)
-                eps[~self._clear_of_explorer(cand, todo)] = -1.0
-                pick = np.argmax(eps, axis=1)
-                e = eps[np.arange(len(todo)), pick]
-                held = np.flatnonzero(e > 0.0)  # positions in todo; np.flatnonzero(pending)[held] in worlds
-                for i in held:
-                    best[int(todo[i])] = {key: v[i * K + pick[i]] for key, v in cand.items()}
-                j = np.flatnonzero(pending)[held]
-                out["stable"][j], out["epsilon"][j], pending[j] = True, e[held], False
+                pos = np.flatnonzero(pending)  # positions in worlds
+                self._launch(worlds[pos] * SLOTS)
+                out["rounds"][pos] += 1
+                for step in range(hc.adjust_steps + 1):
+                    grasps = self.touches(worlds[pos] * SLOTS)
+                    quality = self._quality(grasps, worlds[pos])
+                    held = (quality > grasp.HULL_TOLERANCE) & (self._hand_gap(grasps, worlds[pos]) >= hc.hand_clearance)
+                    for i in np.flatnonzero(held):
+                        best[int(worlds[pos[i]])] = {key: v[i] for key, v in grasps.items()}
+                    out["stable"][pos[held]], out["epsilon"][pos[held]], pending[pos[held]] = True, quality[held], False
+                    pos = pos[~held]
+                    if not len(pos) or step == hc.adjust_steps or hc.mode == "naive":
+                        break
+                    action = self._choose(worlds[pos], {key: v[~held] for key, v in grasps.items()})
+                    out["steps"][pos] += 1
+                    self._launch(worlds[pos] * SLOTS, action)
                 if not pending.any():
                     break
             if not pending.any():
@@ -283,28 +429,6 @@ class Holder:
             g.box_center.assign(box_center)
             active[held] = 1
         g.active.assign(active)
-
-    def _epsilon(self, cand: dict, worlds: np.ndarray) -> np.ndarray:
-        """(len(worlds), K) Ferrari-Canny epsilon of each candidate with its world's explorer contacts."""
-        env, K = self.env, self.config.candidates
-        pts, nrm, idx = [], [], []
-        count = env.state.contacts.count.numpy()
-        ep, en = env.state.contacts.point.numpy(), env.state.contacts.normal.numpy()
-        center = env.model.object_center.numpy().astype(np.float64)
-        radius = env.model.object_radius.numpy().astype(np.float64)
-        for i, w in enumerate(worlds):
-            for k in range(K):
-                c = i * K + k
-                fired = cand["touch"][c] > 0
-                pts += [ep[w, :count[w]], cand["points"][c, fired]]
-                nrm += [en[w, :count[w]], cand["normals"][c, fired]]
-                idx += [np.full(count[w] + fired.sum(), i * K + k)]
-        eps = grasp.grasp_epsilon(
-            np.concatenate(pts), np.concatenate(nrm), np.repeat(center[worlds], K, axis=0),
-            np.repeat(radius[worlds], K), world=np.concatenate(idx).astype(np.int64), num_worlds=len(worlds) * K,
-            mu=self.config.friction,
-        )
-        return eps.reshape(len(worlds), K)
 
     def _store(self, worlds: np.ndarray, best: dict) -> None:
         """Write the chosen grasps of ``worlds`` into the env's holder state (a world without one:
@@ -348,8 +472,6 @@ def link_boxes(hand: HandModel) -> list[dict]:
 
 def _to_local(X: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Points (N, M, 3) world into the frames of poses X (N, 7) (x y z qx qy qz qw)."""
-    from scipy.spatial.transform import Rotation
-
     R = Rotation.from_quat(X[:, 3:7]).as_matrix()
     return np.einsum("nji,nmj->nmi", R, points - X[:, None, :3])
 
