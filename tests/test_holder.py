@@ -11,7 +11,7 @@ from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.hand import HandModel
 from warp_touch.hand_links import link_meshes, link_poses
-from warp_touch.holder import NUM_HOLDER_TOUCH, HolderConfig, hand_distance, holder_contact_mask
+from warp_touch.holder import NUM_HOLDER_TOUCH, SLOTS, HolderConfig, hand_distance, holder_contact_mask
 from warp_touch.objects import make_primitive
 from warp_touch.shapes import random_shape
 from warp_touch.transforms import transform_to_matrix
@@ -124,7 +124,7 @@ def test_the_holder_leaves_the_explorers_reset_unchanged():
     holder bit for bit (the holder only adds its own state)."""
     plain = TouchEnv(_objects(), WORLDS, TouchConfig(), seed=11, device="cpu")
     plain.reset()
-    held = TouchEnv(_objects(), WORLDS, TouchConfig(), seed=11, device="cpu", holder=HolderConfig(candidates=4, rounds=1, max_poses=1))
+    held = TouchEnv(_objects(), WORLDS, TouchConfig(), seed=11, device="cpu", holder=HolderConfig(adjust_steps=2, rounds=1, max_poses=1))
     held.reset()
     assert plain.state.holder_wrist is None and plain.holder is None
     for name in ("wrist", "object_pose", "finger_bend", "touch", "boundary", "memory"):
@@ -135,12 +135,13 @@ def test_the_holder_leaves_the_explorers_reset_unchanged():
 
 
 def test_seeded_grasps_are_identical():
-    cfg = HolderConfig(candidates=4, rounds=2, max_poses=2)
+    cfg = HolderConfig(adjust_steps=3, rounds=2, max_poses=2)
     runs = []
     for seed in (2, 2, 3):
         env = TouchEnv(_objects()[:2], 2, TouchConfig(), seed=seed, device="cpu", holder=cfg)
         env.reset()
-        runs.append((env.state.holder_wrist.numpy(), env.state.holder_touch.numpy(), env.holder_report["epsilon"].copy()))
+        runs.append((env.state.holder_wrist.numpy(), env.state.holder_touch.numpy(), env.holder_report["epsilon"].copy(),
+                     env.holder_report["steps"].copy()))
         env.close()
     for a, b in zip(runs[0], runs[1]):
         np.testing.assert_array_equal(a, b)
@@ -152,9 +153,13 @@ def test_an_object_too_large_for_the_two_hands_is_refused():
         TouchEnv([make_primitive("cuboid", (0.3, 0.3, 0.3))], 1, device="cpu", holder=HolderConfig())
 
 
-def test_bad_holder_settings_are_refused():
-    with pytest.raises(InputError, match="candidates"):
-        TouchEnv(_objects()[:1], 1, device="cpu", holder=HolderConfig(candidates=0))
+@pytest.mark.parametrize("bad, message", [
+    ({"rounds": 0}, "rounds"), ({"adjust_steps": -1}, "adjust_steps"), ({"mode": "bogus"}, "mode"),
+    ({"policy": "holder.pt"}, "only with mode policy"),
+])
+def test_bad_holder_settings_are_refused(bad, message):
+    with pytest.raises(InputError, match=message):
+        TouchEnv(_objects()[:1], 1, device="cpu", holder=HolderConfig(**bad))
 
 
 
@@ -246,7 +251,7 @@ def test_the_drop_removes_every_contact_on_the_holder_and_few_others(explored):
 def test_seeded_exploration_with_the_holder_is_identical():
     runs = []
     for _ in range(2):
-        env = TouchEnv(_objects()[:2], 2, TouchConfig(), seed=9, device="cpu", holder=HolderConfig(candidates=4))
+        env = TouchEnv(_objects()[:2], 2, TouchConfig(), seed=9, device="cpu", holder=HolderConfig(adjust_steps=3))
         env.reset()
         rng = np.random.default_rng(3)
         for _ in range(10):
@@ -358,6 +363,179 @@ def test_explore_with_the_scripted_holder_and_estimate_drops_its_contacts(tmp_pa
 def test_a_bad_holder_mode_is_refused_with_exit_code_2(tmp_path, capsys):
     from warp_touch.cli import main
 
-    assert main(["explore", "--object", "box", "--holder", "policy", "--out", str(tmp_path / "x.npz")]) == 2
+    assert main(["explore", "--object", "box", "--holder", "bogus", "--out", str(tmp_path / "x.npz")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--holder" in err[0] and not (tmp_path / "x.npz").exists()
+
+
+# --- the signed grasp quality the expert ranks by, against closed-form hulls ---------------------
+
+def _cross_polytope(dim=6):
+    e = np.eye(6)[:dim]
+    return np.concatenate([e, -e])
+
+
+@pytest.mark.parametrize("shift", [np.zeros(6), np.array([0.3, 0.0, -0.2, 0.0, 0.1, 0.0]),
+                                   np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0]), np.array([0.5, 0.5, 0.5, 0.0, 0.0, 0.0])])
+def test_signed_distance_of_a_shifted_cross_polytope(shift):
+    """The hull of c +- e_i has the facets s . x <= (1 + s . c) / sqrt(6) for s in {+-1}^6, so the
+    origin's distance to the nearest facet plane is (1 - |c|_1) / sqrt(6): positive inside,
+    negative outside; epsilon is its positive part."""
+    w = _cross_polytope() + shift
+    expected = (1.0 - np.abs(shift).sum()) / np.sqrt(6.0)
+    assert grasp.wrench_distance(w) == pytest.approx(expected, abs=1e-8)
+    assert grasp.wrench_epsilon(w) == pytest.approx(max(expected, 0.0), abs=1e-8)
+
+
+def test_signed_distance_of_a_shifted_cube():
+    """The cube [-1, 1]^6 shifted by c: the nearest facet plane is 1 - max |c_i| away."""
+    corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * 6)).reshape(6, -1).T
+    for c in (np.array([0.2, -0.4, 0, 0, 0, 0.1]), np.array([0, 0, 1.5, 0, 0, 0])):
+        assert grasp.wrench_distance(corners + c) == pytest.approx(1.0 - np.abs(c).max(), abs=1e-8)
+
+
+def test_a_flat_hull_is_measured_in_its_span():
+    """Wrenches in a 5-D slice x6 = h: minus the origin's distance h to the slice when the origin
+    projects inside the slice's hull; beyond it, minus the in-slice distance when that is larger;
+    one wrench: minus its norm. Never positive: a flat hull holds no ball."""
+    flat = np.concatenate([_cross_polytope(5)[:, :5], np.zeros((10, 1))], axis=1)
+    for h in (0.0, 0.3):
+        assert grasp.wrench_distance(flat + [0, 0, 0, 0, 0, h]) == pytest.approx(-h, abs=1e-9)
+    # shifted by 2 along x1 inside the slice: the origin lies (2 - 1) / sqrt(5) beyond a facet
+    assert grasp.wrench_distance(flat + [2.0, 0, 0, 0, 0, 0.1]) == pytest.approx(-1.0 / np.sqrt(5.0), abs=1e-9)
+    assert grasp.wrench_distance(np.array([[3.0, 4.0, 0, 0, 0, 0]])) == pytest.approx(-5.0)
+    assert grasp.wrench_epsilon(flat) == 0.0
+
+
+def test_the_batched_signed_distance_has_epsilon_as_its_positive_part():
+    rng = np.random.default_rng(4)
+    worlds = 6
+    points = rng.normal(size=(30, 3)) * 0.04
+    normals = points / np.linalg.norm(points, axis=1, keepdims=True)
+    world = rng.integers(0, worlds - 1, 30)  # the last world has no contacts
+    d = grasp.grasp_distance(points, normals, np.zeros(3), 0.05, world, worlds)
+    eps = grasp.grasp_epsilon(points, normals, np.zeros(3), 0.05, world, worlds)
+    np.testing.assert_allclose(np.where(d > grasp.HULL_TOLERANCE, d, 0.0), eps, rtol=1e-12)
+    assert d[-1] == -np.inf and eps[-1] == 0.0
+    assert (d > 0).any() and (d < 0).any()
+
+
+# --- the expert's lookahead and the holder's observation, independently of the Holder's code -----
+
+@pytest.fixture(scope="module")
+def started():
+    """Four worlds whose explorers have touched and whose holders have just started (approached
+    and closed), before any adjustment."""
+    env = TouchEnv(_objects(), WORLDS, TouchConfig(), seed=21, device="cpu",
+                   holder=HolderConfig(mode="naive", rounds=1, max_poses=1))
+    env.reset()
+    worlds = np.arange(WORLDS)
+    env.holder._launch(worlds * SLOTS)
+    yield env
+    env.close()
+
+
+def _holder_grasp(env, w):
+    """World ``w``'s holder (slot 0): its wrist, bends, and the contacts of its firing touch
+    states, read from the kernel's outputs and contact buffer; palm FSRs by trimesh distance."""
+    h, s = env.holder, env.holder.state
+    row = w * SLOTS
+    wrist, bend = s.wrist.numpy()[row].astype(np.float64), s.finger_bend.numpy()[row].astype(np.float64)
+    n = int(s.contacts.count.numpy()[row])
+    points = list(s.contacts.point.numpy()[row, :n].astype(np.float64))
+    normals = list(s.contacts.normal.numpy()[row, :n].astype(np.float64))
+    pos, nrm = (a.reshape(-1, 3) for a in h.hand.proxy_points_world(wrist[:3], wrist[3:], bend))
+    palm = h.hand.proxy_palm_region.numpy()
+    mesh = _object_world(env, w, transform_to_matrix(s.object_pose.numpy()[row]))
+    band = env.config.contact_tol + env.config.converge_tol
+    palm_touch = np.zeros(NUM_HOLDER_TOUCH - 20)
+    for k in range(len(palm_touch)):
+        idx = np.flatnonzero(palm == k)
+        _, dist, _ = trimesh.proximity.closest_point(mesh, pos[idx].astype(np.float64))
+        if dist.min() <= band:
+            palm_touch[k] = 1.0
+            points.append(pos[idx[np.argmin(dist)]].astype(np.float64))
+            normals.append(-nrm[idx[np.argmin(dist)]].astype(np.float64))
+    touch = np.concatenate([s.touch.numpy()[row].astype(np.float64), palm_touch])
+    return wrist, bend, touch, np.array(points).reshape(-1, 3), np.array(normals).reshape(-1, 3)
+
+
+def _quality(env, w, points, normals):
+    ex = env.contacts(w)
+    p, n = np.concatenate([ex["points"], points]), np.concatenate([ex["normals"], normals])
+    return grasp.grasp_distance(p, n, env.model.object_center.numpy()[w], env.model.object_radius.numpy()[w],
+                                mu=env.holder.config.friction)[0]
+
+
+def test_the_expert_takes_the_best_of_the_twelve_simulated_outcomes(started):
+    """Each action stepped on the holder itself (not the lookahead slots), its outcome's quality
+    recomputed from the kernel's contacts and the hands' gap with SciPy's cdist: the lookahead's
+    qualities agree, and the expert's action is the best clear outcome that moves."""
+    from scipy.spatial.distance import cdist
+
+    env = started
+    h, s = env.holder, env.holder.state
+    worlds = np.arange(WORLDS)
+    outcome = h.expert_outcomes(worlds)
+    here = worlds * SLOTS
+    start = {name: getattr(s, name).numpy().copy() for name in ("wrist", "wrist_start", "step", "last_action")}
+    ex_wrist, ex_bend = env.state.wrist.numpy().astype(np.float64), env.state.finger_bend.numpy()
+    checked = 0
+    for a in range(12):
+        for name, v in start.items():
+            getattr(s, name).assign(v)
+        h._launch(here, np.full(WORLDS, a))
+        for w in worlds:
+            wrist, bend, touch, points, normals = _holder_grasp(env, w)
+            assert _quality(env, w, points, normals) == pytest.approx(outcome["quality"][w, a], rel=1e-6, abs=1e-9)
+            hp, _ = h.hand.proxy_points_world(wrist[:3], wrist[3:], bend)
+            ep = np.concatenate([env.model.hand.proxy_points_world(ex_wrist[w, :3], ex_wrist[w, 3:], b)[0]
+                                 for b in (ex_bend[w], env.model.hand.finger_s_min.numpy())])
+            assert cdist(hp.reshape(-1, 3), ep.reshape(-1, 3)).min() == pytest.approx(outcome["gap"][w, a], abs=1e-6)
+            checked += 1
+    for name, v in start.items():
+        getattr(s, name).assign(v)
+    valid = (outcome["gap"] >= h.config.hand_clearance) & outcome["moved"]
+    assert valid.any(axis=1).sum() >= 2, "too few worlds with a clear move: the check would be weak"
+    for w in np.flatnonzero(valid.any(axis=1)):
+        assert outcome["action"][w] == np.argmax(np.where(valid[w], outcome["quality"][w], -np.inf))
+    assert checked == 12 * WORLDS
+
+
+def test_the_holders_observation_is_its_bends_rotation_and_touches(started):
+    """After a few rotations, (F, R, T) against NumPy: the kernel's bends, the rotation vector of
+    R_start^T R (matrix logarithm by hand) on the action axes, the kernel's finger touches and
+    the palm FSRs by trimesh distance."""
+    env = started
+    h, s = env.holder, env.holder.state
+    worlds = np.arange(WORLDS)
+    saved = {name: getattr(s, name).numpy().copy() for name in ("wrist", "wrist_start", "step", "last_action")}
+    for a in (6, 9, 10):
+        h._launch(worlds * SLOTS, np.full(WORLDS, a))
+    obs = h.observation(h.touches(worlds * SLOTS))
+    assert obs.shape == (WORLDS, 32) and obs.dtype == np.float32
+    axes = np.stack([h.hand.axis_right, h.hand.axis_up, h.hand.axis_forward]).astype(np.float64)
+    turned = 0
+    for w in worlds:
+        wrist, bend, touch, _, _ = _holder_grasp(env, w)
+        R = transform_to_matrix(wrist)[:3, :3]
+        R0 = transform_to_matrix(s.wrist_start.numpy()[w * SLOTS].astype(np.float64))[:3, :3]
+        rel = R0.T @ R
+        angle = np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0))
+        axis = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
+        rotvec = np.zeros(3) if angle < 1e-9 else axis / (2.0 * np.sin(angle)) * angle
+        np.testing.assert_allclose(obs[w, :5], bend, atol=1e-6)
+        np.testing.assert_allclose(obs[w, 5:8], axes @ rotvec, atol=1e-5)
+        np.testing.assert_array_equal(obs[w, 8:], touch)
+        turned += angle > 0.05
+    assert turned >= 2
+    for name, v in saved.items():
+        getattr(s, name).assign(v)
+
+
+def test_the_naive_baseline_takes_no_action_and_steps_are_reported(held):
+    assert (held.holder_report["steps"] >= 0).all() and held.holder_report["steps"].dtype == np.int64
+    env = TouchEnv(_objects(), WORLDS, TouchConfig(), seed=11, device="cpu", holder=HolderConfig(mode="naive", max_poses=2))
+    env.reset()
+    assert (env.holder_report["steps"] == 0).all() and env.holder_report["rounds"].min() >= 1
+    env.close()

@@ -72,8 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--hand-urdf", metavar="PATH", help="load an Ability Hand URDF instead of the built-in description")
-    p.add_argument("--holder", choices=["none", "scripted"], default="none",
-                   help="the holding hand: none (the holder's side is a plane) or scripted (the scripted grasp expert; docs/holder.md)")
+    p.add_argument("--holder", choices=["none", "scripted", "naive", "policy"], default="none",
+                   help="the holding hand: none (the holder's side is a plane), scripted (the scripted grasp expert), naive "
+                        "(close along the palm normal, no adjustment) or policy (the imitation-trained policy; docs/holder.md)")
+    p.add_argument("--holder-policy", metavar="CKPT", default=None,
+                   help="holder policy file for --holder policy (default: the one shipped with the package)")
     p.add_argument("--out", required=True, metavar="RUN.npz")
     p.add_argument("--plot", metavar="RUN.png")
     p.add_argument("--rrd", metavar="RUN.rrd", help="also write a Rerun recording of the run (needs the viewer extra)")
@@ -122,8 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--rrd", metavar="RUNS.rrd", help="also write a Rerun recording of every trial (needs the viewer extra)")
-    p.add_argument("--holder", choices=["none", "scripted"], default="none",
-                   help="the holding hand: none (the holder's side is a plane) or scripted (the scripted grasp expert; docs/holder.md)")
+    p.add_argument("--holder", choices=["none", "scripted", "naive", "policy"], default="none",
+                   help="the holding hand: none (the holder's side is a plane), scripted (the scripted grasp expert), naive "
+                        "(close along the palm normal, no adjustment) or policy (the imitation-trained policy; docs/holder.md)")
+    p.add_argument("--holder-policy", metavar="CKPT", default=None,
+                   help="holder policy file for --holder policy (default: the one shipped with the package)")
     p.add_argument("--no-holder-contacts", action="store_true",
                    help="estimate from the explorer's contacts alone, not the holder's own (docs/holder.md)")
     _add_device_arg(p)

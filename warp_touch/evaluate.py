@@ -171,7 +171,7 @@ def run(args) -> int:
         check_rrd_output(args.rrd, "--rrd", inputs=args.mesh or [])
     objects = objects_from_args(args)
     check_distinct(objects)
-    holder = holder_config(args.holder)
+    holder = holder_config(args.holder, args.holder_policy)
     rows = []
     recordings = []
     for explorer in explorers:

@@ -268,9 +268,9 @@ def holder_entries(env: TouchEnv, obj: ObjectMesh) -> dict | None:
     report = env.holder_report
     hc = env.holder.config
     if not report["stable"][0]:
-        raise InputError(f"the scripted holder found no stable grasp of {obj.name} in {hc.max_poses} object poses "
-                         f"({hc.rounds} rounds of {hc.candidates} candidates each); pass a random --object-pose, "
-                         "another --seed, or --holder none")
+        raise InputError(f"the {hc.mode} holder found no stable grasp of {obj.name} in {hc.max_poses} object poses "
+                         f"({hc.rounds} starts of up to {hc.adjust_steps} actions each); pass a random --object-pose, "
+                         "another --seed, another --holder, or --holder none")
     s = env.state
     fired = s.holder_touch.numpy()[0] > 0
     arrays = {
@@ -279,18 +279,28 @@ def holder_entries(env: TouchEnv, obj: ObjectMesh) -> dict | None:
         "holder_points": s.holder_contact_point.numpy()[0][fired].astype(np.float32),
         "holder_normals": s.holder_contact_normal.numpy()[0][fired].astype(np.float32),
     }
-    meta = {**dataclasses.asdict(hc), "mode": "scripted", "epsilon": float(report["epsilon"][0]),
-            "resets": int(report["resets"][0]), "rounds": int(report["rounds"][0])}
+    meta = {**dataclasses.asdict(hc), "epsilon": float(report["epsilon"][0]),
+            "resets": int(report["resets"][0]), "rounds": int(report["rounds"][0]), "steps": int(report["steps"][0])}
+    if hc.policy is not None:
+        meta["policy"] = str(hc.policy)
     return {"arrays": arrays, "meta": meta}
 
 
-def holder_config(mode: str):
-    """The ``HolderConfig`` of ``--holder MODE``: None for "none", the defaults for "scripted"."""
-    from warp_touch.holder import HolderConfig
+def holder_config(mode: str, policy=None):
+    """The ``HolderConfig`` of ``--holder MODE [--holder-policy CKPT]``: None for "none", else the
+    defaults with that mode (and policy file). InputError for an unknown mode, a policy without
+    mode "policy", and (checked here, before anything runs) a policy file that does not load, or
+    mode "policy" with no file given and none shipped."""
+    from warp_touch.holder import MODES, HolderConfig
+    from warp_touch.holder_policy import load_holder_policy
 
-    if mode not in ("none", "scripted"):
-        raise InputError(f"--holder {mode!r} is not known: use none or scripted")
-    return None if mode == "none" else HolderConfig()
+    if mode not in ("none", *MODES):
+        raise InputError(f"--holder {mode!r} is not known: use none, {', '.join(MODES)}")
+    if policy is not None and mode != "policy":
+        raise InputError(f"--holder-policy needs --holder policy (got --holder {mode})")
+    if mode == "policy":
+        load_holder_policy(policy)
+    return None if mode == "none" else HolderConfig(mode=mode, policy=policy)
 
 
 def warn_if_no_contact(run_data: RunData, obj: ObjectMesh) -> None:
@@ -354,7 +364,7 @@ def run(args) -> int:
     if args.hand_urdf:
         hand = HandModel.build("right", device=args.device, urdf_path=args.hand_urdf, thumb_rotator=TouchConfig.thumb_rotator)
     run_data = explore(obj, args.explorer, args.steps, args.seed, pose, device=args.device, hand=hand, policy=args.policy,
-                       holder=holder_config(args.holder))
+                       holder=holder_config(args.holder, args.holder_policy))
     warn_if_no_contact(run_data, obj)
     # the run and its cloud are one result: both are written, or neither
     atomic_write_all({out: run_writer(run_data), out.with_suffix(".ply"): ply_writer(run_data.points, run_data.normals)})
