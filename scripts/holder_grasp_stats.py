@@ -1,13 +1,16 @@
-"""The scripted holder expert's share of stable grasps on the primitives and generated shapes, and
-exploration steps per second with the holder against without it (same objects, worlds, seed and
-actions, in the same run).
+"""The holders' share of stable grasps on random primitives and generated shapes, and exploration
+steps per second with the holder against without it (same objects, worlds, seed and actions, in
+the same run).
 
 Usage: python scripts/holder_grasp_stats.py [--worlds W] [--objects N] [--seed S] [--thumb-rotator R|none]
+                                            [--holders scripted,naive,NAME=POLICY.pt,...] [--max-poses P]
                                             [--bench-steps N] [--repeats K]
-Prints one line per object family: attempts, stable share, mean epsilon of the stable grasps,
-object poses given up on (resets) and candidate rounds per attempt, and the wall time of the
-holding adjustment; then, with --bench-steps, the random-action steps per second of the same
-worlds without and with the holder (K alternated repeats, the median) and their ratio.
+Prints one line per object family and holder (each holder on the same objects, worlds and seed):
+attempts, stable share, mean epsilon and mean holder actions (steps) of the stable grasps, object
+poses given up on (resets) and starts (rounds) per attempt, and the wall time of the holding
+adjustment; ``NAME=PATH`` is mode "policy" with that policy file. With --bench-steps (the first
+holder), the random-action steps per second of the same worlds without and with the holder (K
+alternated repeats, the median) and their ratio.
 """
 
 import argparse
@@ -39,39 +42,53 @@ def main() -> None:
     ap.add_argument("--objects", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--thumb-rotator", default="0")
+    ap.add_argument("--holders", default="scripted")
+    ap.add_argument("--max-poses", type=int, default=HolderConfig.max_poses)
     ap.add_argument("--bench-steps", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     rotator = None if args.thumb_rotator == "none" else float(args.thumb_rotator)
-    holder = HolderConfig(thumb_rotator=rotator)
+    holders = {}
+    for item in args.holders.split(","):
+        name, _, path = item.partition("=")
+        holders[name] = HolderConfig(mode="policy", policy=path, thumb_rotator=rotator, max_poses=args.max_poses) if path \
+            else HolderConfig(mode=name, thumb_rotator=rotator, max_poses=args.max_poses)
     rng = np.random.default_rng(args.seed)
     families = {
         "primitives": [random_primitive(rng) for _ in range(args.objects)],
         "generated shapes": [random_shape(rng) for _ in range(args.objects)],
     }
     for name, objects in families.items():
-        env = TouchEnv(objects, args.worlds, TouchConfig(), seed=args.seed, device="cpu", holder=holder)
-        t = time.perf_counter()
-        env.reset()
-        wall = time.perf_counter() - t
-        r = env.holder_report
-        print(f"{name}: {args.worlds} attempts on {len(objects)} objects, stable {r['stable'].mean():.0%}, "
-              f"mean epsilon {r['epsilon'][r['stable']].mean():.4f}, resets/attempt {r['resets'].mean():.2f}, "
-              f"rounds/attempt {r['rounds'].mean():.2f}, holding adjustment {wall:.1f} s", flush=True)
-        if args.bench_steps:
-            plain = TouchEnv(objects, args.worlds, TouchConfig(), seed=args.seed, device="cpu")
-            plain.reset()
-            rates = {"without": [], "with": []}
-            for k in range(args.repeats):
-                rates["without"].append(steps_per_second(plain, args.bench_steps, args.seed + k))
-                rates["with"].append(steps_per_second(env, args.bench_steps, args.seed + k))
-            a, b = np.median(rates["without"]), np.median(rates["with"])
-            print(f"  {name}: {args.bench_steps} steps x {args.worlds} worlds, median of {args.repeats}: "
-                  f"without the holder {a:.0f} steps/s, with it {b:.0f} steps/s, ratio {b / a:.2f} "
-                  f"({int((r['stable']).sum())} of {args.worlds} worlds held)", flush=True)
-            plain.close()
-        env.close()
+        for k, (holder_name, holder) in enumerate(holders.items()):
+            report(f"{name}, {holder_name}", objects, holder, args, bench=bool(args.bench_steps) and k == 0)
 
+
+def report(label: str, objects: list, holder: HolderConfig, args, bench: bool) -> None:
+    """One line of the holding adjustment's outcome on ``objects``; with ``bench`` the steps per
+    second without and with the holder."""
+    env = TouchEnv(objects, args.worlds, TouchConfig(), seed=args.seed, device="cpu", holder=holder)
+    t = time.perf_counter()
+    env.reset()
+    wall = time.perf_counter() - t
+    r = env.holder_report
+    ok = r["stable"]
+    print(f"{label}: {args.worlds} attempts on {len(objects)} objects, stable {ok.mean():.0%}, "
+          f"mean epsilon {r['epsilon'][ok].mean():.4f}, mean steps {r['steps'][ok].mean():.2f}, "
+          f"resets/attempt {r['resets'].mean():.2f}, rounds/attempt {r['rounds'].mean():.2f}, "
+          f"holding adjustment {wall:.1f} s", flush=True)
+    if bench:
+        plain = TouchEnv(objects, args.worlds, TouchConfig(), seed=args.seed, device="cpu")
+        plain.reset()
+        rates = {"without": [], "with": []}
+        for k in range(args.repeats):
+            rates["without"].append(steps_per_second(plain, args.bench_steps, args.seed + k))
+            rates["with"].append(steps_per_second(env, args.bench_steps, args.seed + k))
+        a, b = np.median(rates["without"]), np.median(rates["with"])
+        print(f"  {label}: {args.bench_steps} steps x {args.worlds} worlds, median of {args.repeats}: "
+              f"without the holder {a:.0f} steps/s, with it {b:.0f} steps/s, ratio {b / a:.2f} "
+              f"({int(ok.sum())} of {args.worlds} worlds held)", flush=True)
+        plain.close()
+    env.close()
 
 if __name__ == "__main__":
     main()

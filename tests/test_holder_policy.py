@@ -1,0 +1,147 @@
+"""The holder's imitation-trained policy: the shipped file loads and grasps on a fresh install,
+bad policy files and flags are one-line errors with exit code 2, seeded runs are identical, and
+the training script writes its checkpoints, curve and demonstrations."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from warp_touch import holder_policy
+from warp_touch.env import TouchConfig, TouchEnv
+from warp_touch.errors import InputError
+from warp_touch.holder import HolderConfig
+from warp_touch.holder_policy import OBS_SIZE, HolderPolicy, load_holder_policy, save_holder_policy
+from warp_touch.objects import random_primitive
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _primitives(seed, n):
+    rng = np.random.default_rng(seed)
+    return [random_primitive(rng) for _ in range(n)]
+
+
+def test_the_shipped_policy_is_installed_small_and_loads():
+    assert holder_policy.SHIPPED_POLICY.is_file()
+    assert holder_policy.SHIPPED_POLICY.stat().st_size < 300_000
+    policy = load_holder_policy()
+    assert isinstance(policy, HolderPolicy) and not policy.training
+    actions = policy.act(np.zeros((3, OBS_SIZE), np.float32))
+    assert actions.shape == (3,) and ((0 <= actions) & (actions < 12)).all()
+
+
+def test_the_shipped_policy_grasps_primitives_it_was_not_trained_on():
+    """Six worlds of random primitives from a seed the training did not use: the shipped policy
+    reaches a stable grasp in most of them (docs/holder.md measures about 0.9 on held-out
+    primitives with the default settings; the bar leaves room for a few unlucky poses)."""
+    env = TouchEnv(_primitives(1234, 6), 6, TouchConfig(), seed=5, device="cpu", holder=HolderConfig(mode="policy"))
+    env.reset()
+    report = env.holder_report
+    assert report["stable"].sum() >= 4, report
+    assert (report["epsilon"][report["stable"]] > 0).all()
+    assert report["steps"].sum() > 0  # it acts (not the naive baseline's zero actions)
+    env.close()
+
+
+def test_seeded_policy_grasps_are_identical():
+    runs = []
+    for seed in (3, 3):
+        env = TouchEnv(_primitives(7, 2), 2, TouchConfig(), seed=seed, device="cpu",
+                       holder=HolderConfig(mode="policy", rounds=2, max_poses=1))
+        env.reset()
+        runs.append((env.state.holder_wrist.numpy(), env.holder_report["steps"].copy(), env.holder_report["epsilon"].copy()))
+        env.close()
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)
+
+
+def _bad_files(tmp_path):
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    other = tmp_path / "other.pt"
+    torch.save({"something": 1}, other)
+    wrong = tmp_path / "wrong_size.pt"
+    save_holder_policy(wrong, HolderPolicy((8,)))
+    saved = torch.load(wrong, weights_only=True)
+    saved["warp_touch_holder"]["obs_size"] = 38
+    torch.save(saved, wrong)
+    actions = tmp_path / "wrong_actions.pt"
+    saved["warp_touch_holder"].update(obs_size=OBS_SIZE, num_actions=6)
+    torch.save(saved, actions)
+    mismatch = tmp_path / "mismatch.pt"
+    saved["warp_touch_holder"].update(num_actions=12, hidden=[16])
+    torch.save(saved, mismatch)
+    return {"missing": (tmp_path / "none.pt", "does not exist"), "folder": (tmp_path, "folder"),
+            "garbage": (garbage, "not a readable"), "other": (other, "not a holder policy"),
+            "size": (wrong, "takes 38 observations"), "actions": (actions, "gives 6 actions"),
+            "weights": (mismatch, "weights do not match")}
+
+
+@pytest.mark.parametrize("case", ["missing", "folder", "garbage", "other", "size", "actions", "weights"])
+def test_bad_policy_files_exit_2_with_one_line_and_write_nothing(tmp_path, capsys, case):
+    from warp_touch.cli import main
+
+    path, message = _bad_files(tmp_path)[case]
+    out = tmp_path / "run.npz"
+    code = main(["explore", "--object", "box", "--holder", "policy", "--holder-policy", str(path), "--steps", "5", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0], err
+    assert not out.exists()
+    with pytest.raises(InputError, match=message):
+        load_holder_policy(path)
+
+
+def test_policy_flags_are_checked(tmp_path, capsys, monkeypatch):
+    from warp_touch.cli import main
+
+    out = tmp_path / "run.npz"
+    policy = save_holder_policy(tmp_path / "p.pt", HolderPolicy())
+    for argv, message in (
+        (["--holder", "scripted", "--holder-policy", str(policy)], "--holder-policy needs --holder policy"),
+        (["--holder-policy", str(policy)], "--holder-policy needs --holder policy"),
+    ):
+        for command in (["explore", "--object", "box", "--steps", "5", "--out", str(out)],
+                        ["evaluate", "--object", "box", "--trials", "1", "--steps", "5"]):
+            assert main(command + argv) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and message in err[0], err
+    monkeypatch.setattr(holder_policy, "SHIPPED_POLICY", tmp_path / "not_shipped.pt")
+    assert main(["explore", "--object", "box", "--holder", "policy", "--steps", "5", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no holder policy is shipped" in err[0]
+    assert not out.exists()
+
+
+def test_explore_with_the_policy_holder_records_it(tmp_path):
+    from warp_touch.cli import main
+    from warp_touch.io import read_run
+
+    out = tmp_path / "held.npz"
+    assert main(["explore", "--object", "box", "--holder", "policy", "--steps", "10", "--seed", "1", "--out", str(out)]) == 0
+    meta = read_run(out).meta["holder"]
+    assert meta["mode"] == "policy" and meta["epsilon"] > 0 and meta["steps"] >= 0
+
+
+def test_training_writes_both_policies_the_curve_and_the_demonstrations(tmp_path):
+    """A tiny training (two objects, one demonstration collection, one DAgger round): both
+    checkpoints load as holder policies, the demonstrations are (state, expert action) pairs and
+    the curve has a loss per epoch and an entry per collection."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(REPO / "train" / "train_holder.py"), "--out", str(out), "--primitives", "1",
+                           "--shapes", "1", "--demo-collections", "1", "--dagger-rounds", "1", "--epochs", "2",
+                           "--adjust-steps", "3", "--rounds", "1"], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for name in ("holder_bc.pt", "holder_dagger.pt"):
+        load_holder_policy(out / name)
+    data = np.load(out / "demonstrations.npz")
+    assert data["observations"].shape[1] == OBS_SIZE and len(data["observations"]) == len(data["actions"]) > 0
+    assert ((0 <= data["actions"]) & (data["actions"] < 12)).all()
+    curve = json.loads((out / "curve.json").read_text())
+    assert len(curve["loss"]) == 4 and [c["name"] for c in curve["collections"]] == ["demonstrations", "dagger 1"]
+    assert (out / "curve.png").stat().st_size > 0
+    assert not list(out.glob(".*.tmp*"))  # no temporary file left behind
