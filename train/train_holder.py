@@ -41,7 +41,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--demo-collections", type=int_at_least(1), default=2,
                    help="holding adjustments of every world with the expert acting, for behaviour cloning")
     p.add_argument("--dagger-rounds", type=int_at_least(0), default=3)
-    p.add_argument("--epochs", type=int_at_least(1), default=60, help="epochs over all labelled states after each collection")
+    p.add_argument("--epochs", type=int_at_least(1), default=200, help="epochs over all labelled states after each collection")
     p.add_argument("--hidden", default="64,64", help="hidden layer widths")
     p.add_argument("--adjust-steps", type=int_at_least(1), default=12, help="holder actions per start (HolderConfig.adjust_steps)")
     p.add_argument("--rounds", type=int_at_least(1), default=3, help="starts per object pose (HolderConfig.rounds)")
@@ -135,6 +135,8 @@ def _train(args, hidden) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    # the MLP is small: one thread fits it fastest, and leaves the cores to the simulation
+    torch.set_num_threads(1)
     objects = training_objects(args.primitives, args.shapes, args.seed)
     if not objects:
         raise InputError("no training objects: pass --primitives or --shapes above 0")
