@@ -77,8 +77,9 @@ def collect(env, share: float) -> tuple[np.ndarray, np.ndarray, dict]:
 
 def fit(policy, obs: np.ndarray, act: np.ndarray, epochs: int, generator: torch.Generator, lr: float = 1e-3,
         batch_size: int = 256) -> list[float]:
-    """Cross-entropy fit of ``policy``'s logits to the expert's ``act`` on ``obs`` (Adam); the
-    input normalisation is reset to these observations. Returns the mean loss of each epoch."""
+    """Cross-entropy fit of ``policy``'s logits to the expert's ``act`` on ``obs`` (Adam, batches of
+    about ``batch_size``); the input normalisation is reset to these observations. Returns the
+    mean loss of each epoch."""
     x, y = torch.as_tensor(obs), torch.as_tensor(act, dtype=torch.int64)
     policy.set_normalisation(x)
     optimizer = torch.optim.Adam(policy.net.parameters(), lr=lr)
@@ -86,7 +87,9 @@ def fit(policy, obs: np.ndarray, act: np.ndarray, epochs: int, generator: torch.
     losses = []
     for _ in range(epochs):
         total = 0.0
-        for idx in torch.randperm(len(y), generator=generator).split(batch_size):
+        # batches of equal size: a last batch of a few states would take as large an Adam step
+        # as a full one (measured: it held the demonstrations' loss at 2.0 instead of 1.55)
+        for idx in torch.randperm(len(y), generator=generator).chunk(max(1, round(len(y) / batch_size))):
             loss = torch.nn.functional.cross_entropy(policy(x[idx]), y[idx])
             optimizer.zero_grad()
             loss.backward()
