@@ -112,6 +112,7 @@ def _plot(curve: dict, path: Path) -> None:
     ax.set_xlabel("epoch (dashed: new labelled states aggregated)")
     ax.set_ylabel("cross-entropy on the labelled states")
     ax.grid(alpha=0.3)
+    fig.tight_layout()
     save_figure(fig, path)
 
 
