@@ -37,8 +37,9 @@ def test_the_shipped_policy_is_installed_small_and_loads():
 
 def test_the_shipped_policy_grasps_primitives_it_was_not_trained_on():
     """Six worlds of random primitives from a seed the training did not use: the shipped policy
-    reaches a stable grasp in most of them (docs/holder.md measures about 0.9 on held-out
-    primitives with the default settings; the bar leaves room for a few unlucky poses)."""
+    reaches a stable grasp in most of them. docs/holder.md measures 0.7 of the attempts on one
+    object pose on held-out primitives; with the default 8 poses all six held when this test
+    was written, so the bar of 4 leaves room for unlucky poses."""
     env = TouchEnv(_primitives(1234, 6), 6, TouchConfig(), seed=5, device="cpu", holder=HolderConfig(mode="policy"))
     env.reset()
     report = env.holder_report
