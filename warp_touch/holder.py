@@ -168,7 +168,7 @@ class Holder:
         W, K = env.num_worlds, SLOTS
         side = -np.asarray(cfg.explorer_side, dtype=np.float64)
         # every finger region fires at most once per touch: 20 contacts per holder world and step
-        self.candidate_config = replace(
+        self.world_config = replace(
             cfg, explorer_side=tuple(side / np.linalg.norm(side)), start_cone_deg=float(config.cone_deg),
             contact_capacity=touch_kernels.NUM_FINGERS * touch_kernels.NUM_REGIONS, voxel_capacity=16,
         )
@@ -180,14 +180,14 @@ class Holder:
 
         self.model = TouchModel(
             hand=self.hand, hand_data=self.data, sdf=m.sdf,
-            params=touch_kernels.touch_params(self.candidate_config, seed + 1),
+            params=touch_kernels.touch_params(self.world_config, seed + 1),
             object_index=arr(m.object_index.numpy()[rep], wp.int32), object_centroid=m.object_centroid,
             object_center=wp.zeros(W * K, dtype=wp.vec3, device=dev), object_radius=arr(radius[rep], float),
             planes=wp.zeros((W * K, 6), dtype=wp.vec4, device=dev), voxel_origin=wp.zeros(W * K, dtype=wp.vec3, device=dev),
-            fixed_pose=wp.ones(W * K, dtype=wp.int32, device=dev), objects=m.objects, config=self.candidate_config,
+            fixed_pose=wp.ones(W * K, dtype=wp.int32, device=dev), objects=m.objects, config=self.world_config,
             holder_geometry=touch_kernels.holder_geometry(W * K, device=dev),
         )
-        self.state = make_state(W * K, self.candidate_config, dev)
+        self.state = make_state(W * K, self.world_config, dev)
         self._reset = wp.zeros(W * K, dtype=wp.int32, device=dev)
         self._actions = wp.full(W * K, touch_kernels.ACTION_SKIP, dtype=wp.int32, device=dev)
         self._shards = env._make_shards(W * K, len(env._shards) if dev.is_cpu else 1)
@@ -232,7 +232,7 @@ class Holder:
         their last launch: "wrist" and "wrist_start" (n, 7), "bend" (n, 5), "touch" (n, 24) in
         {0, 1}, "points" and "normals" (n, 24, 3) (one contact per firing touch state, zeros
         elsewhere; normals the object's outward normal estimated from the holder's kinematics)."""
-        s, cfg = self.state, self.candidate_config
+        s, cfg = self.state, self.world_config
         wrist = s.wrist.numpy()[rows].astype(np.float64)
         bend = s.finger_bend.numpy()[rows].astype(np.float64)
         n_rows = len(rows)
