@@ -349,7 +349,7 @@ class TouchEnv:
         """With a holder: the holding adjustment of the worlds in ``mask`` whose explorers have just
         reset; its outcome goes into ``holder_report`` ((W,) "stable", "epsilon", "resets" (object
         poses given up on in the last adjustment), "rounds" (holder starts it ran), "steps"
-        (holder actions it took until the stable grasp)). A world
+        (holder actions it took until the stable grasp, all of them where none held)). A world
         left without a stable grasp is done and does not act until a reset grasps it."""
         if self.holder is None:
             return

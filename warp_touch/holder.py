@@ -365,7 +365,7 @@ class Holder:
         object pose, up to ``max_poses`` poses. Writes the stable grasps into the env's holder
         state and returns per world of ``worlds``: "stable" bool, "epsilon" float, "resets" int
         (object poses given up on), "rounds" int (starts run), "steps" int (holder actions taken,
-        all starts and poses, until the stable grasp)."""
+        all starts and poses, until the stable grasp; all of them where none held)."""
         env, hc = self.env, self.config
         worlds = np.asarray(worlds, dtype=np.int64)
         out = {"stable": np.zeros(len(worlds), bool), "epsilon": np.zeros(len(worlds)),
