@@ -154,6 +154,21 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int_at_least(0), default=0)
     _add_device_arg(b)
     b.set_defaults(target="warp_touch.pose.bench:run")
+    b = bsub.add_parser("holder", help="the holding hand: stable grasps, covered surface, explorer speed and AUC with and without it")
+    b.add_argument("--poses", type=int_at_least(1), default=20, help="random object poses (one grasp attempt each) per object")
+    b.add_argument("--objects", default=None, help="comma-separated subset of the development objects")
+    b.add_argument("--ycb-dir", metavar="DIR", help="YCB folder of the development meshes (default: $WARP_TOUCH_YCB, "
+                                                    "else ../shared/assets/ycb_dev)")
+    b.add_argument("--holders", default=None, metavar="NAMES",
+                   help="comma-separated holder set-ups from expert, naive, bc, dagger (default: expert,naive,dagger, "
+                        "and bc with --bc); the first is the one the speed and exploration parts use")
+    b.add_argument("--bc", metavar="CKPT", help="the behaviour-cloning holder policy checkpoint (train/train_holder.py)")
+    b.add_argument("--dagger", metavar="CKPT", help="the DAgger holder policy checkpoint (default: the shipped policy)")
+    b.add_argument("--skip-explore", action="store_true", help="skip the grid explorer's AUC of ADD-S part (the slow one)")
+    b.add_argument("--seed", type=int_at_least(0), default=0)
+    b.add_argument("--json", action="store_true")
+    _add_device_arg(b)
+    b.set_defaults(target="warp_touch.bench_holder:run")
     return parser
 
 

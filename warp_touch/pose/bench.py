@@ -78,7 +78,7 @@ def _objects(selection: str | None, root: Path) -> list:
     if root.is_dir():
         ycb = [load_mesh(path, name=name) for name, path in load_ycb_folder(root).items()]
     else:
-        print(f"warp-touch bench pose: no YCB folder at {root} (pass --ycb-dir DIR); primitives only", file=sys.stderr)
+        print(f"warp-touch bench: no YCB folder at {root} (pass --ycb-dir DIR); primitives only", file=sys.stderr)
         ycb = []
     objects = ycb + [load_object(name) for name in PRIMITIVES]
     if selection is None:
