@@ -75,7 +75,7 @@ def test_grasp_figures_equal_an_env_built_the_same_way(capsys, tmp_path):
             if ok.any():
                 assert row["mean_epsilon"] == pytest.approx(eps[ok].mean())
                 assert row["mean_steps"] == pytest.approx(steps[ok].mean())
-                assert row["steps_ratio"] == pytest.approx(1.0)
+                assert row["steps_ratio"] is None if steps[ok].mean() == 0 else row["steps_ratio"] == pytest.approx(1.0)
                 # a sample within float rounding of a threshold may fall either side: 2 per attempt
                 for k, key in enumerate(out["cover_distances_m"]):
                     assert row[key] == pytest.approx(np.mean(cover[ok, k]), abs=2.0 / bench_holder.SURFACE_SAMPLES)

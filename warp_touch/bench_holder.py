@@ -148,6 +148,7 @@ def grasp_attempts(objects, setup: str, holder, poses: int, seed: int, device=No
     ``cover_distances`` key (W,) (NaN where the grasp is not stable), "adjust_s" (seconds of the
     reset), and the env (the caller closes it)."""
     W = len(objects) * poses
+    print(f"bench holder: {setup}: {W} grasp attempts ({len(objects)} objects x {poses} poses) ...", file=sys.stderr, flush=True)
     env = TouchEnv(objects, W, seed=seed, device=device, object_index=np.repeat(np.arange(len(objects)), poses),
                    holder=holder)
     start = time.perf_counter()
