@@ -86,6 +86,7 @@ def test_grasp_figures_equal_an_env_built_the_same_way(capsys, tmp_path):
         assert speed["setup"] == "expert" and speed["worlds_held"] == int(stable.sum()) and speed["worlds"] == env.num_worlds
         assert len(speed["with"]) == len(speed["without"]) == bench_holder.SPEED_REPEATS
         assert speed["ratio"] == pytest.approx(np.median(speed["with"]) / np.median(speed["without"]))
+        assert speed["median_pair_ratio"] == pytest.approx(np.median(np.divide(speed["with"], speed["without"])))
         assert out["explore"] is None
     finally:
         env.close()

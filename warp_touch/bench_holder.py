@@ -20,9 +20,9 @@ Parts, each per object and over "ALL", "YCB" and "PRIMITIVES":
    area-uniform samples of the posed object mesh (``metrics.sample_surface``) whose distance to
    the holder's link collision shapes (``holder.hand_distance``: the description and its joint
    angles alone) is at most each of ``cover_distances``.
-3. Touch steps per second of the explorer with the first set-up's holder against without it:
-   the same objects, worlds, seed and random actions, alternated ``SPEED_REPEATS`` times in one
-   run, the median of each and their ratio; only the worlds whose holder holds act and count.
+3. Touch steps per second of the grid explorer with the first set-up's holder against without
+   it: the same objects, worlds and seed, alternated ``SPEED_REPEATS`` times in one run, the
+   median of each and their ratio; only the worlds whose holder holds act and count.
 4. Unless ``--skip-explore``: the grid explorer at the budgets ``EXPLORE_BUDGETS`` (one run of
    100 steps per pose, scored at each budget) from the same object poses, without a holder,
    with the first set-up's holder (the explorer's contacts only, after the on-holder drop), and
@@ -43,7 +43,6 @@ from tqdm import tqdm
 
 from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
-from warp_touch.explorers import RandomExplorer
 from warp_touch.metrics import sample_surface, summary_table, transform_points
 
 HOLDERS = ("expert", "naive", "bc", "dagger")
@@ -56,8 +55,8 @@ COVER_FAR = 0.005
 """The second covered-share distance [m]: half the width of an explorer finger link (9 to 11 mm),
 so a fingertip pressed on the surface there would overlap the holder."""
 SPEED_STEPS = 50
-"""Timed random-action steps per repeat of the steps-per-second part."""
-SPEED_REPEATS = 3
+"""Timed explorer steps per repeat of the steps-per-second part."""
+SPEED_REPEATS = 5
 """Alternated repeats (without, with, without, with, ...) of the steps-per-second part."""
 EXPLORE_BUDGETS = (10, 25, 100)
 """Touch budgets of the exploration part (one 100-step run per pose, scored at each)."""
@@ -198,7 +197,7 @@ def steps_ratio(rows: list[dict], reference: str = "expert") -> None:
         r["steps_ratio"] = None if base in (None, 0) or r["mean_steps"] is None else r["mean_steps"] / base
 
 
-def _timed_steps(env: TouchEnv, explorer: RandomExplorer, steps: int, acting: int) -> float:
+def _timed_steps(env: TouchEnv, explorer, steps: int, acting: int) -> float:
     """Steps per second of ``acting`` worlds over ``steps`` steps of ``explorer``'s actions."""
     start = time.perf_counter()
     for _ in range(steps):
@@ -207,21 +206,29 @@ def _timed_steps(env: TouchEnv, explorer: RandomExplorer, steps: int, acting: in
 
 
 def touch_speed(plain: TouchEnv, held: TouchEnv, steps: int = SPEED_STEPS, repeats: int = SPEED_REPEATS,
-                seed: int = 0) -> dict:
+                seed: int = 0, explorer: str = "grid") -> dict:
     """Touch steps per second without (``plain``) and with (``held``) the holder, both reset, the
-    same worlds, seed and random actions (a ``RandomExplorer`` of ``seed`` each), alternated
-    ``repeats`` times: "without" and "with" (repeats,) steps/s (with the holder only its holding
-    worlds act and count), their medians, "ratio" (with over without), "worlds" and "worlds_held"."""
+    same worlds and seed, each driven by its own ``explorer`` ("grid": the grid explorer, which
+    stays on the object, so its actions differ where the holder blocks a move; "random": a
+    seeded ``RandomExplorer`` each, the same actions), alternated ``repeats`` times: "without" and
+    "with" (repeats,) steps/s (with the holder only its holding worlds act and count), their
+    medians, "ratio" (of the medians), "pair_ratios" (with over without of each repeat, which
+    cancels load that drifts between repeats) and "median_pair_ratio", "worlds", "worlds_held"."""
+    from warp_touch.explorers import make_explorer
+
     acting = int(held.model.holder_geometry.active.numpy().sum())
-    out = {"steps": steps, "repeats": repeats, "worlds": plain.num_worlds, "worlds_held": acting, "without": [], "with": []}
+    out = {"explorer": explorer, "steps": steps, "repeats": repeats, "worlds": plain.num_worlds, "worlds_held": acting,
+           "without": [], "with": []}
     if acting == 0:
-        return {**out, "median_without": None, "median_with": None, "ratio": None}
-    a, b = RandomExplorer(plain, seed), RandomExplorer(held, seed)
+        return {**out, "median_without": None, "median_with": None, "ratio": None, "pair_ratios": [], "median_pair_ratio": None}
+    a, b = make_explorer(explorer, plain, seed), make_explorer(explorer, held, seed)
     for _ in range(repeats):
         out["without"].append(_timed_steps(plain, a, steps, plain.num_worlds))
         out["with"].append(_timed_steps(held, b, steps, acting))
     out["median_without"], out["median_with"] = float(np.median(out["without"])), float(np.median(out["with"]))
     out["ratio"] = out["median_with"] / out["median_without"]
+    out["pair_ratios"] = [w / o for w, o in zip(out["with"], out["without"])]
+    out["median_pair_ratio"] = float(np.median(out["pair_ratios"]))
     return out
 
 
@@ -313,8 +320,9 @@ def run(args) -> int:
     print("holding adjustment: " + ", ".join(f"{k} {v:.1f} s" for k, v in adjust_s.items()))
     if speed["ratio"] is not None:
         print(f"touch steps/s around the {speed['setup']} holder ({speed['worlds_held']} of {speed['worlds']} worlds hold; "
-              f"median of {speed['repeats']} alternated repeats of {speed['steps']} random steps): without "
-              f"{speed['median_without']:.0f}, with {speed['median_with']:.0f}, ratio {speed['ratio']:.2f}")
+              f"median of {speed['repeats']} alternated repeats of {speed['steps']} {speed['explorer']} explorer steps): "
+              f"without {speed['median_without']:.0f}, with {speed['median_with']:.0f}, ratio {speed['ratio']:.2f} "
+              f"(median of the repeats' ratios {speed['median_pair_ratio']:.2f})")
     else:
         print(f"touch steps/s: no world holds around the {speed['setup']} holder; nothing measured")
     if explore is not None:
