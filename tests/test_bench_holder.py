@@ -144,3 +144,14 @@ def test_bad_input_is_one_line_exit_2(capsys, tmp_path, args, fragment):
     err = captured.err.strip().splitlines()
     assert captured.out == ""
     assert len(err) == 1 and err[0].startswith("warp-touch: error:") and fragment in err[0], err
+
+
+def test_table_output_names_what_it_measured(capsys, tmp_path):
+    argv = ["bench", "holder", "--poses", "1", "--objects", "cube", "--ycb-dir", str(tmp_path), "--holders", "expert",
+            "--skip-explore", "--seed", str(SEED), "--device", "cpu"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    header = next(line for line in out.splitlines() if line.startswith("setup"))
+    assert header.split() == bench_holder.GRASP_COLUMNS
+    assert "mean_steps in rounds" in out or "mean_steps in steps" in out
+    assert "measured: cube" in out and ("ratio" in out or "nothing measured" in out)

@@ -9,7 +9,7 @@ the worlds of one batched ``TouchEnv`` per holder set-up (world ``i * poses + p`
 at pose p), and every set-up's env has the same seed and layout, so the same object poses and
 explorer first touches (the holder leaves the explorer's reset unchanged).
 
-Parts, each per object and over "ALL", "YCB" and "PRIMITIVES":
+Parts (1, 2 and 4 per object and over "ALL", "YCB" and "PRIMITIVES"):
 
 1. Per holder set-up (``--holders``: expert, naive, bc, dagger): stable-grasp rate, mean
    Ferrari-Canny epsilon of the stable attempts, mean holder steps to the stable grasp
@@ -46,14 +46,14 @@ from warp_touch.errors import InputError
 from warp_touch.metrics import sample_surface, summary_table, transform_points
 
 HOLDERS = ("expert", "naive", "bc", "dagger")
-"""The holder set-ups, in the order they run: the scripted expert, the naive baseline (close along
+"""The known holder set-ups (``--holders`` picks and orders them): the scripted expert, the naive baseline (close along
 the palm normal, no adjustment), the behaviour-cloned policy (``--bc``) and the DAgger policy
 (``--dagger``, else the shipped one)."""
 SURFACE_SAMPLES = 2000
 """Object surface samples per attempt for the covered share."""
 COVER_FAR = 0.005
 """The second covered-share distance [m]: half the width of an explorer finger link (9 to 11 mm),
-so a fingertip pressed on the surface there would overlap the holder."""
+so a fingertip centred on the surface there would overlap the holder."""
 SPEED_STEPS = 50
 """Timed explorer steps per repeat of the steps-per-second part."""
 SPEED_REPEATS = 5
