@@ -155,3 +155,16 @@ def test_table_output_names_what_it_measured(capsys, tmp_path):
     assert header.split() == bench_holder.GRASP_COLUMNS
     assert "mean_steps in rounds" in out or "mean_steps in steps" in out
     assert "measured: cube" in out and ("ratio" in out or "nothing measured" in out)
+
+
+def test_a_holder_that_cannot_be_built_is_refused_before_any_work(capsys, tmp_path, monkeypatch):
+    """A set-up whose holder refuses its env (here: objects too large for the two hands; with the
+    policy set-ups, a policy file that does not load) is one line, exit 2, before any progress."""
+    monkeypatch.setattr(bench_holder, "holder_setups", lambda names, bc=None, dagger=None: [
+        ("expert", HolderConfig(max_object_radius=0.01))])
+    assert main(["bench", "holder", "--objects", "cube", "--ycb-dir", str(tmp_path), "--holders", "expert",
+                 "--skip-explore", "--device", "cpu"]) == 2
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert captured.out == ""
+    assert len(err) == 1 and "too large for the two hands" in err[0], err

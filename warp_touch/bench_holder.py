@@ -87,6 +87,14 @@ def holder_setups(names: list[str], bc=None, dagger=None) -> list[tuple[str, obj
     return [(name, make[name]()) for name in names]
 
 
+def check_setups(obj, setups, device=None) -> None:
+    """Build a one-world env of ``obj`` with each set-up's holder (no reset, so no grasp), so that a
+    holder that cannot be built (a policy file that does not load, no shipped policy) is refused
+    (its ``InputError``) before any work."""
+    for _label, holder in setups:
+        TouchEnv([obj], 1, device=device, holder=holder).close()
+
+
 def parse_holders(text: str | None, bc=None, dagger=None) -> list[str]:
     """The set-ups of ``--holders`` ("expert,naive"; None: expert, naive, dagger, and bc when a
     ``bc`` checkpoint is given); InputError for an unknown or repeated name, "bc" without a
@@ -287,6 +295,7 @@ def run(args) -> int:
     root = _ycb_root(args.ycb_dir)
     objects = _objects(args.objects, root)
     setups = holder_setups(names, args.bc, args.dagger)
+    check_setups(objects[0], setups, args.device)
     W = len(objects) * args.poses
     plain = TouchEnv(objects, W, seed=args.seed, device=args.device, object_index=np.repeat(np.arange(len(objects)), args.poses))
     try:
