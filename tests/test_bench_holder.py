@@ -57,7 +57,7 @@ def test_grasp_figures_equal_an_env_built_the_same_way(capsys, tmp_path):
     objects, env = _env()
     try:
         report = env.holder_report
-        steps = report["steps"] if "steps" in report else report["rounds"]
+        steps = report["steps"]
         stable, eps = report["stable"], report["epsilon"]
         rows = {r["object"]: r for r in out["grasp"]}
         assert [r["setup"] for r in out["grasp"]] == ["expert"] * (len(OBJECTS) + 1)
@@ -153,7 +153,7 @@ def test_table_output_names_what_it_measured(capsys, tmp_path):
     out = capsys.readouterr().out
     header = next(line for line in out.splitlines() if line.startswith("setup"))
     assert header.split() == bench_holder.GRASP_COLUMNS
-    assert "mean_steps in rounds" in out or "mean_steps in steps" in out
+    assert "mean_steps in holder actions" in out
     assert "measured: cube" in out and ("ratio" in out or "nothing measured" in out)
 
 

@@ -13,9 +13,8 @@ Parts (1, 2 and 4 per object and over "ALL", "YCB" and "PRIMITIVES"):
 
 1. Per holder set-up (``--holders``: expert, naive, bc, dagger): stable-grasp rate, mean
    Ferrari-Canny epsilon of the stable attempts, mean holder steps to the stable grasp
-   (``holder_report["steps"]``; a holder without steps reports its candidate rounds, and
-   ``steps_measure`` says which) and that mean's ratio to the expert's; the holding adjustment's
-   wall time (``adjust_s``, apart from everything else).
+   (``holder_report["steps"]``, holder actions) and that mean's ratio to the expert's; the
+   holding adjustment's wall time (``adjust_s``, apart from everything else).
 2. The share of the object's surface the holder covers at its stable grasp: ``SURFACE_SAMPLES``
    area-uniform samples of the posed object mesh (``metrics.sample_surface``) whose distance to
    the holder's link collision shapes (``holder.hand_distance``: the description and its joint
@@ -150,10 +149,9 @@ def _mean(values) -> float | None:
 def grasp_attempts(objects, setup: str, holder, poses: int, seed: int, device=None, cover_seed: int = 0) -> tuple[dict, TouchEnv]:
     """One batched env of ``poses`` attempts per object with the set-up's ``holder``, reset (the
     explorers' first touches and the holding adjustments). Returns the per-attempt outcome,
-    world-major (W = objects x poses): "stable" (W,) bool, "epsilon" (W,), "steps" (W,) and
-    "steps_measure" ("steps", or "rounds" for a holder without steps), the covered shares by
-    ``cover_distances`` key (W,) (NaN where the grasp is not stable), "adjust_s" (seconds of the
-    reset), and the env (the caller closes it)."""
+    world-major (W = objects x poses): "stable" (W,) bool, "epsilon" (W,), "steps" (W,) (holder
+    actions of the adjustment), the covered shares by ``cover_distances`` key (W,) (NaN where the
+    grasp is not stable), "adjust_s" (seconds of the reset), and the env (the caller closes it)."""
     W = len(objects) * poses
     print(f"bench holder: {setup}: {W} grasp attempts ({len(objects)} objects x {poses} poses) ...", file=sys.stderr, flush=True)
     env = TouchEnv(objects, W, seed=seed, device=device, object_index=np.repeat(np.arange(len(objects)), poses),
@@ -162,9 +160,8 @@ def grasp_attempts(objects, setup: str, holder, poses: int, seed: int, device=No
     env.reset()
     adjust = time.perf_counter() - start
     report = env.holder_report
-    measure = "steps" if "steps" in report else "rounds"
-    out = {"stable": report["stable"].copy(), "epsilon": report["epsilon"].copy(), "steps": report[measure].copy(),
-           "steps_measure": measure, "adjust_s": adjust}
+    out = {"stable": report["stable"].copy(), "epsilon": report["epsilon"].copy(), "steps": report["steps"].copy(),
+           "adjust_s": adjust}
     distances = cover_distances(env.config)
     cover = np.full((W, len(distances)), np.nan)
     s = env.state
@@ -189,7 +186,7 @@ def grasp_rows(setup: str, attempts: dict, objects, poses: int) -> list[dict]:
         ok = sel & attempts["stable"]
         row = {"setup": setup, "object": name, "attempts": int(sel.sum()), "stable": int(ok.sum()),
                "stable_rate": float(attempts["stable"][sel].mean()), "mean_epsilon": _mean(attempts["epsilon"][ok]),
-               "mean_steps": _mean(attempts["steps"][ok]), "steps_measure": attempts["steps_measure"], "steps_ratio": None}
+               "mean_steps": _mean(attempts["steps"][ok]), "steps_ratio": None}
         for key in ("cover_contact", "cover_5mm"):
             row[key] = _mean(attempts[key][ok])
         rows.append(row)
@@ -323,8 +320,8 @@ def run(args) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"holder grasps ({args.poses} object poses per object, one attempt each; mean_steps in "
-          f"{', '.join(sorted({r['steps_measure'] for r in grasp}))}; cover_* over the stable attempts):")
+    print(f"holder grasps ({args.poses} object poses per object, one attempt each; mean_steps in holder actions; "
+          "cover_* over the stable attempts):")
     print(summary_table(grasp, GRASP_COLUMNS))
     print("holding adjustment: " + ", ".join(f"{k} {v:.1f} s" for k, v in adjust_s.items()))
     if speed["ratio"] is not None:
