@@ -124,6 +124,8 @@ class HolderGeometry:
     box_center: wp.array2d(dtype=wp.vec3)  # (W, B) box centre, object frame [m]
     link_radius: wp.array(dtype=float)  # (L,) bounding-sphere radius of the link's boxes [m]
     link_center: wp.array2d(dtype=wp.vec3)  # (W, L) bounding-sphere centre, object frame [m]
+    hand_center: wp.array(dtype=wp.vec3)  # (W,) centre of a sphere bounding every link's sphere, object frame [m]
+    hand_radius: wp.array(dtype=float)  # (W,) its radius [m]
     box_inv: wp.array2d(dtype=wp.transform)  # (W, B) object frame to box frame
     active: wp.array(dtype=wp.int32)  # (W,) 1: the world's holder holds the object
 
@@ -135,10 +137,14 @@ def holder_distance(holder: HolderGeometry, hw: int, p: wp.vec3) -> float:
     ``HOLDER_EXACT``; beyond, a lower bound: a link's bounding sphere stands in for its boxes
     more than ``HOLDER_NEAR`` away, a box's bounding sphere for the box more than
     ``HOLDER_EXACT`` away, and a link or box whose sphere is no nearer than the least distance
-    so far is passed over."""
+    so far is passed over; more than ``HOLDER_NEAR`` beyond the sphere that bounds all links, that
+    sphere stands in for the whole hand."""
     d = float(_BIG)
     if hw < 0:
         return d
+    dh = wp.length(p - holder.hand_center[hw]) - holder.hand_radius[hw]
+    if dh > HOLDER_NEAR:
+        return dh
     for k in range(holder.link_radius.shape[0]):
         ds = wp.length(p - holder.link_center[hw, k]) - holder.link_radius[k]
         if ds >= d:
@@ -836,6 +842,8 @@ def holder_geometry(num_worlds: int, link_boxes=(), device=None) -> HolderGeomet
     g.box_center = wp.zeros((num_worlds, g.box_half.shape[0]), dtype=wp.vec3, device=device)
     g.link_radius = wp.array(np.array([r for _h, r in link_boxes], dtype=np.float32), dtype=float, device=device)
     g.link_center = wp.zeros((num_worlds, len(halves)), dtype=wp.vec3, device=device)
+    g.hand_center = wp.zeros(num_worlds, dtype=wp.vec3, device=device)
+    g.hand_radius = wp.zeros(num_worlds, dtype=float, device=device)
     g.box_inv = wp.zeros((num_worlds, g.box_half.shape[0]), dtype=wp.transform, device=device)
     g.active = wp.zeros(num_worlds, dtype=wp.int32, device=device)
     return g

@@ -2,9 +2,9 @@
 without and with the holder, each env driven by its own grid explorer (as ``bench holder``),
 measured three ways, alternated in one run (the median of the repeats): the whole ``env.step``
 call; the touch and observation kernels' launches alone (``TouchEnv._run``, what ``step`` launches,
-without its Python bookkeeping); and those launches with every holder link moved 10 m away, so
-that each of the kernel's holder distance queries costs its per-link bounding-sphere tests alone
-(no link or box is ever near). Only the calls are timed, not the explorer's choice of actions.
+without its Python bookkeeping); and those launches with the whole holder moved 10 m away, so
+that each of the kernel's holder distance queries costs its one whole-hand bounding-sphere test
+alone (no link or box is ever near). Only the calls are timed, not the explorer's choice of actions.
 
 Usage: python scripts/holder_step_cost.py [--poses P] [--steps N] [--repeats K] [--seed S]
 On the 13 development objects (``bench holder``'s), P poses each, the scripted expert's grasps
@@ -64,7 +64,7 @@ def main() -> None:
     held.reset()
     acting = int(held.model.holder_geometry.active.numpy().sum())
     g = held.model.holder_geometry
-    near = (g.link_center.numpy().copy(), g.box_center.numpy().copy())
+    near = (g.link_center.numpy().copy(), g.box_center.numpy().copy(), g.hand_center.numpy().copy())
     explorer = {"without": GridExplorer(plain), "with": GridExplorer(held)}
     arms = ["step without", "step with", "launches without", "launches with"]
     rates = {a: [] for a in arms + ["launches without (far runs)", "launches with, holder far"]}
@@ -76,6 +76,7 @@ def main() -> None:
     # last, as the explorers may move where the far holder's links were
     g.link_center.assign(near[0] + FAR)
     g.box_center.assign(near[1] + FAR)
+    g.hand_center.assign(near[2] + FAR)
     for _ in range(args.repeats):
         rates["launches without (far runs)"].append(rate(plain, explorer["without"], args.steps, W, True))
         rates["launches with, holder far"].append(rate(held, explorer["with"], args.steps, acting, True))

@@ -424,7 +424,14 @@ class Holder:
             box_inv[held] = matrix_to_transform(np.linalg.inv(box))
             box_center = g.box_center.numpy()
             box_center[held] = box[..., :3, 3]
+            # one sphere around all the links' spheres: the hand's distance far from it in one test
+            hand_center, hand_radius = g.hand_center.numpy(), g.hand_radius.numpy()
+            hand_center[held] = center[held].mean(axis=1)
+            hand_radius[held] = (np.linalg.norm(center[held] - hand_center[held][:, None], axis=2)
+                                 + g.link_radius.numpy()[None]).max(axis=1)
             g.link_center.assign(center)
+            g.hand_center.assign(hand_center)
+            g.hand_radius.assign(hand_radius)
             g.box_inv.assign(box_inv)
             g.box_center.assign(box_center)
             active[held] = 1
