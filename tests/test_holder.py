@@ -502,18 +502,20 @@ def test_the_expert_takes_the_best_of_the_twelve_simulated_outcomes(started):
     assert checked == 12 * WORLDS
 
 
-def test_the_holders_observation_is_its_bends_rotation_and_touches(started):
-    """After a few rotations, (F, R, T) against NumPy: the kernel's bends, the rotation vector of
-    R_start^T R (matrix logarithm by hand) on the action axes, the kernel's finger touches and
-    the palm FSRs by trimesh distance."""
+def test_the_holders_observation_is_its_bends_rotation_touches_and_last_action(started):
+    """After a few rotations, (F, R, T, A) against NumPy: the kernel's bends, the rotation vector
+    of R_start^T R (matrix logarithm by hand) on the action axes, the kernel's finger touches,
+    the palm FSRs by trimesh distance, and the last action taken one-hot (all zeros at a start)."""
     env = started
     h, s = env.holder, env.holder.state
     worlds = np.arange(WORLDS)
     saved = {name: getattr(s, name).numpy().copy() for name in ("wrist", "wrist_start", "step", "last_action")}
+    np.testing.assert_array_equal(h.observation(h.touches(worlds * SLOTS))[:, 32:], np.zeros((WORLDS, 12)))
     for a in (6, 9, 10):
         h._launch(worlds * SLOTS, np.full(WORLDS, a))
     obs = h.observation(h.touches(worlds * SLOTS))
-    assert obs.shape == (WORLDS, 32) and obs.dtype == np.float32
+    assert obs.shape == (WORLDS, 44) and obs.dtype == np.float32
+    np.testing.assert_array_equal(obs[:, 32:], np.tile(np.eye(12)[10], (WORLDS, 1)))
     axes = np.stack([h.hand.axis_right, h.hand.axis_up, h.hand.axis_forward]).astype(np.float64)
     turned = 0
     for w in worlds:
@@ -526,7 +528,7 @@ def test_the_holders_observation_is_its_bends_rotation_and_touches(started):
         rotvec = np.zeros(3) if angle < 1e-9 else axis / (2.0 * np.sin(angle)) * angle
         np.testing.assert_allclose(obs[w, :5], bend, atol=1e-6)
         np.testing.assert_allclose(obs[w, 5:8], axes @ rotvec, atol=1e-5)
-        np.testing.assert_array_equal(obs[w, 8:], touch)
+        np.testing.assert_array_equal(obs[w, 8:32], touch)
         turned += angle > 0.05
     assert turned >= 2
     for name, v in saved.items():

@@ -8,7 +8,7 @@ The objects are random primitives and generated shapes (``warp_touch.objects.ran
 object w. Every collection is one holding adjustment of every world (a new random object pose
 each, one pose per attempt): with the expert acting for the demonstrations, then in DAgger round k
 with the policy acting and the expert's action taken instead with probability 0.5^k; the expert
-labels every state in which an action is chosen. The policy (``warp_touch.holder_policy``, 32 ->
+labels every state in which an action is chosen. The policy (``warp_touch.holder_policy``, 44 ->
 12 logits) is fitted by cross-entropy on all the labelled states so far after each collection.
 
 Writes (atomically) ``OUT/holder_bc.pt`` (behaviour cloning only), ``OUT/holder_dagger.pt`` (after
@@ -30,6 +30,7 @@ import torch
 
 from warp_touch.cli import OneLineParser, int_at_least
 from warp_touch.errors import InputError
+from warp_touch.holder_policy import OBS_SIZE
 from warp_touch.io import atomic_write, atomic_write_text
 
 
@@ -62,12 +63,12 @@ def training_objects(primitives: int, shapes: int, seed: int) -> list:
 def collect(env, share: float) -> tuple[np.ndarray, np.ndarray, dict]:
     """One holding adjustment of every world of ``env`` (a holder in mode "policy") with the
     expert's action taken with probability ``share``; returns the labelled states (observations
-    (n, 32), the expert's actions (n,)) and the adjustment's outcome."""
+    (n, OBS_SIZE), the expert's actions (n,)) and the adjustment's outcome."""
     h = env.holder
     h.record, h.expert_share = [], share
     env.reset()
     record, h.record, h.expert_share = h.record, None, 0.0
-    obs = np.concatenate([o for o, _ in record]) if record else np.zeros((0, 32), np.float32)
+    obs = np.concatenate([o for o, _ in record]) if record else np.zeros((0, OBS_SIZE), np.float32)
     act = np.concatenate([a for _, a in record]) if record else np.zeros(0, np.int64)
     r = env.holder_report
     stable = r["stable"]

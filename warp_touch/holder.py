@@ -23,7 +23,7 @@ of both hands' contacts (``warp_touch.grasp``) is > 0 (force closure) and the tw
   do). It can label any state, so it records demonstrations and relabels DAgger's states.
 - ``"naive"``, the baseline: closes along its palm normal from each start and never adjusts.
 - ``"policy"``, the imitation-trained MLP (``warp_touch.holder_policy``) on the holder's own
-  observation (``holder_observation``: F, R, T, 32 floats).
+  observation (``holder_observation``: F, R, T and the last action A, 44 floats).
 
 The holder's worlds are ``SLOTS`` per env world, world-major: slot 0 of world w (``w * SLOTS``)
 is its holder, slots 1..12 the expert's lookahead of actions 0..11. The holder's touch states are
@@ -115,16 +115,21 @@ def check_holder_config(config: HolderConfig) -> HolderConfig:
     return config
 
 
-def holder_observation(wrist, wrist_start, bend, touch, axes) -> np.ndarray:
-    """The holder's observation, the paper's F, R, T: (N, 32) float32 of its finger bends ``bend``
-    (N, 5) [rad], its wrist rotation relative to its start (the rotation vector of
-    ``q_start^-1 q`` on the action axes right, up, forward, as the explorer's R) from its wrist
-    poses ``wrist`` and ``wrist_start`` (N, 7) x y z qx qy qz qw, and its touch states ``touch``
-    (N, 24) in {0, 1}. ``axes`` (3, 3): the action axes in the wrist frame, one per row."""
+def holder_observation(wrist, wrist_start, bend, touch, last_action, axes) -> np.ndarray:
+    """The holder's observation, the paper's F, R, T and its last action A: (N, 44) float32 of its
+    finger bends ``bend`` (N, 5) [rad], its wrist rotation relative to its start (the rotation
+    vector of ``q_start^-1 q`` on the action axes right, up, forward, as the explorer's R) from
+    its wrist poses ``wrist`` and ``wrist_start`` (N, 7) x y z qx qy qz qw, its touch states
+    ``touch`` (N, 24) in {0, 1}, and the one-hot (12) of its last action ``last_action`` (N,)
+    int (the touch kernel's, -1 after a start: all zeros; as the explorer's A). ``axes`` (3, 3):
+    the action axes in the wrist frame, one per row."""
     wrist, wrist_start = np.asarray(wrist, dtype=np.float64), np.asarray(wrist_start, dtype=np.float64)
     rel = Rotation.from_quat(wrist_start[:, 3:7]).inv() * Rotation.from_quat(wrist[:, 3:7])
     rotation = rel.as_rotvec() @ np.asarray(axes, dtype=np.float64).T
-    return np.concatenate([np.asarray(bend, dtype=np.float64), rotation, np.asarray(touch, dtype=np.float64)], axis=1).astype(np.float32)
+    last = np.asarray(last_action, dtype=np.int64)
+    one_hot = (last[:, None] == np.arange(NUM_HOLDER_ACTIONS)[None, :]).astype(np.float64)
+    return np.concatenate([np.asarray(bend, dtype=np.float64), rotation, np.asarray(touch, dtype=np.float64), one_hot],
+                          axis=1).astype(np.float32)
 
 
 class Holder:
@@ -134,7 +139,7 @@ class Holder:
 
     Built by ``TouchEnv(..., holder=HolderConfig())``; :meth:`grasp` runs the holding adjustment.
     For training (``train/train_holder.py``): where ``record`` is a list, every state in which a
-    chooser acts appends (observations (n, 32), the expert's actions (n,)); in mode "policy"
+    chooser acts appends (observations (n, 44), the expert's actions (n,)); in mode "policy"
     ``expert_share`` is the probability that the expert's action is taken instead of the
     policy's (DAgger's mixing; 0 by default).
     """
@@ -230,7 +235,7 @@ class Holder:
     def touches(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         """The grasps of the holder worlds ``rows`` (n indices into the W * SLOTS worlds) after
         their last launch: "wrist" and "wrist_start" (n, 7), "bend" (n, 5), "touch" (n, 24) in
-        {0, 1}, "points" and "normals" (n, 24, 3) (one contact per firing touch state, zeros
+        {0, 1}, "last_action" (n,) (-1 after a start), "points" and "normals" (n, 24, 3) (one contact per firing touch state, zeros
         elsewhere; normals the object's outward normal estimated from the holder's kinematics)."""
         s, cfg = self.state, self.world_config
         wrist = s.wrist.numpy()[rows].astype(np.float64)
@@ -263,7 +268,8 @@ class Holder:
             points[fired, slot] = pos[fired, near[fired]]
             normals[fired, slot] = -nrm[fired, near[fired]]
         return {"wrist": wrist, "wrist_start": s.wrist_start.numpy()[rows].astype(np.float64), "bend": bend,
-                "touch": touch, "points": points, "normals": normals}
+                "touch": touch, "last_action": s.last_action.numpy()[rows].astype(np.int64), "points": points,
+                "normals": normals}
 
     def _hand_gap(self, grasps: dict, worlds: np.ndarray) -> np.ndarray:
         """(n,) least distance [m] from the holder's proxies of grasp row i (its bends) to the
@@ -305,8 +311,9 @@ class Holder:
         )
 
     def observation(self, grasps: dict) -> np.ndarray:
-        """(n, 32) the holder's observation (``holder_observation``) of ``touches`` rows."""
-        return holder_observation(grasps["wrist"], grasps["wrist_start"], grasps["bend"], grasps["touch"], self._axes)
+        """(n, 44) the holder's observation (``holder_observation``) of ``touches`` rows."""
+        return holder_observation(grasps["wrist"], grasps["wrist_start"], grasps["bend"], grasps["touch"],
+                                  grasps["last_action"], self._axes)
 
     def expert_outcomes(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
         """The expert's one-step lookahead from the current holder (slot 0) of env ``worlds`` (n
