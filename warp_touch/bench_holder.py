@@ -102,12 +102,9 @@ def parse_holders(text: str | None, bc=None, dagger=None) -> list[str]:
     if text is None:
         names = [n for n in HOLDERS if n != "bc" or bc is not None]
     else:
-        names = [t.strip() for t in str(text).split(",")]
-        for name in names:
-            if name not in HOLDERS:
-                raise InputError(f"--holders {text!r}: unknown holder set-up {name!r}; choose from {', '.join(HOLDERS)}")
-        if len(set(names)) < len(names):
-            raise InputError(f"--holders {text!r} names a set-up twice; list each once")
+        from warp_touch.evaluate import parse_names
+
+        names = parse_names(text, "--holders", HOLDERS, "holder set-up", "a set-up")
     for option, path, name in (("--bc", bc, "bc"), ("--dagger", dagger, "dagger")):
         if path is not None and name not in names:
             raise InputError(f"{option} {path} is given but --holders leaves out {name}; add {name} to --holders")

@@ -81,15 +81,22 @@ TOUCH_BUDGET_SUCCESS = 0.9
 EXPLORER_NAMES = (*EXPLORERS, "nbt", "policy")
 
 
+def parse_names(text: str, option: str, choices, noun: str, one: str) -> list[str]:
+    """The names of a comma-separated ``option`` list ("grid,nbt"), each in ``choices``; InputError
+    for an unknown one (``noun``: what a name is) or one named twice (``one``: "an explorer")."""
+    names = [t.strip() for t in str(text).split(",")]
+    for name in names:
+        if name not in choices:
+            raise InputError(f"{option} {text!r}: unknown {noun} {name!r}; choose from {', '.join(choices)}")
+    if len(set(names)) < len(names):
+        raise InputError(f"{option} {text!r} names {one} twice; list each once")
+    return names
+
+
 def parse_explorers(text: str, policy=None) -> list[str]:
     """Explorer names from a comma-separated list ("grid,nbt"); InputError for an unknown name,
     a repeated one, or "policy" without a checkpoint."""
-    names = [t.strip() for t in str(text).split(",")]
-    for name in names:
-        if name not in EXPLORER_NAMES:
-            raise InputError(f"--explorer {text!r}: unknown explorer {name!r}; choose from {', '.join(EXPLORER_NAMES)}")
-    if len(set(names)) < len(names):
-        raise InputError(f"--explorer {text!r} names an explorer twice; list each once")
+    names = parse_names(text, "--explorer", EXPLORER_NAMES, "explorer", "an explorer")
     if "policy" in names and policy is None:
         raise InputError("--explorer policy needs --policy CKPT (a checkpoint of train/train_explorer.py)")
     return names

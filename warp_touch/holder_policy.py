@@ -20,7 +20,7 @@ import torch
 
 from warp_touch.assets import ASSET_DIR
 from warp_touch.errors import InputError
-from warp_touch.io import atomic_write
+from warp_touch.io import atomic_write, read_torch_file
 
 OBS_SIZE = 44
 """Width of the holder's observation: F (5), R (3), T (24), A (12)."""
@@ -81,16 +81,7 @@ def load_holder_policy(path=None) -> HolderPolicy:
             raise InputError("no holder policy is shipped with this install: pass --holder-policy CKPT "
                              "(train one with train/train_holder.py)")
         path = SHIPPED_POLICY
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"holder policy {path} does not exist: pass a file written by train/train_holder.py")
-    if not path.is_file():
-        raise InputError(f"holder policy {path} is a folder: pass a file written by train/train_holder.py")
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # any unreadable file: torch raises pickle, zip and runtime errors alike
-        raise InputError(f"holder policy {path} is not a readable torch checkpoint ({type(e).__name__}): "
-                         "pass a file written by train/train_holder.py") from None
+    saved = read_torch_file(path, "holder policy", "pass a file written by train/train_holder.py")
     info = saved.get(INFO_KEY) if isinstance(saved, dict) else None
     if not isinstance(info, dict) or not isinstance(saved.get("state_dict"), dict):
         raise InputError(f"{path} is not a holder policy (no {INFO_KEY} settings or weights): "

@@ -229,6 +229,23 @@ def atomic_write_text(path, text: str) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
+def read_torch_file(path, what: str, fix: str):
+    """What torch saved in ``path`` (tensors and plain data only: ``weights_only``), read onto the
+    CPU. InputError, one line naming ``what`` (e.g. "holder policy") and ending in ``fix``, for a
+    missing file, a folder and a file torch cannot read (torch is imported here, not at start-up)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{what} {path} does not exist: {fix}")
+    if not path.is_file():
+        raise InputError(f"{what} {path} is a folder: {fix}")
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # any unreadable file: torch raises pickle, zip and runtime errors alike
+        raise InputError(f"{what} {path} is not a readable torch checkpoint ({type(e).__name__}): {fix}") from None
+
+
 def as_array(name: str, value, dtype, shape: tuple) -> np.ndarray:
     """``value`` as ``dtype`` with ``shape`` (None = any length), finite; else InputError."""
     a = np.asarray(value)

@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -39,7 +38,7 @@ from torch.distributions import Categorical
 
 from warp_touch.env import NUM_ACTIONS, TouchEnv
 from warp_touch.errors import InputError
-from warp_touch.io import atomic_write
+from warp_touch.io import atomic_write, read_torch_file
 from warp_touch.observations import check_terms, observe
 from warp_touch.rewards import RewardConfig, RewardManager
 
@@ -289,15 +288,7 @@ def read_checkpoint(path) -> dict:
     """The dict of a checkpoint of ``train/train_explorer.py`` (tensors and plain data only);
     InputError when the file is missing, a folder, unreadable or holds no ``warp_touch`` settings
     and actor."""
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"checkpoint {path} does not exist: train one with train/train_explorer.py")
-    if not path.is_file():
-        raise InputError(f"checkpoint {path} is a folder: pass its explorer.pt")
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # any unreadable file: torch raises pickle, zip and runtime errors alike
-        raise InputError(f"{path} is not a readable torch checkpoint ({type(e).__name__}): pass a checkpoint of train/train_explorer.py") from None
+    saved = read_torch_file(path, "checkpoint", "pass the explorer.pt of train/train_explorer.py")
     info = saved.get("infos", {}).get("warp_touch") if isinstance(saved, dict) and isinstance(saved.get("infos"), dict) else None
     if not isinstance(info, dict) or "actor_state_dict" not in saved:
         raise InputError(f"{path} is not an explorer checkpoint of train/train_explorer.py (no warp_touch settings or actor)")
