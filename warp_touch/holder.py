@@ -295,19 +295,18 @@ class Holder:
         states' contacts with the explorer's contacts of env world ``worlds[i]``; its positive
         part is the grasp's epsilon."""
         env = self.env
-        pts, nrm, idx = [], [], []
-        count = env.state.contacts.count.numpy()
-        ep, en = env.state.contacts.point.numpy(), env.state.contacts.normal.numpy()
+        count = env.state.contacts.count.numpy()[worlds]
+        ep, en = env.state.contacts.point.numpy()[worlds], env.state.contacts.normal.numpy()[worlds]
         center = env.model.object_center.numpy().astype(np.float64)
         radius = env.model.object_radius.numpy().astype(np.float64)
-        for i, w in enumerate(worlds):
-            fired = grasps["touch"][i] > 0
-            pts += [ep[w, :count[w]], grasps["points"][i, fired]]
-            nrm += [en[w, :count[w]], grasps["normals"][i, fired]]
-            idx += [np.full(count[w] + fired.sum(), i)]
+        # the explorer's filled contact slots, then the holder's firing touch states, row by row
+        # (grasp_distance groups them by row, keeping this order within a row)
+        row_e, slot = np.nonzero(np.arange(ep.shape[1])[None, :] < count[:, None])
+        row_h, state = np.nonzero(grasps["touch"] > 0)
         return grasp.grasp_distance(
-            np.concatenate(pts), np.concatenate(nrm), center[worlds], radius[worlds],
-            world=np.concatenate(idx).astype(np.int64), num_worlds=len(worlds), mu=self.config.friction,
+            np.concatenate([ep[row_e, slot], grasps["points"][row_h, state]]),
+            np.concatenate([en[row_e, slot], grasps["normals"][row_h, state]]), center[worlds], radius[worlds],
+            world=np.concatenate([row_e, row_h]).astype(np.int64), num_worlds=len(worlds), mu=self.config.friction,
         )
 
     def observation(self, grasps: dict) -> np.ndarray:
