@@ -3,6 +3,7 @@ against closed forms, the VecEnv's in-step resets, PPO training through rsl-rl's
 trained policy as an explorer."""
 
 import importlib.util
+import io
 import json
 from pathlib import Path
 
@@ -374,6 +375,35 @@ def test_a_checkpoint_resumes_to_the_same_next_update(tmp_path, capsys):
     # the periodic checkpoint is an ordinary, loadable policy
     assert (tmp_path / "half" / "model_0.pt").is_file()
     PolicyExplorer(TouchEnv([load_object("box")], 2, seed=0), tmp_path / "half" / "model_0.pt")
+
+
+def test_a_checkpoint_with_the_holder_resumes_to_the_same_next_update(tmp_path):
+    """--holder policy: the holder grasps at every reset; its link boxes, its own worlds and its
+    random state travel in the checkpoint, so the resumed iteration is bit-identical, and a
+    checkpoint trained with the holder does not resume without it."""
+    train = _train_module()
+    common = ["--worlds", "4", "--steps-per-env", "6", "--rewards", "TMB", "--objects", "box,cylinder",
+              "--demo-steps", "0", "--max-steps", "4", "--seed", "3", "--holder", "policy"]  # regrasps inside the rollouts
+    assert train.main(["--out", str(tmp_path / "whole"), "--iterations", "2", *common]) == 0
+    assert train.main(["--out", str(tmp_path / "half"), "--iterations", "1", *common]) == 0
+    assert train.main(["--out", str(tmp_path / "resumed"), "--iterations", "1", "--resume",
+                       str(tmp_path / "half" / "explorer.pt"), *common]) == 0
+    whole = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
+    resumed = torch.load(tmp_path / "resumed" / "explorer.pt", weights_only=True)
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name in whole[key]:
+            torch.testing.assert_close(resumed[key][name], whole[key][name], rtol=0, atol=0, msg=name)
+    info = whole["infos"]["warp_touch"]
+    assert info["holder"] == {"mode": "policy", "policy": None}
+    saved = np.load(io.BytesIO(info["resume"]["env_state"].numpy().tobytes()))
+    assert "holder_geometry.link_center" in saved.files and "holder_worlds.wrist" in saved.files
+    assert saved["holder_geometry.active"].any()  # some world holds the object: its boxes are obstacles
+    assert torch.equal(info["resume"]["env_state"], resumed["infos"]["warp_touch"]["resume"]["env_state"])
+    curve = json.loads((tmp_path / "whole" / "curve.json").read_text())
+    assert 0.0 < max(curve["/holder/held"]) <= 1.0
+    without = [a for a in common if a not in ("--holder", "policy")]
+    with pytest.raises(InputError, match="trained with holder"):
+        train.main(["--out", str(tmp_path / "x"), "--iterations", "1", "--resume", str(tmp_path / "half" / "explorer.pt"), *without])
 
 
 @pytest.mark.parametrize("ckpt, fragment", [("missing.pt", "does not exist"), ("garbage.pt", "not a readable torch checkpoint"),

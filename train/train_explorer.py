@@ -2,7 +2,8 @@
 
     python train/train_explorer.py --out runs/tmb --rewards TMB --iterations 200
 
-Worlds explore the training primitives (random poses, auto-reset); the state is ``--obs``
+Worlds explore the training primitives (random poses, auto-reset; with ``--holder`` the holding
+hand grasps each object at every reset and the explorer works around it); the state is ``--obs``
 (default BFTRM) and the reward variant ``--rewards`` (default TMBP; TMB, TB, TM are the paper's
 ablations). Writes ``OUT/explorer.pt`` (the checkpoint ``warp-touch explore --explorer policy
 --policy OUT/explorer.pt`` runs), rsl-rl's TensorBoard logs and checkpoints under ``OUT/``,
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from warp_touch.cli import OneLineParser, int_at_least
+from warp_touch.cli import OneLineParser, add_holder_args, int_at_least
 from warp_touch.errors import InputError
 from warp_touch.io import atomic_write
 from warp_touch.observations import check_terms
@@ -55,6 +56,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--alpha", type=float, default=RewardConfig.alpha, help="touch reward per touching finger")
     p.add_argument("--beta", type=float, default=RewardConfig.beta, help="weight of the curiosity bonus")
     p.add_argument("--gamma", type=float, default=RewardConfig.gamma, help="weight of the pose feedback")
+    add_holder_args(p)
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
     p.add_argument("--save-interval", type=int_at_least(1), default=50, metavar="N",
@@ -102,6 +104,7 @@ def main(argv=None) -> int:
     import torch
     import warp as wp
     from warp_touch.env import TouchConfig, TouchEnv
+    from warp_touch.explore import holder_config
     from warp_touch.explorers import GridExplorer
     from warp_touch.rl import ExplorerRunner, ExplorerVecEnv, behaviour_clone, collect_demonstrations, read_checkpoint, train_config
 
@@ -111,6 +114,7 @@ def main(argv=None) -> int:
         raise InputError("--rnn trains from scratch: pass --demo-steps 0 (the warm start clones a memoryless actor)")
     reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta, gamma=args.gamma)
     check_terms(args.obs)
+    holder = holder_config(args.holder, args.holder_policy)
     if args.resume is not None:
         read_checkpoint(args.resume)  # a missing or unreadable checkpoint fails before any work
     objects = training_objects(args.objects, args.random_primitives, args.seed, args.generated_shapes)
@@ -120,7 +124,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
     config = TouchConfig(max_steps=args.max_steps, exact_queries=args.exact_queries)
-    env = TouchEnv(objects, args.worlds, config=config, seed=args.seed, device=args.device)
+    env = TouchEnv(objects, args.worlds, config=config, seed=args.seed, device=args.device, holder=holder)
     try:
         vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed, pose_config=FAST_POSE if args.pose_fast else None)
         cfg = train_config(num_steps_per_env=args.steps_per_env, rnn=args.rnn, save_interval=args.save_interval)
@@ -128,6 +132,7 @@ def main(argv=None) -> int:
         info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
                 "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,
                 "pose_fast": args.pose_fast,
+                "holder": None if holder is None else {"mode": holder.mode, "policy": args.holder_policy},
                 "seed": args.seed, "demo_steps": args.demo_steps, "clone_accuracy": None}
         runner = ExplorerRunner(vec, cfg, info, log_dir=str(out), device=device)
         if args.resume is not None:

@@ -47,6 +47,16 @@ def _add_object_args(p: argparse.ArgumentParser, multiple: bool = False) -> None
     p.add_argument("--scale", type=float, default=1.0, help="multiply mesh coordinates by S (0.001 for millimetres)")
 
 
+def add_holder_args(p: argparse.ArgumentParser) -> None:
+    """``--holder MODE`` and ``--holder-policy CKPT`` (``warp_touch.explore.holder_config`` turns
+    them into a ``HolderConfig``)."""
+    p.add_argument("--holder", choices=["none", "scripted", "naive", "policy"], default="none",
+                   help="the holding hand: none (the holder's side is a plane), scripted (the scripted grasp expert), naive "
+                        "(close along the palm normal, no adjustment) or policy (the imitation-trained policy; docs/holder.md)")
+    p.add_argument("--holder-policy", metavar="CKPT", default=None,
+                   help="holder policy file for --holder policy (default: the one shipped with the package)")
+
+
 def _add_device_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0" (default: Warp\'s default)')
 
@@ -72,11 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--hand-urdf", metavar="PATH", help="load an Ability Hand URDF instead of the built-in description")
-    p.add_argument("--holder", choices=["none", "scripted", "naive", "policy"], default="none",
-                   help="the holding hand: none (the holder's side is a plane), scripted (the scripted grasp expert), naive "
-                        "(close along the palm normal, no adjustment) or policy (the imitation-trained policy; docs/holder.md)")
-    p.add_argument("--holder-policy", metavar="CKPT", default=None,
-                   help="holder policy file for --holder policy (default: the one shipped with the package)")
+    add_holder_args(p)
     p.add_argument("--out", required=True, metavar="RUN.npz")
     p.add_argument("--plot", metavar="RUN.png")
     p.add_argument("--rrd", metavar="RUN.rrd", help="also write a Rerun recording of the run (needs the viewer extra)")
@@ -125,11 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--rrd", metavar="RUNS.rrd", help="also write a Rerun recording of every trial (needs the viewer extra)")
-    p.add_argument("--holder", choices=["none", "scripted", "naive", "policy"], default="none",
-                   help="the holding hand: none (the holder's side is a plane), scripted (the scripted grasp expert), naive "
-                        "(close along the palm normal, no adjustment) or policy (the imitation-trained policy; docs/holder.md)")
-    p.add_argument("--holder-policy", metavar="CKPT", default=None,
-                   help="holder policy file for --holder policy (default: the one shipped with the package)")
+    add_holder_args(p)
     p.add_argument("--no-holder-contacts", action="store_true",
                    help="estimate from the explorer's contacts alone, not the holder's own (docs/holder.md)")
     _add_device_arg(p)

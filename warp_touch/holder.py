@@ -163,7 +163,8 @@ class Holder:
             self.policy = config.policy if isinstance(config.policy, HolderPolicy) else load_holder_policy(config.policy)
         self.record = None
         self.expert_share = 0.0
-        self._rng = np.random.default_rng([seed, 2])
+        self.rng = np.random.default_rng([seed, 2])
+        """The generator of DAgger's mixing draws (``expert_share``)."""
         self.hand = HandModel.build("left", device=dev, thumb_rotator=config.thumb_rotator)
         self.data = touch_kernels.hand_data(self.hand, dev)
         self._axes = self.data.axes.numpy().astype(np.float64)
@@ -360,7 +361,7 @@ class Holder:
             return expert
         action = self.policy.act(obs)
         if self.expert_share > 0.0:
-            take = self._rng.random(len(worlds)) < self.expert_share
+            take = self.rng.random(len(worlds)) < self.expert_share
             action[take] = expert[take]
         return action
 

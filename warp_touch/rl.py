@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import time
 
 import numpy as np
@@ -161,6 +162,8 @@ class ExplorerVecEnv(VecEnv):
         done = wp.to_torch(self.env.step(index.to(torch.int32), auto_reset=False)).clone().bool()
         reward, log = self.rewards.compute(wrist_before, index)
         log.update(dropped_log(self.env))
+        if self.env.holder is not None:
+            log["/holder/held"] = float(self.env.model.holder_geometry.active.numpy().mean())
         time_outs = done & (wp.to_torch(self.env.state.step) >= self.max_episode_length)
         self.env.reset_worlds(done)
         self.rewards.forget(done)
@@ -193,29 +196,56 @@ def _state_arrays(obj, prefix: str = "") -> dict[str, wp.array]:
     return out
 
 
-def training_state(vec: ExplorerVecEnv) -> dict:
-    """What a resumed training needs beyond the models and the optimiser: every buffer of the
-    env's state (``TouchState``, contacts and voxel table included; compressed ``.npz`` bytes as
-    a uint8 tensor), the reward's short memory and last pose AUCs, and torch's CPU random state."""
+def _env_arrays(env: TouchEnv) -> dict[str, wp.array]:
+    """Every buffer a resumed training must restore, by dotted name: the env's state
+    (``TouchState``, contacts and voxel table included) and, with a holder, the holder's link
+    boxes (``holder_geometry.*``, set at each grasp) and the holder's own worlds' state
+    (``holder_worlds.*``)."""
+    arrays = _state_arrays(env.state)
+    if env.holder is not None:
+        arrays.update(_state_arrays(env.model.holder_geometry, "holder_geometry."))
+        arrays.update(_state_arrays(env.holder.state, "holder_worlds."))
+    return arrays
+
+
+def _pack(arrays: dict[str, np.ndarray]) -> torch.Tensor:
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, **{k: a.numpy() for k, a in _state_arrays(vec.env.state).items()})
+    np.savez_compressed(buffer, **arrays)
+    return torch.frombuffer(bytearray(buffer.getvalue()), dtype=torch.uint8)
+
+
+def training_state(vec: ExplorerVecEnv) -> dict:
+    """What a resumed training needs beyond the models and the optimiser: every buffer of
+    :func:`_env_arrays` (compressed ``.npz`` bytes as a uint8 tensor), with a holder its last
+    grasps' report and its random generator's state, the reward's short memory and last pose
+    AUCs, and torch's CPU random state."""
+    env = vec.env
     memory = vec.rewards.memory
-    return {"env_state": torch.frombuffer(bytearray(buffer.getvalue()), dtype=torch.uint8),
-            "memory": {"position": memory.position.clone(), "rotation": memory.rotation.clone(),
-                       "action": memory.action.clone(), "slot": memory.slot},
-            "last_auc": vec.rewards.last_auc.clone(), "torch_rng": torch.get_rng_state()}
+    state = {"env_state": _pack({k: a.numpy() for k, a in _env_arrays(env).items()}),
+             "memory": {"position": memory.position.clone(), "rotation": memory.rotation.clone(),
+                        "action": memory.action.clone(), "slot": memory.slot},
+             "last_auc": vec.rewards.last_auc.clone(), "torch_rng": torch.get_rng_state()}
+    if env.holder is not None:
+        state["holder_report"] = _pack(env.holder_report)
+        state["holder_rng"] = json.dumps(env.holder.rng.bit_generator.state)
+    return state
 
 
 def restore_training_state(vec: ExplorerVecEnv, state: dict) -> None:
     """Put back what :func:`training_state` saved (same env settings, objects and world count);
     InputError when its buffers do not fit this env."""
-    arrays = _state_arrays(vec.env.state)
+    env = vec.env
+    arrays = _env_arrays(env)
     saved = np.load(io.BytesIO(state["env_state"].numpy().tobytes()))
     if set(saved.files) != set(arrays) or any(saved[k].shape != tuple(a.numpy().shape) for k, a in arrays.items()):
         raise InputError("the checkpoint's env state does not fit this env: resume with the settings it was trained with "
-                         "(--worlds, --objects, --max-steps and the buffer sizes)")
+                         "(--worlds, --objects, --max-steps, --holder and the buffer sizes)")
     for k, a in arrays.items():
         a.assign(saved[k])
+    if env.holder is not None:
+        report = np.load(io.BytesIO(state["holder_report"].numpy().tobytes()))
+        env.holder_report = {k: report[k] for k in report.files}
+        env.holder.rng.bit_generator.state = json.loads(state["holder_rng"])
     memory = vec.rewards.memory
     if memory.action.shape != state["memory"]["action"].shape:
         raise InputError("the checkpoint's short memory does not fit this reward: resume with the --rewards settings it was trained with")
@@ -257,7 +287,7 @@ class ExplorerRunner(OnPolicyRunner):
         info = saved["infos"]["warp_touch"]
         if "resume" not in info or "critic_state_dict" not in saved or "optimizer_state_dict" not in saved:
             raise InputError(f"{path} holds no training state to resume from: pass a checkpoint written by train/train_explorer.py")
-        for key in ("obs_terms", "reward", "pose_fast", "objects", "num_worlds", "actor"):
+        for key in ("obs_terms", "reward", "pose_fast", "objects", "num_worlds", "actor", "holder"):
             if info.get(key) != self.info.get(key):
                 raise InputError(f"{path} was trained with {key} {info.get(key)!r}, this run has {self.info.get(key)!r}: "
                                  "resume with the settings it was trained with")
