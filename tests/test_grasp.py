@@ -315,3 +315,30 @@ def test_bad_input_raises_input_error(kwargs, message):
     args.update(kwargs)
     with pytest.raises(InputError, match=message):
         grasp.grasp_epsilon(**args)
+
+
+def test_the_interior_test_agrees_with_the_hull_on_random_grasps():
+    """origin_in_relative_interior (an LP) holds exactly where the hull's signed distance is
+    positive, so wrench_epsilon, which skips the hull where it fails, is the hull's epsilon."""
+    rng = np.random.default_rng(21)
+    inside = outside = 0
+    for trial in range(60):
+        p, n = _random_grasp(rng, contacts=int(rng.integers(2, 7)))
+        mu = float(rng.choice([0.2, 0.5, 1.0]))
+        w = _wrenches(p, n, mu)
+        distance = grasp.wrench_distance(w)
+        if abs(distance) < 1e-6:
+            continue  # on the boundary within the joggle: either answer is right
+        assert grasp.origin_in_relative_interior(w) == (distance > 0.0), trial
+        assert grasp.wrench_epsilon(w) == (distance if distance > 0.0 else 0.0)
+        inside += distance > 0.0
+        outside += distance < 0.0
+    assert inside >= 10 and outside >= 10  # both cases were exercised
+    # closed-form cases: an antipodal pinch with friction is inside; without friction its
+    # wrenches are flat (the origin inside their relative interior, yet no 6-D ball: epsilon 0);
+    # pads on one face only push one way: not inside
+    p, n = _pinch()
+    assert grasp.origin_in_relative_interior(_wrenches(p, n, 0.5))
+    assert grasp.origin_in_relative_interior(_wrenches(p, n, 0.0)) and _epsilon(p, n, 0.0) == 0.0
+    p, n = _pinch(normals_x=(1.0, 1.0))
+    assert not grasp.origin_in_relative_interior(_wrenches(p, n, 0.5))

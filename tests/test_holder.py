@@ -541,3 +541,49 @@ def test_the_naive_baseline_takes_no_action_and_steps_are_reported(held):
     env.reset()
     assert (env.holder_report["steps"] == 0).all() and env.holder_report["rounds"].min() >= 1
     env.close()
+
+
+def test_next_best_touch_plans_and_estimates_with_the_holder(held, monkeypatch):
+    """Next-best-touch around the holder: every planning world holds its env world's holder links
+    at the same place in the world under every hypothesis (link centres mapped to the world by
+    each world's own object pose agree), worlds without a grasp have none, and its estimates get
+    the explorer's contacts less those on the holder's links (``holder_contact_mask`` at the
+    recorded pose) plus the holder's own contacts."""
+    from warp_touch import nbt
+
+    env = held
+    agent = nbt.NextBestTouchExplorer(env, seed=0, hypotheses=2)
+    true = np.stack([env.object_pose_matrix(w) for w in range(WORLDS)])
+    shift = np.eye(4)
+    shift[:3, 3] = (0.01, -0.02, 0.005)
+    agent._simulate([(np.stack([t, shift @ t]), np.array([0.5, 0.5])) for t in true])
+    g, pg = env.model.holder_geometry, agent.plan.model.holder_geometry
+    per = 12 * 2
+    rep = np.repeat(np.arange(WORLDS), per)
+    np.testing.assert_array_equal(pg.active.numpy(), g.active.numpy()[rep])
+    assert g.active.numpy().sum() >= 2, "too few worlds hold: the check would be weak"
+    env_centres = np.einsum("wij,wkj->wki", true[:, :3, :3], g.link_center.numpy()) + true[:, None, :3, 3]
+    plan_pose = transform_to_matrix(agent.plan.state.object_pose.numpy())
+    plan_centres = np.einsum("wij,wkj->wki", plan_pose[:, :3, :3], pg.link_center.numpy()) + plan_pose[:, None, :3, 3]
+    on = pg.active.numpy() > 0
+    np.testing.assert_allclose(plan_centres[on], env_centres[rep][on], atol=2e-5)
+    # the shifted hypothesis holds the links elsewhere in its object frame
+    assert np.abs(pg.link_center.numpy()[1::2][on[1::2]] - pg.link_center.numpy()[0::2][on[0::2]]).max() > 5e-3
+
+    seen = {}
+
+    def capture(points, normals, *args, **kwargs):
+        seen["points"] = np.asarray(points)
+        raise InputError("captured")  # no estimate: the world is left to the grid
+
+    monkeypatch.setattr(nbt, "estimate", capture)
+    s = env.state
+    for w in np.flatnonzero(g.active.numpy() > 0):
+        seen.clear()
+        assert agent._weighted_hypotheses(int(w)) is None
+        c = env.contacts(int(w))
+        on_holder = holder_contact_mask(env.holder.hand, s.holder_wrist.numpy()[w], s.holder_bend.numpy()[w], c["points"])
+        fired = s.holder_touch.numpy()[w] > 0
+        expected = np.concatenate([c["points"][~on_holder], s.holder_contact_point.numpy()[w][fired]])
+        if len(expected) >= 8:
+            np.testing.assert_allclose(seen["points"], expected, atol=1e-6)

@@ -259,28 +259,28 @@ def explore_budgets(
         env.close()
 
 
-def holder_entries(env: TouchEnv, obj: ObjectMesh) -> dict | None:
-    """World 0's holder after its holding adjustment: {"arrays": the run file's holder pose, bends,
-    contacts and normals, "meta": its settings and outcome}; None without a holder. InputError
-    when the scripted grasp found no stable grasp (exploration starts only from one)."""
+def holder_entries(env: TouchEnv, obj: ObjectMesh, world: int = 0) -> dict | None:
+    """World ``world``'s holder after its holding adjustment: {"arrays": the run file's holder
+    pose, bends, contacts and normals, "meta": its settings and outcome}; None without a holder.
+    InputError when the grasp found no stable grasp (exploration starts only from one)."""
     if env.holder is None:
         return None
     report = env.holder_report
     hc = env.holder.config
-    if not report["stable"][0]:
+    if not report["stable"][world]:
         raise InputError(f"the {hc.mode} holder found no stable grasp of {obj.name} in {hc.max_poses} object poses "
                          f"({hc.rounds} starts of up to {hc.adjust_steps} actions each); pass a random --object-pose, "
                          "another --seed, another --holder, or --holder none")
     s = env.state
-    fired = s.holder_touch.numpy()[0] > 0
+    fired = s.holder_touch.numpy()[world] > 0
     arrays = {
-        "holder_wrist_pose": s.holder_wrist.numpy()[0].astype(np.float32),
-        "holder_finger_bends": s.holder_bend.numpy()[0].astype(np.float32),
-        "holder_points": s.holder_contact_point.numpy()[0][fired].astype(np.float32),
-        "holder_normals": s.holder_contact_normal.numpy()[0][fired].astype(np.float32),
+        "holder_wrist_pose": s.holder_wrist.numpy()[world].astype(np.float32),
+        "holder_finger_bends": s.holder_bend.numpy()[world].astype(np.float32),
+        "holder_points": s.holder_contact_point.numpy()[world][fired].astype(np.float32),
+        "holder_normals": s.holder_contact_normal.numpy()[world][fired].astype(np.float32),
     }
-    meta = {**dataclasses.asdict(hc), "epsilon": float(report["epsilon"][0]),
-            "resets": int(report["resets"][0]), "rounds": int(report["rounds"][0]), "steps": int(report["steps"][0])}
+    meta = {**dataclasses.asdict(hc), "epsilon": float(report["epsilon"][world]),
+            "resets": int(report["resets"][world]), "rounds": int(report["rounds"][world]), "steps": int(report["steps"][world])}
     if hc.policy is not None:
         meta["policy"] = str(hc.policy)
     return {"arrays": arrays, "meta": meta}

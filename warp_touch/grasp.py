@@ -31,6 +31,7 @@ Qhull call per grasp is the cost, ``docs/grasp.md`` has the measured figure).
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import linprog
 from scipy.spatial import ConvexHull
 
 from warp_touch.errors import InputError
@@ -161,6 +162,27 @@ def _facets(points: np.ndarray) -> np.ndarray:
     return ConvexHull(points, qhull_options="QJ").equations
 
 
+def origin_in_relative_interior(wrenches) -> bool:
+    """Whether the origin is a combination of all ``wrenches`` (M, D) with every weight above
+    ``HULL_TOLERANCE``: the linear programme max t subject to sum_i l_i w_i = 0, sum_i l_i = 1,
+    l_i >= t (SciPy's HiGHS). That holds exactly when the origin lies in the relative interior of
+    their convex hull, so where it fails the hull holds no origin-centred ball (epsilon 0); it
+    says nothing of the hull's dimension (``wrench_distance`` checks the span). Costs one small
+    LP, a fraction of a 6-D hull of the same wrenches (``docs/grasp.md``)."""
+    w = _wrenches(wrenches)
+    m, d = w.shape
+    cost = np.zeros(m + 1)
+    cost[-1] = -1.0  # maximise t
+    a_eq = np.zeros((d + 1, m + 1))
+    a_eq[:d, :m], a_eq[d, :m] = w.T, 1.0
+    b_eq = np.zeros(d + 1)
+    b_eq[d] = 1.0
+    a_ub = np.hstack([-np.eye(m), np.ones((m, 1))])  # t - l_i <= 0
+    result = linprog(cost, A_ub=a_ub, b_ub=np.zeros(m), A_eq=a_eq, b_eq=b_eq,
+                     bounds=[(0.0, None)] * m + [(None, 1.0)], method="highs")
+    return result.status == 0 and -result.fun > HULL_TOLERANCE
+
+
 def wrench_epsilon(wrenches) -> float:
     """Ferrari-Canny epsilon of a set of wrenches: the largest origin-centred ball in their convex
     hull, the positive part of :func:`wrench_distance`.
@@ -178,6 +200,8 @@ def wrench_epsilon(wrenches) -> float:
     # all wrenches on one side of a coordinate plane: the origin is not strictly inside the hull
     # (a cheap first test, the common case of contacts that all push one way)
     if (w.max(axis=0) <= HULL_TOLERANCE).any() or (w.min(axis=0) >= -HULL_TOLERANCE).any():
+        return 0.0
+    if not origin_in_relative_interior(w):  # a linear programme, far cheaper than the 6-D hull
         return 0.0
     distance = wrench_distance(w)
     return distance if distance > HULL_TOLERANCE else 0.0

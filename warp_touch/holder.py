@@ -163,6 +163,7 @@ class Holder:
             self.policy = config.policy if isinstance(config.policy, HolderPolicy) else load_holder_policy(config.policy)
         self.record = None
         self.expert_share = 0.0
+        self._trees: dict[int, cKDTree] | None = None  # inside grasp: the explorers' trees
         self.rng = np.random.default_rng([seed, 2])
         """The generator of DAgger's mixing draws (``expert_share``)."""
         self.hand = HandModel.build("left", device=dev, thumb_rotator=config.thumb_rotator)
@@ -280,21 +281,32 @@ class Holder:
         gaps = np.zeros(len(worlds))
         wr = grasps["wrist"]
         hp, _ = self.hand.proxy_points_world(wr[:, :3], wr[:, 3:], grasps["bend"])
-        ex_wrist = env.state.wrist.numpy().astype(np.float64)
-        bends = env.state.finger_bend.numpy()
-        open_s = env.model.hand.finger_s_min.numpy()
-        for w in np.unique(worlds):  # one tree and one query per world, all its rows at once
+        for w in np.unique(worlds):  # one query per world, all its rows at once
             i = np.flatnonzero(worlds == w)
-            closed, _ = env.model.hand.proxy_points_world(ex_wrist[w, :3], ex_wrist[w, 3:], bends[w])
-            opened, _ = env.model.hand.proxy_points_world(ex_wrist[w, :3], ex_wrist[w, 3:], open_s)
-            gap = cKDTree(np.concatenate([closed, opened]).reshape(-1, 3)).query(hp[i].reshape(-1, 3), k=1)[0]
+            gap = self._explorer_tree(int(w)).query(hp[i].reshape(-1, 3), k=1)[0]
             gaps[i] = gap.reshape(len(i), -1).min(axis=1)
         return gaps
 
-    def _quality(self, grasps: dict, worlds: np.ndarray) -> np.ndarray:
-        """(n,) signed Ferrari-Canny distance (``grasp.grasp_distance``) of grasp row i's touch
-        states' contacts with the explorer's contacts of env world ``worlds[i]``; its positive
-        part is the grasp's epsilon."""
+    def _explorer_tree(self, w: int) -> cKDTree:
+        """A k-d tree of env world ``w``'s explorer proxies at its bends and open; the explorer
+        holds still during an adjustment, so inside ``grasp`` each is built once per object pose;
+        outside it, afresh at every call."""
+        if self._trees is None or w not in self._trees:
+            env = self.env
+            wrist = env.state.wrist.numpy()[w].astype(np.float64)
+            closed, _ = env.model.hand.proxy_points_world(wrist[None, :3], wrist[None, 3:], env.state.finger_bend.numpy()[w][None])
+            opened, _ = env.model.hand.proxy_points_world(wrist[None, :3], wrist[None, 3:], env.model.hand.finger_s_min.numpy()[None])
+            tree = cKDTree(np.concatenate([closed, opened], axis=1).reshape(-1, 3))
+            if self._trees is None:
+                return tree
+            self._trees[w] = tree
+        return self._trees[w]
+
+    def _quality(self, grasps: dict, worlds: np.ndarray, metric=grasp.grasp_distance) -> np.ndarray:
+        """(n,) ``metric`` of grasp row i's touch states' contacts with the explorer's contacts of
+        env world ``worlds[i]``: the signed Ferrari-Canny distance (``grasp.grasp_distance``, the
+        expert's ranking) or its positive part, the epsilon (``grasp.grasp_epsilon``, which skips
+        the hull of a grasp without force closure: the stability test)."""
         env = self.env
         count = env.state.contacts.count.numpy()[worlds]
         ep, en = env.state.contacts.point.numpy()[worlds], env.state.contacts.normal.numpy()[worlds]
@@ -304,7 +316,7 @@ class Holder:
         # (grasp_distance groups them by row, keeping this order within a row)
         row_e, slot = np.nonzero(np.arange(ep.shape[1])[None, :] < count[:, None])
         row_h, state = np.nonzero(grasps["touch"] > 0)
-        return grasp.grasp_distance(
+        return metric(
             np.concatenate([ep[row_e, slot], grasps["points"][row_h, state]]),
             np.concatenate([en[row_e, slot], grasps["normals"][row_h, state]]), center[worlds], radius[worlds],
             world=np.concatenate([row_e, row_h]).astype(np.int64), num_worlds=len(worlds), mu=self.config.friction,
@@ -381,6 +393,7 @@ class Holder:
         pending = np.ones(len(worlds), bool)
         best = {}
         for pose_try in range(hc.max_poses):
+            self._trees = {}  # the explorers' proxies, per world, until they reset
             if pose_try > 0:
                 mask = np.zeros(env.num_worlds, bool)
                 mask[worlds[pending]] = True
@@ -392,7 +405,7 @@ class Holder:
                 out["rounds"][pos] += 1
                 for step in range(hc.adjust_steps + 1):
                     grasps = self.touches(worlds[pos] * SLOTS)
-                    quality = self._quality(grasps, worlds[pos])
+                    quality = self._quality(grasps, worlds[pos], grasp.grasp_epsilon)
                     held = (quality > grasp.HULL_TOLERANCE) & (self._hand_gap(grasps, worlds[pos]) >= hc.hand_clearance)
                     for i in np.flatnonzero(held):
                         best[int(worlds[pos[i]])] = {key: v[i] for key, v in grasps.items()}
@@ -407,6 +420,7 @@ class Holder:
                     break
             if not pending.any():
                 break
+        self._trees = None
         out["resets"][pending] = hc.max_poses  # every pose tried, none held
         self._store(worlds, best)
         self.place(worlds[out["stable"]], worlds[~out["stable"]])
@@ -415,34 +429,9 @@ class Holder:
     def place(self, held: np.ndarray, released: np.ndarray) -> None:
         """Pose the holder's link boxes of the ``held`` worlds (indices) in their object frames from
         the state's holder wrist and bends and make them obstacles; ``released`` worlds have none."""
-        g, s = self.geometry, self.env.state
-        active = g.active.numpy()
-        active[released] = 0
-        if len(held):
-            links = wp.empty((len(held), len(LINK_NAMES)), dtype=wp.transform, device=self.env.device)
-            hand_kernels.link_transforms_world(
-                self.hand, wp.array(s.holder_wrist.numpy()[held], dtype=wp.transform, device=self.env.device),
-                wp.array(s.holder_bend.numpy()[held], dtype=float, device=self.env.device), links)
-            obj = transform_to_matrix(s.object_pose.numpy()[held])  # (n, 4, 4) object to world
-            link = np.linalg.inv(obj)[:, None] @ transform_to_matrix(links.numpy())  # (n, L, 4, 4) link to object
-            center, box_inv = g.link_center.numpy(), g.box_inv.numpy()
-            center[held] = np.stack([link[:, k, :3, :3] @ b["center"] + link[:, k, :3, 3] for k, b in enumerate(self._boxes)], 1)
-            box = np.concatenate([link[:, k, None] @ b["X"] for k, b in enumerate(self._boxes)], axis=1)
-            box_inv[held] = matrix_to_transform(np.linalg.inv(box))
-            box_center = g.box_center.numpy()
-            box_center[held] = box[..., :3, 3]
-            # one sphere around all the links' spheres: the hand's distance far from it in one test
-            hand_center, hand_radius = g.hand_center.numpy(), g.hand_radius.numpy()
-            hand_center[held] = center[held].mean(axis=1)
-            hand_radius[held] = (np.linalg.norm(center[held] - hand_center[held][:, None], axis=2)
-                                 + g.link_radius.numpy()[None]).max(axis=1)
-            g.link_center.assign(center)
-            g.hand_center.assign(hand_center)
-            g.hand_radius.assign(hand_radius)
-            g.box_inv.assign(box_inv)
-            g.box_center.assign(box_center)
-            active[held] = 1
-        g.active.assign(active)
+        s = self.env.state
+        place_holder(self.geometry, self.hand, self._boxes, held, s.holder_wrist.numpy()[held],
+                     s.holder_bend.numpy()[held], s.object_pose.numpy()[held], released)
 
     def _store(self, worlds: np.ndarray, best: dict) -> None:
         """Write the chosen grasps of ``worlds`` into the env's holder state (a world without one:
@@ -458,6 +447,43 @@ class Holder:
         for a, v in ((s.holder_wrist, wrist), (s.holder_bend, bend), (s.holder_touch, touch),
                      (s.holder_contact_point, points), (s.holder_contact_normal, normals)):
             a.assign(v)
+
+
+def place_holder(geometry, hand: HandModel, boxes: list[dict], held, wrist, bend, object_pose, released=()) -> None:
+    """Pose a holder's link boxes in the worlds ``held`` ((n,) indices into ``geometry``, a
+    ``kernels.touch.HolderGeometry`` made with ``boxes``' extents) and make them obstacles; the
+    worlds ``released`` have none. ``wrist`` (n, 7) the holder's wrist poses and ``object_pose``
+    (n, 7) the objects' poses in the world (x y z qx qy qz qw), ``bend`` (n, 5) its finger bends
+    [rad]; ``boxes``: ``link_boxes(hand)``. The boxes go into each object's frame, where the
+    touch kernel looks them up."""
+    g, held = geometry, np.asarray(held, dtype=np.int64)
+    active = g.active.numpy()
+    active[np.asarray(released, dtype=np.int64)] = 0
+    if len(held):
+        links = wp.empty((len(held), len(LINK_NAMES)), dtype=wp.transform, device=g.active.device)
+        hand_kernels.link_transforms_world(
+            hand, wp.array(np.asarray(wrist, dtype=np.float32), dtype=wp.transform, device=g.active.device),
+            wp.array(np.asarray(bend, dtype=np.float32), dtype=float, device=g.active.device), links)
+        obj = transform_to_matrix(np.asarray(object_pose))  # (n, 4, 4) object to world
+        link = np.linalg.inv(obj)[:, None] @ transform_to_matrix(links.numpy())  # (n, L, 4, 4) link to object
+        center, box_inv = g.link_center.numpy(), g.box_inv.numpy()
+        center[held] = np.stack([link[:, k, :3, :3] @ b["center"] + link[:, k, :3, 3] for k, b in enumerate(boxes)], 1)
+        box = np.concatenate([link[:, k, None] @ b["X"] for k, b in enumerate(boxes)], axis=1)
+        box_inv[held] = matrix_to_transform(np.linalg.inv(box))
+        box_center = g.box_center.numpy()
+        box_center[held] = box[..., :3, 3]
+        # one sphere around all the links' spheres: the hand's distance far from it in one test
+        hand_center, hand_radius = g.hand_center.numpy(), g.hand_radius.numpy()
+        hand_center[held] = center[held].mean(axis=1)
+        hand_radius[held] = (np.linalg.norm(center[held] - hand_center[held][:, None], axis=2)
+                             + g.link_radius.numpy()[None]).max(axis=1)
+        g.link_center.assign(center)
+        g.hand_center.assign(hand_center)
+        g.hand_radius.assign(hand_radius)
+        g.box_inv.assign(box_inv)
+        g.box_center.assign(box_center)
+        active[held] = 1
+    g.active.assign(active)
 
 
 def link_boxes(hand: HandModel) -> list[dict]:

@@ -11,6 +11,13 @@ predicted outcome distribution, ``-sum_o p(o) log p(o)``, p(o) the weight of the
 that predict outcome o (the Bayesian active-touch criterion, with the estimator's hypotheses as
 the particles).
 
+With a holding hand (``TouchEnv(..., holder=...)``) the estimates use what the final estimate of
+the run uses (``warp_touch.holder.estimation_cloud``: the explorer's contacts less those on the
+holder's known links, plus the holder's own contacts unless ``holder_contacts`` is off), and
+every planning world holds the holder's links at their recorded pose, placed in the frame of
+that world's hypothesis, so a predicted move is blocked by the holder, and a predicted touch
+lands on it, as in the explored world.
+
 Before an estimate is possible (fewer than the estimator's minimum of contacts), and when no
 action separates the hypotheses (every action's gain is zero), it takes the grid search's move
 (``GridExplorer``), which it keeps updated with the actions taken.
@@ -25,7 +32,9 @@ import numpy as np
 
 from warp_touch.env import NUM_ACTIONS, TouchEnv
 from warp_touch.errors import InputError
-from warp_touch.explore import FreeSpaceRecord, hand_points
+from warp_touch.explore import FreeSpaceRecord, hand_points, holder_entries
+from warp_touch.holder import estimation_cloud, place_holder
+from warp_touch.kernels import touch as touch_kernels
 from warp_touch.explorers import GridExplorer
 from warp_touch.pose import PoseConfig, estimate
 from warp_touch.pose.estimator import MIN_POINTS
@@ -61,6 +70,7 @@ class NextBestTouchExplorer:
         pose_config: settings of the estimates (default ``PoseConfig()``).
         min_gain: an action is informative when its gain exceeds this [nat]; below it for all
             actions the grid search moves.
+        holder_contacts: with a holder, whether its own contacts join the estimates.
 
     After each ``act``, ``last_gain`` (W, 12) holds the actions' gains (0 where the grid moved)
     and ``planned`` (W,) bool marks the worlds whose action was chosen by gain; ``seconds``
@@ -69,7 +79,7 @@ class NextBestTouchExplorer:
     """
 
     def __init__(self, env: TouchEnv, seed: int = 0, hypotheses: int = 8, pose_config: PoseConfig | None = None,
-                 min_gain: float = 1e-6):
+                 min_gain: float = 1e-6, holder_contacts: bool = True):
         if hypotheses < 1:
             raise InputError(f"next-best-touch needs at least 1 hypothesis per action, got {hypotheses}")
         self.env = env
@@ -90,6 +100,11 @@ class NextBestTouchExplorer:
         self.plan = TouchEnv(env.model.objects, len(object_index), config=config, seed=seed, device=env.device,
                              hand=env.model.hand, object_index=object_index)
         self.plan.reset()
+        self.holder_contacts = holder_contacts
+        if env.holder is not None:  # the planning worlds' own copy of the holder's links
+            boxes = env.holder._boxes
+            self.plan.model.holder_geometry = touch_kernels.holder_geometry(
+                len(object_index), [(b["half"], b["radius"]) for b in boxes], device=env.device)
 
     def reset(self, mask: np.ndarray) -> None:
         self.grid.reset(mask)
@@ -100,13 +115,18 @@ class NextBestTouchExplorer:
         """(K, 4, 4) poses and (K,) normalised weights of world ``w``'s estimate, or None before
         one is possible."""
         c = self.env.contacts(w)
-        if len(c["points"]) < MIN_POINTS:
-            return None
+        points, normals = c["points"], c["normals"]
         obj = self.env.model.objects[int(self.env.model.object_index.numpy()[w])]
+        if self.env.holder is not None:
+            held = holder_entries(self.env, obj, w)
+            points, normals, _keep, _added = estimation_cloud(points, normals, held["arrays"], {"holder": held["meta"]},
+                                                              self.holder_contacts, self.env.device)
+        if len(points) < MIN_POINTS:
+            return None
         try:
-            est = estimate(c["points"], c["normals"], obj.vertices, obj.faces,
+            est = estimate(points, normals, obj.vertices, obj.faces,
                            viewpoint_origin=self.env.state.wrist_start.numpy()[w][:3],
-                           free_space=self._free[w].select(c["points"]), seed=self.seed,
+                           free_space=self._free[w].select(points), seed=self.seed,
                            device=self.env.device, config=self.pose_config, contact_offset=self.env.config.contact_offset)
         except InputError:  # a degenerate cloud (collinear contacts, say): no estimate yet
             return None
@@ -127,11 +147,25 @@ class NextBestTouchExplorer:
                 p = h[0]
                 poses[w, :, :, :, :] = p[np.minimum(np.arange(K), len(p) - 1)][None]
         self.plan.set_object_poses(poses.reshape(-1, 4, 4))
+        if self.env.holder is not None:
+            self._place_holders()
         wrist = np.repeat(self.env.state.wrist.numpy(), A * K, axis=0)
         self.plan.touch_at(wrist)
         actions = np.tile(np.repeat(np.arange(A, dtype=np.int32), K), W)
         self.plan.step(actions, auto_reset=False)
         return self.plan.state.touch.numpy().reshape(W, A, K, -1) > 0.5
+
+    def _place_holders(self) -> None:
+        """Each planning world (w, a, k) holds world w's holder (where w holds the object) at its
+        recorded wrist pose and bends, its links placed in the frame of hypothesis k."""
+        env, plan = self.env, self.plan
+        per = NUM_ACTIONS * self.hypotheses
+        rep = np.repeat(np.arange(env.num_worlds), per)
+        active = env.model.holder_geometry.active.numpy()[rep] > 0
+        s = env.state
+        place_holder(plan.model.holder_geometry, env.holder.hand, env.holder._boxes, np.flatnonzero(active),
+                     s.holder_wrist.numpy()[rep][active], s.holder_bend.numpy()[rep][active],
+                     plan.state.object_pose.numpy()[active], np.flatnonzero(~active))
 
     def act(self) -> np.ndarray:
         grid_action = self.grid.act()
