@@ -112,10 +112,17 @@ def _ms(values: list[float]) -> tuple[float, float]:
 
 
 def _training(name: str, seed: int) -> dict | None:
-    """Training time and env steps per second from the training log's last line."""
-    path = OUT / f"{name}_s{seed}.log"
+    """Training time and env steps per second from the training log's last line, the job's wall time
+    (start-up and shape baking included) from the campaign log, and the first and last iteration's
+    mean reward per world and step from the curve."""
+    path, run = OUT / f"{name}_s{seed}.log", OUT / f"{name}_s{seed}"
     m = re.search(r"in (\d+) s \((\d+) env steps per second", path.read_text()) if path.exists() else None
-    return {"seconds": int(m.group(1)), "env_steps_per_s": int(m.group(2))} if m else None
+    if not m:
+        return None
+    wall = re.findall(rf"done train_{name}_s{seed} in (\d+) s", (OUT / "campaign.log").read_text())
+    reward = json.loads((run / "curve.json").read_text())["reward"]
+    return {"seconds": int(m.group(1)), "env_steps_per_s": int(m.group(2)), "job_wall_s": int(wall[-1]) if wall else None,
+            "reward_first": reward[0], "reward_last": reward[-1]}
 
 
 def summary(args: argparse.Namespace) -> int:
@@ -149,11 +156,12 @@ def summary(args: argparse.Namespace) -> int:
         result["variants"][name] = entry
     print("\n".join(lines))
     print()
-    print("| run | training s | env steps per s |")
-    print("| --- | ---: | ---: |")
+    print("| run | training s | job wall s | env steps per s | reward per step, first -> last iteration |")
+    print("| --- | ---: | ---: | ---: | --- |")
     for name, entry in result["variants"].items():
         for s, t in entry["training"].items():
-            print(f"| {name} s{s} | {t['seconds'] if t else '-'} | {t['env_steps_per_s'] if t else '-'} |")
+            print(f"| {name} s{s} | {t['seconds']} | {t['job_wall_s']} | {t['env_steps_per_s']} "
+                  f"| {t['reward_first']:.2f} -> {t['reward_last']:.2f} |" if t else f"| {name} s{s} | - | - | - | - |")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
     return 0
