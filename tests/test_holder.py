@@ -420,6 +420,57 @@ def test_the_batched_signed_distance_has_epsilon_as_its_positive_part():
     assert (d > 0).any() and (d < 0).any()
 
 
+def test_the_weakest_direction_of_a_shifted_cross_polytope():
+    """The hull of c +- e_i with every c_i nonzero: its facet planes s . x = (1 + s . c) / sqrt(6)
+    for s in {+-1}^6 lie nearest the origin (inside, |c|_1 < 1) or farthest below it (outside)
+    for s = -sign(c), at (1 - |c|_1) / sqrt(6): the hull, shifted towards c, reaches least
+    towards -c, and the weakest direction is that facet's outward unit normal -sign(c) / sqrt(6)."""
+    for c in (np.array([0.1, -0.05, 0.02, 0.03, -0.01, 0.04]), np.array([0.6, -0.3, 0.2, 0.1, -0.1, 0.2])):
+        distance, direction = grasp.wrench_weakest(_cross_polytope() + c)
+        assert distance == pytest.approx((1.0 - np.abs(c).sum()) / np.sqrt(6.0), abs=1e-8)
+        np.testing.assert_allclose(direction, -np.sign(c) / np.sqrt(6.0), atol=1e-8)
+
+
+def _support(wrenches, directions):
+    """The support function max_w u . w of a wrench set (M, 6) in unit directions (K, 6)."""
+    return (directions @ wrenches.T).max(axis=1)
+
+
+def test_the_weakest_direction_of_a_pinch_is_the_torque_about_its_axis():
+    """Two fingertips on each side of a pinch along x (points (+-1, +-0.3, 0), normals +-x): only
+    the tangential friction at the fingertips' 0.3 offsets resists a torque about the pinch axis,
+    so the least-resisted direction is (nearly) that torque; its support over the grasp's wrenches
+    is the distance and no other sampled direction has a smaller support (the distance is the
+    least support over all directions for an origin inside the hull). A single antipodal pair
+    cannot resist that torque at all: its hull is flat, the direction zeros and the distance 0."""
+    points = np.array([[1.0, 0.3, 0.0], [1.0, -0.3, 0.0], [-1.0, 0.3, 0.0], [-1.0, -0.3, 0.0]])
+    normals = np.sign(points) * [1.0, 0.0, 0.0]
+    wrenches = grasp.contact_wrenches(points, normals, np.zeros(3), 1.0).reshape(-1, 6)
+    distance, direction = grasp.wrench_weakest(wrenches)
+    assert distance > 0 and distance == pytest.approx(grasp.wrench_distance(wrenches))
+    assert np.linalg.norm(direction) == pytest.approx(1.0) and abs(direction[3]) > 0.9
+    assert _support(wrenches, direction[None])[0] == pytest.approx(distance, abs=1e-8)
+    u = np.random.default_rng(0).normal(size=(20000, 6))
+    assert _support(wrenches, u / np.linalg.norm(u, axis=1, keepdims=True)).min() >= distance - 1e-9
+    pair = grasp.grasp_weakest(points[[0, 2]], normals[[0, 2]], np.zeros(3), 1.0)
+    assert pair[0][0] == pytest.approx(0.0, abs=1e-12) and (pair[1] == 0).all()
+
+
+def test_the_batched_weakest_direction_is_each_worlds():
+    """grasp_weakest per world equals wrench_weakest of that world's wrenches; a world without
+    contacts gets -inf and zeros."""
+    rng = np.random.default_rng(4)
+    points = rng.normal(size=(30, 3)) * 0.04
+    normals = points / np.linalg.norm(points, axis=1, keepdims=True)
+    world = rng.integers(0, 3, 30)
+    distance, direction = grasp.grasp_weakest(points, normals, np.zeros(3), 0.05, world, 4)
+    assert direction.shape == (4, 6) and distance[3] == -np.inf and (direction[3] == 0).all()
+    for w in range(3):
+        d, u = grasp.wrench_weakest(grasp.contact_wrenches(points[world == w], normals[world == w], np.zeros(3), 0.05).reshape(-1, 6))
+        assert distance[w] == pytest.approx(d, abs=1e-12)
+        np.testing.assert_allclose(direction[w], u, atol=1e-12)
+
+
 # --- the expert's lookahead and the holder's observation, independently of the Holder's code -----
 
 @pytest.fixture(scope="module")
@@ -502,24 +553,49 @@ def test_the_expert_takes_the_best_of_the_twelve_simulated_outcomes(started):
     assert checked == 12 * WORLDS
 
 
-def test_the_holders_observation_is_its_bends_rotation_touches_and_last_action(started):
-    """After a few rotations, (F, R, T, A) against NumPy: the kernel's bends, the rotation vector
-    of R_start^T R (matrix logarithm by hand) on the action axes, the kernel's finger touches,
-    the palm FSRs by trimesh distance, and the last action taken one-hot (all zeros at a start)."""
+def _grasp_features(env, w, wrist, points, normals):
+    """NumPy reference of the observation's grasp terms [44:59] of world ``w``'s holder at
+    ``wrist`` (7,) with its contacts ``points`` / ``normals`` (from the kernel's buffer and
+    trimesh's palm FSRs) and the explorer's (``env.contacts``): the centroid and RMS radius of
+    both hands' contacts, their signed distance about them, the weakest direction checked by its
+    support, the centroids and counts in the wrist frame."""
+    from warp_touch.holder import MIN_TORQUE_SCALE
+
+    ex = env.contacts(w)
+    p_all = np.concatenate([ex["points"].astype(np.float64), points])
+    n_all = np.concatenate([ex["normals"].astype(np.float64), normals])
+    center = p_all.mean(axis=0)
+    scale = max(np.sqrt(((p_all - center) ** 2).sum(axis=1).mean()), MIN_TORQUE_SCALE)
+    R, t = transform_to_matrix(wrist)[:3, :3], wrist[:3]
+    wrenches = grasp.contact_wrenches(p_all, n_all, center, scale, mu=env.holder.config.friction).reshape(-1, 6)
+    distance = grasp.grasp_distance(p_all, n_all, center, scale, mu=env.holder.config.friction)[0]
+    return {"distance": distance, "wrenches": wrenches, "R": R, "flat": np.linalg.matrix_rank(wrenches - wrenches.mean(0)) < 6,
+            "explorer": (R.T @ (ex["points"].mean(axis=0) - t), len(ex["points"])),
+            "own": (R.T @ (points.mean(axis=0) - t), len(points))}
+
+
+def test_the_holders_observation_is_its_bends_rotation_touches_last_action_and_grasp(started):
+    """After a few rotations, the 59 floats against NumPy: (F, R, T, A): the kernel's bends, the
+    rotation vector of R_start^T R (matrix logarithm by hand) on the action axes, the kernel's
+    finger touches, the palm FSRs by trimesh distance, and the last action taken one-hot (all
+    zeros at a start); the grasp terms (``_grasp_features``): the signed distance of both hands'
+    contacts about their centroid, the weakest direction (a unit vector whose support over those
+    wrenches, rotated back from the wrist frame, is the distance; zeros for a flat hull), and the
+    two hands' contact centroids (wrist frame) and counts."""
     env = started
     h, s = env.holder, env.holder.state
     worlds = np.arange(WORLDS)
     saved = {name: getattr(s, name).numpy().copy() for name in ("wrist", "wrist_start", "step", "last_action")}
-    np.testing.assert_array_equal(h.observation(h.touches(worlds * SLOTS))[:, 32:], np.zeros((WORLDS, 12)))
+    np.testing.assert_array_equal(h.observation(h.touches(worlds * SLOTS), worlds)[:, 32:44], np.zeros((WORLDS, 12)))
     for a in (6, 9, 10):
         h._launch(worlds * SLOTS, np.full(WORLDS, a))
-    obs = h.observation(h.touches(worlds * SLOTS))
-    assert obs.shape == (WORLDS, 44) and obs.dtype == np.float32
-    np.testing.assert_array_equal(obs[:, 32:], np.tile(np.eye(12)[10], (WORLDS, 1)))
+    obs = h.observation(h.touches(worlds * SLOTS), worlds)
+    assert obs.shape == (WORLDS, 59) and obs.dtype == np.float32
+    np.testing.assert_array_equal(obs[:, 32:44], np.tile(np.eye(12)[10], (WORLDS, 1)))
     axes = np.stack([h.hand.axis_right, h.hand.axis_up, h.hand.axis_forward]).astype(np.float64)
-    turned = 0
+    turned = spanned = 0
     for w in worlds:
-        wrist, bend, touch, _, _ = _holder_grasp(env, w)
+        wrist, bend, touch, points, normals = _holder_grasp(env, w)
         R = transform_to_matrix(wrist)[:3, :3]
         R0 = transform_to_matrix(s.wrist_start.numpy()[w * SLOTS].astype(np.float64))[:3, :3]
         rel = R0.T @ R
@@ -530,7 +606,19 @@ def test_the_holders_observation_is_its_bends_rotation_touches_and_last_action(s
         np.testing.assert_allclose(obs[w, 5:8], axes @ rotvec, atol=1e-5)
         np.testing.assert_array_equal(obs[w, 8:32], touch)
         turned += angle > 0.05
-    assert turned >= 2
+        ref = _grasp_features(env, w, wrist, points, normals)
+        assert obs[w, 44] == pytest.approx(ref["distance"], abs=1e-5)
+        direction = np.concatenate([ref["R"] @ obs[w, 45:48], ref["R"] @ obs[w, 48:51]])  # back to the world frame
+        if ref["flat"]:
+            np.testing.assert_array_equal(obs[w, 45:51], np.zeros(6))
+        else:
+            spanned += 1
+            assert np.linalg.norm(direction) == pytest.approx(1.0, abs=1e-5)
+            assert (ref["wrenches"] @ direction).max() == pytest.approx(ref["distance"], abs=1e-5)
+        np.testing.assert_allclose(obs[w, 51:54], ref["explorer"][0], atol=1e-6)
+        np.testing.assert_allclose(obs[w, 55:58], ref["own"][0], atol=1e-6)
+        assert (obs[w, 54], obs[w, 58]) == (ref["explorer"][1], ref["own"][1])
+    assert turned >= 2 and spanned >= 2
     for name, v in saved.items():
         getattr(s, name).assign(v)
 

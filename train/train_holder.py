@@ -8,8 +8,8 @@ The objects are random primitives and generated shapes (``warp_touch.objects.ran
 object w. Every collection is one holding adjustment of every world (a new random object pose
 each, one pose per attempt): with the expert acting for the demonstrations, then in DAgger round k
 with the policy acting and the expert's action taken instead with probability 0.5^k; the expert
-labels every state in which an action is chosen. The policy (``warp_touch.holder_policy``, 44 ->
-12 logits) is fitted by cross-entropy on all the labelled states so far after each collection.
+labels every state in which an action is chosen. The policy (``warp_touch.holder_policy``, ``OBS_SIZE``
+-> 12 logits) is fitted by cross-entropy on all the labelled states so far after each collection.
 
 Writes (atomically) ``OUT/holder_bc.pt`` (behaviour cloning only), ``OUT/holder_dagger.pt`` (after
 the last DAgger round; the policy ``--holder policy --holder-policy`` runs), ``OUT/demonstrations.npz``

@@ -21,7 +21,9 @@ NumPy, float64, on the host. Conventions (``docs/grasp.md``):
 - Force closure: epsilon > 0 (``force_closure``).
 - The signed distance (``wrench_distance``, ``grasp_distance``): the origin's distance to the
   hull's nearest facet plane, negative outside; epsilon is its positive part. It ranks grasps
-  that are not yet force closure (the holder's expert).
+  that are not yet force closure (the holder's expert). ``wrench_weakest`` / ``grasp_weakest``
+  also return the outward unit normal of that facet: the wrench direction the grasp resists
+  least (the holder's observation).
 
 Batched over grasps by a world index per contact (``grasp_epsilon``): the wrenches of all
 contacts are formed in one vectorised pass, then Qhull runs once per world (a Python loop; one
@@ -131,14 +133,32 @@ def wrench_distance(wrenches) -> float:
     Returns:
         the signed distance (wrench units); ``-inf`` for no wrenches.
     """
+    return wrench_weakest(wrenches)[0]
+
+
+def wrench_weakest(wrenches) -> tuple[float, np.ndarray]:
+    """The signed distance of :func:`wrench_distance` and the wrench direction the set resists
+    least: the outward unit normal (6,) of the hull facet that gives the distance (the facet
+    nearest the origin when the origin is inside; the one it lies farthest beyond when outside),
+    so the hull's support in that direction is the distance. Zeros (6,) where the hull does not
+    span 6-D (a flat hull: no facet of the 6-D hull exists) or there are no wrenches.
+
+    Args:
+        wrenches: (M, 6) wrenches, as :func:`wrench_distance`.
+
+    Returns:
+        (distance, direction (6,) float64).
+    """
     w = _wrenches(wrenches)
     if len(w) == 0:
-        return -np.inf
+        return -np.inf, np.zeros(6)
     mean = w.mean(axis=0)
     _, s, vt = np.linalg.svd(w - mean, full_matrices=False)
     rank = int((s > HULL_TOLERANCE * max(1.0, s[0])).sum())
     if rank == 6:
-        return -float(_facets(w)[:, 6].max())  # a . 0 + b of every facet: the origin's excess
+        eq = _facets(w)
+        k = int(np.argmax(eq[:, 6]))  # a . 0 + b of every facet: the origin's excess
+        return -float(eq[k, 6]), eq[k, :6].copy()
     basis = vt[:rank]  # (rank, 6) orthonormal basis of the hull's affine span
     origin = -mean @ basis.T  # the origin's projection, span coordinates
     off = float(np.linalg.norm(-mean - origin @ basis))  # the origin's distance to the span
@@ -150,7 +170,7 @@ def wrench_distance(wrenches) -> float:
     else:
         eq = _facets(coords)
         beyond = float((eq[:, :-1] @ origin + eq[:, -1]).max())
-    return -max(off, beyond)
+    return -max(off, beyond), np.zeros(6)
 
 
 def _facets(points: np.ndarray) -> np.ndarray:
@@ -214,9 +234,18 @@ def grasp_distance(points, normals, center, radius, world=None, num_worlds: int 
     return _per_world(wrench_distance, -np.inf, points, normals, center, radius, world, num_worlds, mu, edges)
 
 
+def grasp_weakest(points, normals, center, radius, world=None, num_worlds: int | None = None,
+                  mu: float = DEFAULT_FRICTION, edges: int = CONE_EDGES) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`wrench_weakest` of one grasp per world, arguments as :func:`grasp_epsilon`. Returns
+    the signed distance (W,) float64 (``-inf`` for a world without contacts) and the least-resisted
+    wrench direction (W, 6) (force part, then torque part in the units of ``contact_wrenches``;
+    zeros for a flat hull or no contacts)."""
+    return _per_world(wrench_weakest, (-np.inf, np.zeros(6)), points, normals, center, radius, world, num_worlds, mu, edges)
+
+
 def _per_world(metric, empty: float, points, normals, center, radius, world, num_worlds, mu, edges) -> np.ndarray:
     """``metric`` of each world's edge wrenches (``grasp_epsilon``'s arguments), ``empty`` for a
-    world without contacts."""
+    world without contacts; a metric of several values (``empty`` a tuple) gives a tuple of arrays."""
     p = _points(points)
     n = np.asarray(normals, dtype=np.float64)
     if n.shape != p.shape:
@@ -248,14 +277,16 @@ def _per_world(metric, empty: float, points, normals, center, radius, world, num
     idx = world[keep]
     c_rows = c[idx] if c.ndim == 2 else c
     wrenches = contact_wrenches(p[keep], n[keep], c_rows, r[idx] if r.ndim == 1 else r, mu, edges)
-    value = np.full(num_worlds, empty, dtype=np.float64)
+    value = [empty] * num_worlds
     order = np.argsort(idx, kind="stable")
     starts = np.searchsorted(idx[order], np.arange(num_worlds + 1))
     for w in range(num_worlds):
         rows = order[starts[w]:starts[w + 1]]
         if len(rows):
             value[w] = metric(wrenches[rows].reshape(-1, 6))
-    return value
+    if isinstance(empty, tuple):
+        return tuple(np.array([v[i] for v in value], dtype=np.float64).reshape(num_worlds, *np.shape(e)) for i, e in enumerate(empty))
+    return np.array(value, dtype=np.float64).reshape(num_worlds)
 
 
 def force_closure(epsilon) -> np.ndarray:

@@ -23,7 +23,8 @@ of both hands' contacts (``warp_touch.grasp``) is > 0 (force closure) and the tw
   do). It can label any state, so it records demonstrations and relabels DAgger's states.
 - ``"naive"``, the baseline: closes along its palm normal from each start and never adjusts.
 - ``"policy"``, the imitation-trained MLP (``warp_touch.holder_policy``) on the holder's own
-  observation (``holder_observation``: F, R, T and the last action A, 44 floats).
+  observation (``holder_observation``: F, R, T, the last action A and what it senses of its
+  grasp from both hands' contacts, 59 floats).
 
 The holder's worlds are ``SLOTS`` per env world, world-major: slot 0 of world w (``w * SLOTS``)
 is its holder, slots 1..12 the expert's lookahead of actions 0..11. The holder's touch states are
@@ -115,21 +116,70 @@ def check_holder_config(config: HolderConfig) -> HolderConfig:
     return config
 
 
-def holder_observation(wrist, wrist_start, bend, touch, last_action, axes) -> np.ndarray:
-    """The holder's observation, the paper's F, R, T and its last action A: (N, 44) float32 of its
-    finger bends ``bend`` (N, 5) [rad], its wrist rotation relative to its start (the rotation
-    vector of ``q_start^-1 q`` on the action axes right, up, forward, as the explorer's R) from
-    its wrist poses ``wrist`` and ``wrist_start`` (N, 7) x y z qx qy qz qw, its touch states
-    ``touch`` (N, 24) in {0, 1}, and the one-hot (12) of its last action ``last_action`` (N,)
-    int (the touch kernel's, -1 after a start: all zeros; as the explorer's A). ``axes`` (3, 3):
-    the action axes in the wrist frame, one per row."""
+MIN_TORQUE_SCALE = 0.005
+"""Least torque scale of the observation's grasp distance [m] (the sensed contacts' RMS distance to
+their centroid is the scale; one contact, or contacts close together, would give none)."""
+NO_CONTACT_DISTANCE = -2.0
+"""The observation's grasp distance of a row without any sensed contact (wrench units)."""
+
+
+def holder_observation(wrist, wrist_start, bend, touch, last_action, axes, points, normals, row, own,
+                       mu: float = grasp.DEFAULT_FRICTION) -> np.ndarray:
+    """The holder's observation: (N, 59) float32, what a real holder senses (its own state, and
+    both hands' fired FSRs, known from both hands' kinematics; never the object's shape or pose):
+
+    - [0:5] F, its finger bends ``bend`` (N, 5) [rad];
+    - [5:8] R, its wrist rotation relative to its start: the rotation vector of ``q_start^-1 q``
+      on the action axes right, up, forward (as the explorer's R) [rad], from its wrist poses
+      ``wrist`` and ``wrist_start`` (N, 7) x y z qx qy qz qw (world frame);
+    - [8:32] T, its touch states ``touch`` (N, 24) in {0, 1};
+    - [32:44] A, the one-hot of its last action ``last_action`` (N,) int (the touch kernel's, -1
+      after a start: all zeros; as the explorer's A);
+    - [44] the signed Ferrari-Canny distance (``grasp.grasp_weakest``, friction ``mu``) of the
+      sensed contacts of both hands, torques about their centroid divided by their RMS distance
+      to it (at least ``MIN_TORQUE_SCALE``) [wrench units]; ``NO_CONTACT_DISTANCE`` for a row
+      without contacts;
+    - [45:48], [48:51] the wrench direction that grasp resists least (the outward unit normal of
+      its wrench hull's facet that gives the distance): force part, then torque part, each rotated
+      into the holder's wrist frame; zeros where the wrenches do not span 6-D (a flat hull);
+    - [51:54] the centroid of the explorer's contacts relative to the holder's wrist, in its frame
+      [m] (zeros without any), [54] their count;
+    - [55:58] the centroid of the holder's own contacts likewise [m], [58] their count.
+
+    The contacts: ``points`` and ``normals`` (M, 3) (world frame, outward object normals from the
+    hands' kinematics), ``row`` (M,) the observation row of each in [0, N), ``own`` (M,) bool: the
+    holder's contact (else the explorer's). ``axes`` (3, 3): the action axes in the wrist frame,
+    one per row."""
     wrist, wrist_start = np.asarray(wrist, dtype=np.float64), np.asarray(wrist_start, dtype=np.float64)
-    rel = Rotation.from_quat(wrist_start[:, 3:7]).inv() * Rotation.from_quat(wrist[:, 3:7])
+    n = len(wrist)
+    turn = Rotation.from_quat(wrist[:, 3:7])
+    rel = Rotation.from_quat(wrist_start[:, 3:7]).inv() * turn
     rotation = rel.as_rotvec() @ np.asarray(axes, dtype=np.float64).T
     last = np.asarray(last_action, dtype=np.int64)
     one_hot = (last[:, None] == np.arange(NUM_HOLDER_ACTIONS)[None, :]).astype(np.float64)
-    return np.concatenate([np.asarray(bend, dtype=np.float64), rotation, np.asarray(touch, dtype=np.float64), one_hot],
-                          axis=1).astype(np.float32)
+    points, normals = np.asarray(points, dtype=np.float64).reshape(-1, 3), np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    row, own = np.asarray(row, dtype=np.int64), np.asarray(own, dtype=bool)
+
+    def centroid(mask):
+        count = np.bincount(row[mask], minlength=n)
+        total = np.stack([np.bincount(row[mask], weights=points[mask, k], minlength=n) for k in range(3)], axis=1)
+        return total / np.maximum(count, 1)[:, None], count
+
+    def in_wrist(v, count):  # world points relative to the wrist, in its frame; zeros without contacts
+        return np.where(count[:, None] > 0, turn.inv().apply(v - wrist[:, :3]), 0.0)
+
+    center, count = centroid(np.ones(len(row), bool))
+    rms = np.sqrt(np.bincount(row, weights=((points - center[row]) ** 2).sum(axis=1), minlength=n) / np.maximum(count, 1))
+    distance, weakest = grasp.grasp_weakest(points, normals, center, np.maximum(rms, MIN_TORQUE_SCALE), world=row,
+                                            num_worlds=n, mu=mu)
+    distance = np.where(count > 0, distance, NO_CONTACT_DISTANCE)
+    explorer, n_explorer = centroid(~own)
+    held, n_held = centroid(own)
+    return np.concatenate([
+        np.asarray(bend, dtype=np.float64), rotation, np.asarray(touch, dtype=np.float64), one_hot, distance[:, None],
+        turn.inv().apply(weakest[:, :3]), turn.inv().apply(weakest[:, 3:]),
+        in_wrist(explorer, n_explorer), n_explorer[:, None], in_wrist(held, n_held), n_held[:, None],
+    ], axis=1).astype(np.float32)
 
 
 class Holder:
@@ -139,7 +189,7 @@ class Holder:
 
     Built by ``TouchEnv(..., holder=HolderConfig())``; :meth:`grasp` runs the holding adjustment.
     For training (``train/train_holder.py``): where ``record`` is a list, every state in which a
-    chooser acts appends (observations (n, 44), the expert's actions (n,)); in mode "policy"
+    chooser acts appends (observations (n, 59), the expert's actions (n,)); in mode "policy"
     ``expert_share`` is the probability that the expert's action is taken instead of the
     policy's (DAgger's mixing; 0 by default).
     """
@@ -290,29 +340,38 @@ class Holder:
             gaps[i] = gap.reshape(len(i), -1).min(axis=1)
         return gaps
 
-    def _quality(self, grasps: dict, worlds: np.ndarray) -> np.ndarray:
-        """(n,) signed Ferrari-Canny distance (``grasp.grasp_distance``) of grasp row i's touch
-        states' contacts with the explorer's contacts of env world ``worlds[i]``; its positive
-        part is the grasp's epsilon."""
-        env = self.env
-        count = env.state.contacts.count.numpy()[worlds]
-        ep, en = env.state.contacts.point.numpy()[worlds], env.state.contacts.normal.numpy()[worlds]
-        center = env.model.object_center.numpy().astype(np.float64)
-        radius = env.model.object_radius.numpy().astype(np.float64)
-        # the explorer's filled contact slots, then the holder's firing touch states, row by row
-        # (grasp_distance groups them by row, keeping this order within a row)
+    def _sensed(self, grasps: dict, worlds: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Both hands' contacts of grasp rows i (``touches`` rows) with the explorer of env world
+        ``worlds[i]``: points (M, 3), normals (M, 3), the row of each (M,) int64 and whether it is
+        the holder's (M,) bool; per row the explorer's filled contact slots, then the holder's
+        firing touch states (``grasp_distance`` groups them by row, keeping this order)."""
+        c = self.env.state.contacts
+        count = c.count.numpy()[worlds]
+        ep, en = c.point.numpy()[worlds], c.normal.numpy()[worlds]
         row_e, slot = np.nonzero(np.arange(ep.shape[1])[None, :] < count[:, None])
         row_h, state = np.nonzero(grasps["touch"] > 0)
-        return grasp.grasp_distance(
-            np.concatenate([ep[row_e, slot], grasps["points"][row_h, state]]),
-            np.concatenate([en[row_e, slot], grasps["normals"][row_h, state]]), center[worlds], radius[worlds],
-            world=np.concatenate([row_e, row_h]).astype(np.int64), num_worlds=len(worlds), mu=self.config.friction,
-        )
+        return (np.concatenate([ep[row_e, slot], grasps["points"][row_h, state]]).astype(np.float64),
+                np.concatenate([en[row_e, slot], grasps["normals"][row_h, state]]).astype(np.float64),
+                np.concatenate([row_e, row_h]).astype(np.int64),
+                np.concatenate([np.zeros(len(row_e), bool), np.ones(len(row_h), bool)]))
 
-    def observation(self, grasps: dict) -> np.ndarray:
-        """(n, 44) the holder's observation (``holder_observation``) of ``touches`` rows."""
+    def _quality(self, grasps: dict, worlds: np.ndarray) -> np.ndarray:
+        """(n,) signed Ferrari-Canny distance (``grasp.grasp_distance``) of grasp row i's touch
+        states' contacts with the explorer's contacts of env world ``worlds[i]``, torques about the
+        object's centre scaled by its radius; its positive part is the grasp's epsilon."""
+        env = self.env
+        center = env.model.object_center.numpy().astype(np.float64)
+        radius = env.model.object_radius.numpy().astype(np.float64)
+        points, normals, row, _ = self._sensed(grasps, worlds)
+        return grasp.grasp_distance(points, normals, center[worlds], radius[worlds], world=row, num_worlds=len(worlds),
+                                    mu=self.config.friction)
+
+    def observation(self, grasps: dict, worlds: np.ndarray) -> np.ndarray:
+        """(n, 59) the holder's observation (``holder_observation``) of ``touches`` rows, the
+        explorer's contacts those of env ``worlds`` (n,)."""
+        points, normals, row, own = self._sensed(grasps, worlds)
         return holder_observation(grasps["wrist"], grasps["wrist_start"], grasps["bend"], grasps["touch"],
-                                  grasps["last_action"], self._axes)
+                                  grasps["last_action"], self._axes, points, normals, row, own, self.config.friction)
 
     def expert_outcomes(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
         """The expert's one-step lookahead from the current holder (slot 0) of env ``worlds`` (n
@@ -353,7 +412,7 @@ class Holder:
         expert = None
         if self.config.mode == "scripted" or self.record is not None or self.expert_share > 0.0:
             expert = self.expert_outcomes(worlds)["action"]
-        obs = self.observation(grasps)
+        obs = self.observation(grasps, worlds)
         if self.record is not None:
             self.record.append((obs, expert))
         if self.config.mode == "scripted":

@@ -1,7 +1,9 @@
 """The holder's imitation-trained grasp policy (``docs/holder.md``): a small torch MLP from the
 holder's observation (its 5 finger bends F, its wrist rotation relative to its start R, its 24
-touch states T, its last action A one-hot: ``OBS_SIZE`` = 44 floats,
-``warp_touch.holder.holder_observation``) to the
+touch states T, its last action A one-hot, and what it senses of its grasp from both hands'
+contacts: their signed Ferrari-Canny distance, the wrench direction they resist least, the
+centroids and counts of the explorer's and its own contacts in its wrist frame: ``OBS_SIZE`` =
+59 floats, ``warp_touch.holder.holder_observation``) to the
 logits of its 12 actions. ``train/train_holder.py`` trains it by behaviour cloning on the
 scripted expert's demonstrations and DAgger rounds; ``assets/holder_policy.pt`` is the shipped
 one, which ``HolderConfig(mode="policy")`` loads when no other is given.
@@ -22,8 +24,10 @@ from warp_touch.assets import ASSET_DIR
 from warp_touch.errors import InputError
 from warp_touch.io import atomic_write, read_torch_file
 
-OBS_SIZE = 44
-"""Width of the holder's observation: F (5), R (3), T (24), A (12)."""
+OBS_SIZE = 59
+"""Width of the holder's observation: F (5), R (3), T (24), A (12), the grasp's signed distance
+(1), its least-resisted wrench direction (6), the explorer's contacts' centroid and count (4),
+the holder's own (4)."""
 NUM_ACTIONS = 12
 """The holder's actions: the touch kernel's 6 translations and 6 rotations of the wrist."""
 SHIPPED_POLICY = ASSET_DIR / "holder_policy.pt"
