@@ -587,3 +587,43 @@ def test_next_best_touch_plans_and_estimates_with_the_holder(held, monkeypatch):
         expected = np.concatenate([c["points"][~on_holder], s.holder_contact_point.numpy()[w][fired]])
         if len(expected) >= 8:
             np.testing.assert_allclose(seen["points"], expected, atol=1e-6)
+
+
+def test_evaluate_counts_a_trial_without_a_grasp_as_a_failure(monkeypatch, capsys):
+    """A trial whose holder finds no stable grasp runs no exploration: evaluate records it as a
+    failure at every budget (no estimate, the holder's message as its error), warns, and goes on
+    with the other trials."""
+    import json
+
+    from warp_touch import cli, evaluate
+
+    monkeypatch.setattr(evaluate, "holder_config", lambda mode, policy=None: HolderConfig(mode="naive", rounds=1, max_poses=1))
+    args = ["evaluate", "--object", "sphere", "--object", "box", "--explorer", "grid", "--trials", "3", "--steps", "3,6",
+            "--holder", "naive", "--json"]
+    assert cli.main(args) == 0
+    captured = capsys.readouterr()
+    out = json.loads(captured.out)
+    assert "no stable grasp" in captured.err and "counts as a failure at every budget" in captured.err
+    rows = out["trials"]
+    assert len(rows) == 2 * 3 * 2  # every object, trial and budget has its row
+    none = [r for r in rows if r["error"] is not None and "no stable grasp" in r["error"]]
+    assert none and len(none) < len(rows), "the check needs trials with and without a grasp"
+    for r in none:
+        assert r["add_s_m"] is None and r["contacts"] is None and r["steps"] == 0
+        # the same trial has the failure row at both budgets
+        assert sum(o["object"] == r["object"] and o["trial"] == r["trial"] for o in none) == 2
+    for s in out["summary"]:
+        sel = [r for r in rows if r["budget"] == s["budget"] and s["object"] in ("ALL", r["object"])]
+        assert s["failures"] == sum(r["add_s_m"] is None for r in sel)
+        assert s["success_5mm"] <= 1.0 - sum(r["add_s_m"] is None for r in sel) / len(sel) + 1e-12
+
+
+def test_explore_without_a_grasp_is_one_line_exit_2_and_writes_nothing(monkeypatch, capsys, tmp_path):
+    from warp_touch import cli, explore
+
+    monkeypatch.setattr(explore, "holder_config", lambda mode, policy=None: HolderConfig(mode="naive", rounds=1, max_poses=1))
+    out = tmp_path / "run.npz"
+    assert cli.main(["explore", "--object", "sphere", "--steps", "3", "--holder", "naive", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no stable grasp of sphere" in err[0] and "Traceback" not in err[0]
+    assert list(tmp_path.iterdir()) == []

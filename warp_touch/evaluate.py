@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from warp_touch import metrics
-from warp_touch.errors import InputError
+from warp_touch.errors import InputError, NoGraspError
 from warp_touch.explore import explore_budgets, holder_config, parse_budgets
 from warp_touch.explorers import EXPLORERS
 from warp_touch.io import RunData, check_outputs
@@ -62,6 +62,15 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None, hold
     row["pose"] = est.pose.tolist()
     row["fit"] = est.fit.as_dict()
     return row
+
+
+def no_grasp_row(obj: ObjectMesh, error: str) -> dict:
+    """The row of a trial whose holder found no stable grasp, so that no exploration ran: the
+    keys of ``evaluate_run``'s rows, the contacts and coverage None (left out of the means) and the
+    pose metrics None (a failure), ``error`` the holder's message."""
+    return {"object": obj.name, "contacts": None, "holder_dropped": 0, "holder_contacts": 0, "steps": 0, "iou": None,
+            "voxel_iou": None, "add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None,
+            "fit": None, "error": error}
 
 
 def check_distinct(objects: list[ObjectMesh]) -> None:
@@ -185,8 +194,14 @@ def run(args) -> int:
         for obj in objects:
             for trial in range(args.trials):
                 seed = args.seed + trial
-                runs = explore_budgets(obj, explorer, budgets, seed, device=args.device, progress=False, policy=args.policy,
-                                       holder=holder)
+                try:
+                    runs = explore_budgets(obj, explorer, budgets, seed, device=args.device, progress=False,
+                                           policy=args.policy, holder=holder)
+                except NoGraspError as e:  # no exploration without a stable grasp: a failure at every budget
+                    rows += [{**no_grasp_row(obj, str(e)), "explorer": explorer, "trial": trial, "budget": b} for b in budgets]
+                    warnings.warn(f"{explorer} {obj.name} trial {trial}: {e}; it counts as a failure at every budget",
+                                  stacklevel=1)
+                    continue
                 scored = []
                 for budget, run_data in zip(budgets, runs):
                     row = evaluate_run(run_data, obj, seed=seed, device=args.device, holder_contacts=not args.no_holder_contacts)

@@ -13,7 +13,7 @@ from tqdm import tqdm
 
 from warp_touch import __version__
 from warp_touch.env import TouchConfig, TouchEnv
-from warp_touch.errors import InputError
+from warp_touch.errors import InputError, NoGraspError
 from warp_touch.explorers import make_explorer
 from warp_touch.hand import HandModel
 from warp_touch.io import RunData, atomic_write_all, check_outputs, ply_writer, run_writer
@@ -262,13 +262,13 @@ def explore_budgets(
 def holder_entries(env: TouchEnv, obj: ObjectMesh, world: int = 0) -> dict | None:
     """World ``world``'s holder after its holding adjustment: {"arrays": the run file's holder
     pose, bends, contacts and normals, "meta": its settings and outcome}; None without a holder.
-    InputError when the grasp found no stable grasp (exploration starts only from one)."""
+    ``NoGraspError`` when the holder found no stable grasp (exploration starts only from one)."""
     if env.holder is None:
         return None
     report = env.holder_report
     hc = env.holder.config
     if not report["stable"][world]:
-        raise InputError(f"the {hc.mode} holder found no stable grasp of {obj.name} in {hc.max_poses} object poses "
+        raise NoGraspError(f"the {hc.mode} holder found no stable grasp of {obj.name} in {hc.max_poses} object poses "
                          f"({hc.rounds} starts of up to {hc.adjust_steps} actions each); pass a random --object-pose, "
                          "another --seed, another --holder, or --holder none")
     s = env.state
