@@ -346,22 +346,28 @@ def test_train_script_rejects_bad_variants(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+def _whole_half_resumed(tmp_path, common):
+    """Train two iterations in one run ("whole"), one ("half"), and one more resumed from half's
+    checkpoint ("resumed"), with the train script's arguments ``common``; returns the three
+    final checkpoints (whole, half, resumed). The resumed run starts from a reseeded torch, so it
+    cannot lean on the process's random state."""
+    train = _train_module()
+    assert train.main(["--out", str(tmp_path / "whole"), "--iterations", "2", *common]) == 0
+    assert train.main(["--out", str(tmp_path / "half"), "--iterations", "1", *common]) == 0
+    torch.manual_seed(123)
+    assert train.main(["--out", str(tmp_path / "resumed"), "--iterations", "1", "--resume",
+                       str(tmp_path / "half" / "explorer.pt"), *common]) == 0
+    return tuple(torch.load(tmp_path / name / "explorer.pt", weights_only=True) for name in ("whole", "half", "resumed"))
+
+
 def test_a_checkpoint_resumes_to_the_same_next_update(tmp_path, capsys):
     """Two iterations in one run, or one, a checkpoint, a fresh process state and one more:
     identical actor, critic and optimiser afterwards (the env's buffers, the short memory and
     the random state travel in the checkpoint)."""
-    train = _train_module()
     common = ["--worlds", "4", "--steps-per-env", "6", "--rewards", "TMB", "--objects", "box,cylinder",
               "--demo-steps", "0", "--max-steps", "9", "--seed", "3"]  # episodes end inside the rollouts
-    assert train.main(["--out", str(tmp_path / "whole"), "--iterations", "2", *common]) == 0
-    assert train.main(["--out", str(tmp_path / "half"), "--iterations", "1", *common]) == 0
-    torch.manual_seed(123)  # the resumed run must not depend on the process's random state
-    assert train.main(["--out", str(tmp_path / "resumed"), "--iterations", "1", "--resume",
-                       str(tmp_path / "half" / "explorer.pt"), *common]) == 0
+    whole, half, resumed = _whole_half_resumed(tmp_path, common)
     assert "after 1 iterations" in capsys.readouterr().out
-    whole = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
-    resumed = torch.load(tmp_path / "resumed" / "explorer.pt", weights_only=True)
-    half = torch.load(tmp_path / "half" / "explorer.pt", weights_only=True)
     assert whole["iter"] == resumed["iter"] == 1 and half["iter"] == 0
     for key in ("actor_state_dict", "critic_state_dict"):
         assert whole[key].keys() == resumed[key].keys()
@@ -381,15 +387,9 @@ def test_a_checkpoint_with_the_holder_resumes_to_the_same_next_update(tmp_path):
     """--holder policy: the holder grasps at every reset; its link boxes, its own worlds and its
     random state travel in the checkpoint, so the resumed iteration is bit-identical, and a
     checkpoint trained with the holder does not resume without it."""
-    train = _train_module()
     common = ["--worlds", "4", "--steps-per-env", "6", "--rewards", "TMB", "--objects", "box,cylinder",
               "--demo-steps", "0", "--max-steps", "4", "--seed", "3", "--holder", "policy"]  # regrasps inside the rollouts
-    assert train.main(["--out", str(tmp_path / "whole"), "--iterations", "2", *common]) == 0
-    assert train.main(["--out", str(tmp_path / "half"), "--iterations", "1", *common]) == 0
-    assert train.main(["--out", str(tmp_path / "resumed"), "--iterations", "1", "--resume",
-                       str(tmp_path / "half" / "explorer.pt"), *common]) == 0
-    whole = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
-    resumed = torch.load(tmp_path / "resumed" / "explorer.pt", weights_only=True)
+    whole, _half, resumed = _whole_half_resumed(tmp_path, common)
     for key in ("actor_state_dict", "critic_state_dict"):
         for name in whole[key]:
             torch.testing.assert_close(resumed[key][name], whole[key][name], rtol=0, atol=0, msg=name)
@@ -403,7 +403,7 @@ def test_a_checkpoint_with_the_holder_resumes_to_the_same_next_update(tmp_path):
     assert 0.0 < max(curve["/holder/held"]) <= 1.0
     without = [a for a in common if a not in ("--holder", "policy")]
     with pytest.raises(InputError, match="trained with holder"):
-        train.main(["--out", str(tmp_path / "x"), "--iterations", "1", "--resume", str(tmp_path / "half" / "explorer.pt"), *without])
+        _train_module().main(["--out", str(tmp_path / "x"), "--iterations", "1", "--resume", str(tmp_path / "half" / "explorer.pt"), *without])
 
 
 @pytest.mark.parametrize("ckpt, fragment", [("missing.pt", "does not exist"), ("garbage.pt", "not a readable torch checkpoint"),
@@ -486,15 +486,9 @@ def test_a_recurrent_policy_trains_resumes_and_carries_its_memory(tmp_path):
     """--rnn gru: PPO trains a GRU actor-critic, a checkpoint resumes to the identical next
     update, and PolicyExplorer keeps each world's hidden state across steps and zeroes it on
     that world's reset only."""
-    train = _train_module()
     common = ["--worlds", "8", "--steps-per-env", "5", "--rewards", "TMB", "--objects", "box,sphere", "--demo-steps", "0",
               "--max-steps", "7", "--rnn", "gru", "--obs", "BFTRMA"]
-    assert train.main(["--out", str(tmp_path / "whole"), "--iterations", "2", *common]) == 0
-    assert train.main(["--out", str(tmp_path / "half"), "--iterations", "1", *common]) == 0
-    assert train.main(["--out", str(tmp_path / "resumed"), "--iterations", "1", "--resume",
-                       str(tmp_path / "half" / "explorer.pt"), *common]) == 0
-    whole = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
-    resumed = torch.load(tmp_path / "resumed" / "explorer.pt", weights_only=True)
+    whole, _half, resumed = _whole_half_resumed(tmp_path, common)
     assert "rnn.rnn.weight_hh_l0" in whole["actor_state_dict"]
     for key in ("actor_state_dict", "critic_state_dict"):
         for name in whole[key]:
@@ -522,4 +516,4 @@ def test_a_recurrent_policy_trains_resumes_and_carries_its_memory(tmp_path):
     assert acts.shape == (2,) and acts.dtype == torch.int32
     env.close()
     with pytest.raises(InputError, match="--demo-steps 0"):
-        train.main(["--out", str(tmp_path / "x"), "--rnn", "gru"])
+        _train_module().main(["--out", str(tmp_path / "x"), "--rnn", "gru"])

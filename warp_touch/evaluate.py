@@ -20,6 +20,10 @@ from warp_touch.objects import ObjectMesh, objects_from_args
 from warp_touch.pose import estimate
 
 
+NO_ESTIMATE = {"add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None, "fit": None, "error": None}
+"""The pose fields of a row without an estimate (``evaluate_run`` fills them when it has one)."""
+
+
 def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None, holder_contacts: bool = True) -> dict:
     """Estimate the pose of ``obj`` from ``run`` (with the run's free space) and score it against
     the run's true pose.
@@ -46,7 +50,7 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None, hold
         "steps": int(run.meta.get("steps", len(run.wrist_poses) - 1)),
         "iou": metrics.coverage_iou(explorer, obj.vertices, obj.faces, run.object_pose),
         "voxel_iou": metrics.voxel_iou(explorer, obj.vertices, obj.faces, run.object_pose),
-        "add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None, "fit": None, "error": None,
+        **NO_ESTIMATE,
     }
     try:
         est = estimate(points, normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
@@ -69,8 +73,7 @@ def no_grasp_row(obj: ObjectMesh, error: str) -> dict:
     keys of ``evaluate_run``'s rows, the contacts and coverage None (left out of the means) and the
     pose metrics None (a failure), ``error`` the holder's message."""
     return {"object": obj.name, "contacts": None, "holder_dropped": 0, "holder_contacts": 0, "steps": 0, "iou": None,
-            "voxel_iou": None, "add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None,
-            "fit": None, "error": error}
+            "voxel_iou": None, **NO_ESTIMATE, "error": error}
 
 
 def check_distinct(objects: list[ObjectMesh]) -> None:

@@ -170,8 +170,7 @@ class Holder:
         self.data = touch_kernels.hand_data(self.hand, dev)
         self._axes = self.data.axes.numpy().astype(np.float64)
         self._boxes = link_boxes(self.hand)
-        self.geometry = touch_kernels.holder_geometry(
-            env.num_worlds, [(b["half"], b["radius"]) for b in self._boxes], device=dev)
+        self.geometry = self.new_geometry(env.num_worlds)
         W, K = env.num_worlds, SLOTS
         side = -np.asarray(cfg.explorer_side, dtype=np.float64)
         # every finger region fires at most once per touch: 20 contacts per holder world and step
@@ -291,16 +290,16 @@ class Holder:
         """A k-d tree of env world ``w``'s explorer proxies at its bends and open; the explorer
         holds still during an adjustment, so inside ``grasp`` each is built once per object pose;
         outside it, afresh at every call."""
-        if self._trees is None or w not in self._trees:
+        tree = None if self._trees is None else self._trees.get(w)
+        if tree is None:
             env = self.env
             wrist = env.state.wrist.numpy()[w].astype(np.float64)
             closed, _ = env.model.hand.proxy_points_world(wrist[None, :3], wrist[None, 3:], env.state.finger_bend.numpy()[w][None])
             opened, _ = env.model.hand.proxy_points_world(wrist[None, :3], wrist[None, 3:], env.model.hand.finger_s_min.numpy()[None])
             tree = cKDTree(np.concatenate([closed, opened], axis=1).reshape(-1, 3))
-            if self._trees is None:
-                return tree
-            self._trees[w] = tree
-        return self._trees[w]
+            if self._trees is not None:
+                self._trees[w] = tree
+        return tree
 
     def _quality(self, grasps: dict, worlds: np.ndarray, metric=grasp.grasp_distance) -> np.ndarray:
         """(n,) ``metric`` of grasp row i's touch states' contacts with the explorer's contacts of
@@ -430,8 +429,50 @@ class Holder:
         """Pose the holder's link boxes of the ``held`` worlds (indices) in their object frames from
         the state's holder wrist and bends and make them obstacles; ``released`` worlds have none."""
         s = self.env.state
-        place_holder(self.geometry, self.hand, self._boxes, held, s.holder_wrist.numpy()[held],
-                     s.holder_bend.numpy()[held], s.object_pose.numpy()[held], released)
+        self.place_links(self.geometry, held, s.holder_wrist.numpy()[held], s.holder_bend.numpy()[held],
+                         s.object_pose.numpy()[held], released)
+
+    def new_geometry(self, num_worlds: int):
+        """An inactive ``kernels.touch.HolderGeometry`` of ``num_worlds`` worlds with this holder's
+        link boxes (:meth:`place_links` poses it)."""
+        return touch_kernels.holder_geometry(num_worlds, [(b["half"], b["radius"]) for b in self._boxes],
+                                             device=self.env.device)
+
+    def place_links(self, geometry, held, wrist, bend, object_pose, released=()) -> None:
+        """Pose this holder's link boxes in the worlds ``held`` ((n,) indices into ``geometry``, made
+        by :meth:`new_geometry`) and make them obstacles; the worlds ``released`` have none.
+        ``wrist`` (n, 7) the holder's wrist poses and ``object_pose`` (n, 7) the objects' poses in
+        the world (x y z qx qy qz qw), ``bend`` (n, 5) its finger bends [rad]. The boxes go into
+        each object's frame, where the touch kernel looks them up (next-best-touch places them in
+        its planning worlds too)."""
+        g, held = geometry, np.asarray(held, dtype=np.int64)
+        active = g.active.numpy()
+        active[np.asarray(released, dtype=np.int64)] = 0
+        if len(held):
+            links = wp.empty((len(held), len(LINK_NAMES)), dtype=wp.transform, device=g.active.device)
+            hand_kernels.link_transforms_world(
+                self.hand, wp.array(np.asarray(wrist, dtype=np.float32), dtype=wp.transform, device=g.active.device),
+                wp.array(np.asarray(bend, dtype=np.float32), dtype=float, device=g.active.device), links)
+            obj = transform_to_matrix(np.asarray(object_pose))  # (n, 4, 4) object to world
+            link = np.linalg.inv(obj)[:, None] @ transform_to_matrix(links.numpy())  # (n, L, 4, 4) link to object
+            center, box_inv = g.link_center.numpy(), g.box_inv.numpy()
+            center[held] = np.stack([link[:, k, :3, :3] @ b["center"] + link[:, k, :3, 3] for k, b in enumerate(self._boxes)], 1)
+            box = np.concatenate([link[:, k, None] @ b["X"] for k, b in enumerate(self._boxes)], axis=1)
+            box_inv[held] = matrix_to_transform(np.linalg.inv(box))
+            box_center = g.box_center.numpy()
+            box_center[held] = box[..., :3, 3]
+            # one sphere around all the links' spheres: the hand's distance far from it in one test
+            hand_center, hand_radius = g.hand_center.numpy(), g.hand_radius.numpy()
+            hand_center[held] = center[held].mean(axis=1)
+            hand_radius[held] = (np.linalg.norm(center[held] - hand_center[held][:, None], axis=2)
+                                 + g.link_radius.numpy()[None]).max(axis=1)
+            g.link_center.assign(center)
+            g.hand_center.assign(hand_center)
+            g.hand_radius.assign(hand_radius)
+            g.box_inv.assign(box_inv)
+            g.box_center.assign(box_center)
+            active[held] = 1
+        g.active.assign(active)
 
     def _store(self, worlds: np.ndarray, best: dict) -> None:
         """Write the chosen grasps of ``worlds`` into the env's holder state (a world without one:
@@ -447,43 +488,6 @@ class Holder:
         for a, v in ((s.holder_wrist, wrist), (s.holder_bend, bend), (s.holder_touch, touch),
                      (s.holder_contact_point, points), (s.holder_contact_normal, normals)):
             a.assign(v)
-
-
-def place_holder(geometry, hand: HandModel, boxes: list[dict], held, wrist, bend, object_pose, released=()) -> None:
-    """Pose a holder's link boxes in the worlds ``held`` ((n,) indices into ``geometry``, a
-    ``kernels.touch.HolderGeometry`` made with ``boxes``' extents) and make them obstacles; the
-    worlds ``released`` have none. ``wrist`` (n, 7) the holder's wrist poses and ``object_pose``
-    (n, 7) the objects' poses in the world (x y z qx qy qz qw), ``bend`` (n, 5) its finger bends
-    [rad]; ``boxes``: ``link_boxes(hand)``. The boxes go into each object's frame, where the
-    touch kernel looks them up."""
-    g, held = geometry, np.asarray(held, dtype=np.int64)
-    active = g.active.numpy()
-    active[np.asarray(released, dtype=np.int64)] = 0
-    if len(held):
-        links = wp.empty((len(held), len(LINK_NAMES)), dtype=wp.transform, device=g.active.device)
-        hand_kernels.link_transforms_world(
-            hand, wp.array(np.asarray(wrist, dtype=np.float32), dtype=wp.transform, device=g.active.device),
-            wp.array(np.asarray(bend, dtype=np.float32), dtype=float, device=g.active.device), links)
-        obj = transform_to_matrix(np.asarray(object_pose))  # (n, 4, 4) object to world
-        link = np.linalg.inv(obj)[:, None] @ transform_to_matrix(links.numpy())  # (n, L, 4, 4) link to object
-        center, box_inv = g.link_center.numpy(), g.box_inv.numpy()
-        center[held] = np.stack([link[:, k, :3, :3] @ b["center"] + link[:, k, :3, 3] for k, b in enumerate(boxes)], 1)
-        box = np.concatenate([link[:, k, None] @ b["X"] for k, b in enumerate(boxes)], axis=1)
-        box_inv[held] = matrix_to_transform(np.linalg.inv(box))
-        box_center = g.box_center.numpy()
-        box_center[held] = box[..., :3, 3]
-        # one sphere around all the links' spheres: the hand's distance far from it in one test
-        hand_center, hand_radius = g.hand_center.numpy(), g.hand_radius.numpy()
-        hand_center[held] = center[held].mean(axis=1)
-        hand_radius[held] = (np.linalg.norm(center[held] - hand_center[held][:, None], axis=2)
-                             + g.link_radius.numpy()[None]).max(axis=1)
-        g.link_center.assign(center)
-        g.hand_center.assign(hand_center)
-        g.hand_radius.assign(hand_radius)
-        g.box_inv.assign(box_inv)
-        g.box_center.assign(box_center)
-        active[held] = 1
-    g.active.assign(active)
 
 
 def link_boxes(hand: HandModel) -> list[dict]:
@@ -547,27 +551,31 @@ def holder_contact_mask(hand: HandModel, wrist, bends, points, tol: float = DROP
     return hand_distance(hand, wrist, bends, points) <= tol
 
 
-def holder_keep_mask(points, holder: dict, meta: dict, device=None) -> np.ndarray:
+def holder_keep_mask(points, holder: dict, meta: dict, device=None, hand: HandModel | None = None) -> np.ndarray:
     """(N,) bool: the contacts ``points`` (N, 3) to keep for a pose estimate, dropping those on
     the holder (``holder_contact_mask``) where the run's ``holder`` entries (``io.HOLDER_RUN_KEYS``)
-    record its wrist pose and bends; all kept otherwise. The holder is the built-in left hand with
-    the thumb rotator ``meta["holder"]`` records (the ``HolderConfig`` default when absent)."""
+    record its wrist pose and bends; all kept otherwise. The holder is ``hand`` or, when None, the
+    built-in left hand with the thumb rotator ``meta["holder"]`` records (the ``HolderConfig``
+    default when absent)."""
     keep = np.ones(len(points), dtype=bool)
     if "holder_wrist_pose" not in holder or not len(points):
         return keep
-    rotator = meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
-    hand = HandModel.build("left", device=device, thumb_rotator=rotator)
+    if hand is None:
+        rotator = meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
+        hand = HandModel.build("left", device=device, thumb_rotator=rotator)
     return ~holder_contact_mask(hand, holder["holder_wrist_pose"], holder["holder_finger_bends"], points)
 
 
-def estimation_cloud(points, normals, holder: dict, meta: dict, holder_contacts: bool = True, device=None):
+def estimation_cloud(points, normals, holder: dict, meta: dict, holder_contacts: bool = True, device=None,
+                     hand: HandModel | None = None):
     """The contacts a pose estimate of a run uses: the explorer's ``points`` / ``normals`` (N, 3)
     less those on the holder (``holder_keep_mask``), then, when ``holder_contacts`` is set and the
     run records them, the holder's own contacts (``holder_points`` / ``holder_normals``: its
     touch states' contacts at its grasp, normals from its kinematics, the convention of the
     explorer's). Returns points (M, 3), normals (M, 3), keep (N,) bool (the explorer's contacts
-    kept) and the number of holder contacts added."""
-    keep = holder_keep_mask(points, holder, meta, device)
+    kept) and the number of holder contacts added. ``hand``: the holder's ``HandModel`` where the
+    caller has it (``holder_keep_mask``)."""
+    keep = holder_keep_mask(points, holder, meta, device, hand)
     points, normals = points[keep], normals[keep]
     added = 0
     if holder_contacts and "holder_points" in holder and len(holder["holder_points"]):

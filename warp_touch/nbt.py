@@ -33,8 +33,7 @@ import numpy as np
 from warp_touch.env import NUM_ACTIONS, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.explore import FreeSpaceRecord, hand_points, holder_entries
-from warp_touch.holder import estimation_cloud, place_holder
-from warp_touch.kernels import touch as touch_kernels
+from warp_touch.holder import estimation_cloud
 from warp_touch.explorers import GridExplorer
 from warp_touch.pose import PoseConfig, estimate
 from warp_touch.pose.estimator import MIN_POINTS
@@ -102,9 +101,7 @@ class NextBestTouchExplorer:
         self.plan.reset()
         self.holder_contacts = holder_contacts
         if env.holder is not None:  # the planning worlds' own copy of the holder's links
-            boxes = env.holder._boxes
-            self.plan.model.holder_geometry = touch_kernels.holder_geometry(
-                len(object_index), [(b["half"], b["radius"]) for b in boxes], device=env.device)
+            self.plan.model.holder_geometry = env.holder.new_geometry(len(object_index))
 
     def reset(self, mask: np.ndarray) -> None:
         self.grid.reset(mask)
@@ -117,10 +114,10 @@ class NextBestTouchExplorer:
         c = self.env.contacts(w)
         points, normals = c["points"], c["normals"]
         obj = self.env.model.objects[int(self.env.model.object_index.numpy()[w])]
-        if self.env.holder is not None:
-            held = holder_entries(self.env, obj, w)
-            points, normals, _keep, _added = estimation_cloud(points, normals, held["arrays"], {"holder": held["meta"]},
-                                                              self.holder_contacts, self.env.device)
+        if self.env.holder is not None and self.env.holder_report["stable"][w]:
+            held = holder_entries(self.env, obj, w)["arrays"]
+            points, normals, _keep, _added = estimation_cloud(points, normals, held, {}, self.holder_contacts,
+                                                              self.env.device, hand=self.env.holder.hand)
         if len(points) < MIN_POINTS:
             return None
         try:
@@ -163,9 +160,9 @@ class NextBestTouchExplorer:
         rep = np.repeat(np.arange(env.num_worlds), per)
         active = env.model.holder_geometry.active.numpy()[rep] > 0
         s = env.state
-        place_holder(plan.model.holder_geometry, env.holder.hand, env.holder._boxes, np.flatnonzero(active),
-                     s.holder_wrist.numpy()[rep][active], s.holder_bend.numpy()[rep][active],
-                     plan.state.object_pose.numpy()[active], np.flatnonzero(~active))
+        env.holder.place_links(plan.model.holder_geometry, np.flatnonzero(active), s.holder_wrist.numpy()[rep][active],
+                               s.holder_bend.numpy()[rep][active], plan.state.object_pose.numpy()[active],
+                               np.flatnonzero(~active))
 
     def act(self) -> np.ndarray:
         grid_action = self.grid.act()

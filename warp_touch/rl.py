@@ -209,9 +209,15 @@ def _env_arrays(env: TouchEnv) -> dict[str, wp.array]:
 
 
 def _pack(arrays: dict[str, np.ndarray]) -> torch.Tensor:
+    """``arrays`` as the bytes of a compressed ``.npz`` in a uint8 tensor (:func:`_unpack` reads it)."""
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
     return torch.frombuffer(bytearray(buffer.getvalue()), dtype=torch.uint8)
+
+
+def _unpack(packed: torch.Tensor) -> dict[str, np.ndarray]:
+    saved = np.load(io.BytesIO(packed.numpy().tobytes()))
+    return {k: saved[k] for k in saved.files}
 
 
 def training_state(vec: ExplorerVecEnv) -> dict:
@@ -236,15 +242,14 @@ def restore_training_state(vec: ExplorerVecEnv, state: dict) -> None:
     InputError when its buffers do not fit this env."""
     env = vec.env
     arrays = _env_arrays(env)
-    saved = np.load(io.BytesIO(state["env_state"].numpy().tobytes()))
-    if set(saved.files) != set(arrays) or any(saved[k].shape != tuple(a.numpy().shape) for k, a in arrays.items()):
+    saved = _unpack(state["env_state"])
+    if set(saved) != set(arrays) or any(saved[k].shape != tuple(a.numpy().shape) for k, a in arrays.items()):
         raise InputError("the checkpoint's env state does not fit this env: resume with the settings it was trained with "
                          "(--worlds, --objects, --max-steps, --holder and the buffer sizes)")
     for k, a in arrays.items():
         a.assign(saved[k])
     if env.holder is not None:
-        report = np.load(io.BytesIO(state["holder_report"].numpy().tobytes()))
-        env.holder_report = {k: report[k] for k in report.files}
+        env.holder_report = _unpack(state["holder_report"])
         env.holder.rng.bit_generator.state = json.loads(state["holder_rng"])
     memory = vec.rewards.memory
     if memory.action.shape != state["memory"]["action"].shape:
