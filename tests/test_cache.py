@@ -201,3 +201,44 @@ def test_commands_import_only_what_they_need():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ), timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_link_shapes_cached_identical_and_read_without_newton():
+    """The hands' link collision shapes (the holder's obstacle boxes, the drop of contacts on it):
+    written on the first parse of the URDF, read back identical (also after the entry is
+    damaged: rebuilt), and read from the cache by a fresh process without importing Newton."""
+    from warp_touch import hand_links
+
+    left = HandModel.build("left", device="cpu")
+    hand_links._urdf_link_shapes.cache_clear()
+    parsed = hand_links.link_shapes(left)  # Newton's parse of the URDF, written to the cache
+    (entry,) = sorted((cache.cache_root() / "link_shapes").iterdir())
+
+    def same(a, b):
+        assert list(a) == list(b)
+        for name in a:
+            assert [s[0] for s in a[name]] == [s[0] for s in b[name]], name
+            for x, y in zip(a[name], b[name]):
+                for u, v in zip(x[1:4], y[1:4]):
+                    np.testing.assert_array_equal(u, v, err_msg=name)
+
+    assert set(parsed) == set(hand_links.LINK_NAMES) and all(s[0] == "box" for link in parsed.values() for s in link)
+    hand_links._urdf_link_shapes.cache_clear()
+    same(parsed, hand_links.link_shapes(left))
+    entry.write_bytes(b"not an npz archive")
+    hand_links._urdf_link_shapes.cache_clear()
+    same(parsed, hand_links.link_shapes(left))
+    assert cache.read_npz(entry) is not None  # rewritten whole
+    code = (
+        "import sys\n"
+        "import warp as wp\n"
+        "wp.config.log_level = wp.LOG_WARNING\n"
+        "from warp_touch.hand import HandModel\n"
+        "from warp_touch.holder import link_boxes\n"
+        "boxes = link_boxes(HandModel.build('left', device='cpu'))\n"
+        "print(len(boxes), 'newton' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ), timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == f"{len(hand_links.LINK_NAMES)} False"
+    hand_links._urdf_link_shapes.cache_clear()

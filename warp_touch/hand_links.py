@@ -9,14 +9,17 @@ bends. Units metres; poses x y z qx qy qz qw (Warp's quaternion order).
 from __future__ import annotations
 
 import functools
+import hashlib
+import warnings
 from pathlib import Path
 
 import numpy as np
 import trimesh
 import warp as wp
 
+from warp_touch.cache import CACHE_ENV, cache_root, read_npz, write_npz_atomic
 from warp_touch.errors import InputError
-from warp_touch.hand import URDF_FINGERS, HandModel, collision_shapes, link_label
+from warp_touch.hand import URDF_FINGERS, HandModel, collision_shapes, hand_cache_key, link_label
 from warp_touch.kernels import hand as hand_kernels
 from warp_touch.metrics import transform_points
 from warp_touch.transforms import transform_to_matrix
@@ -58,19 +61,66 @@ def _shape_mesh(shape) -> trimesh.Trimesh:
 def link_shapes(hand: HandModel) -> dict[str, list[tuple]]:
     """{link name: its collision shapes (``hand.collision_shapes``' tuples, link frame)} for the
     ``LINK_NAMES`` links of ``hand``'s URDF that have collision geometry (read once per URDF
-    file and modification time; do not modify the result)."""
+    file and modification time; do not modify the result). Links made of primitive shapes only
+    (boxes, spheres, cylinders, capsules: the built-in hands) are cached on disk
+    (``<cache>/link_shapes/<key>.npz``, the key ``hand_cache_key``'s hash of the URDF and its
+    files, and this module's source), so that reading them needs no URDF parse."""
     path = Path(hand.urdf_path)
     return _urdf_link_shapes(str(path), path.stat().st_mtime_ns)
 
 
+PRIMITIVES = ("box", "sphere", "cylinder", "capsule")
+"""Shape types whose whole description is (scale, rotation, translation): cached by ``link_shapes``."""
+
+
 @functools.lru_cache(maxsize=8)
 def _urdf_link_shapes(path: str, _mtime_ns: int) -> dict[str, list[tuple]]:
+    key = hand_cache_key(Path(path), ("link_shapes", hashlib.sha256(Path(__file__).read_bytes()).hexdigest()), None, 0)
+    file = cache_root() / "link_shapes" / f"{key}.npz"
+    if key is not None:
+        shapes = _unpack_shapes(read_npz(file))
+        if shapes is not None:
+            return shapes
     import newton
 
     builder = newton.ModelBuilder()
     builder.add_urdf(path, floating=False)
     names = [link_label(name) for name in builder.body_label]
-    return {names[body]: shapes for body, shapes in collision_shapes(builder).items() if names[body] in LINK_NAMES}
+    shapes = {names[body]: shapes for body, shapes in collision_shapes(builder).items() if names[body] in LINK_NAMES}
+    if key is not None and all(shape[0] in PRIMITIVES for link in shapes.values() for shape in link):
+        try:
+            write_npz_atomic(file, **_pack_shapes(shapes))
+        except OSError as e:
+            warnings.warn(f"cannot cache the hand's link shapes in {file.parent} ({e}); set {CACHE_ENV} to a writable folder",
+                          stacklevel=4)
+    return shapes
+
+
+def _pack_shapes(shapes: dict[str, list[tuple]]) -> dict[str, np.ndarray]:
+    """Primitive link shapes as arrays, one row per shape in link order: "link" (n,) its index in
+    ``LINK_NAMES``, "type" (n,) its index in ``PRIMITIVES``, "scale" (n, 3), "rot" (n, 3, 3), "t" (n, 3)."""
+    rows = [(LINK_NAMES.index(name), PRIMITIVES.index(geo), scale, rot, t)
+            for name, link in shapes.items() for geo, scale, rot, t, _source in link]
+    return {"link": np.array([r[0] for r in rows], np.int64), "type": np.array([r[1] for r in rows], np.int64),
+            "scale": np.array([r[2] for r in rows], np.float64).reshape(-1, 3),
+            "rot": np.array([r[3] for r in rows], np.float64).reshape(-1, 3, 3),
+            "t": np.array([r[4] for r in rows], np.float64).reshape(-1, 3)}
+
+
+def _unpack_shapes(arrays: dict | None) -> dict[str, list[tuple]] | None:
+    """``_pack_shapes``' inverse (sources None), or None for a missing or ill-shaped entry."""
+    if arrays is None or set(arrays) != {"link", "type", "scale", "rot", "t"}:
+        return None
+    n = len(arrays["link"])
+    if n == 0 or arrays["type"].shape != (n,) or arrays["scale"].shape != (n, 3) or arrays["rot"].shape != (n, 3, 3) \
+            or arrays["t"].shape != (n, 3) or not (0 <= arrays["link"]).all() or not (arrays["link"] < len(LINK_NAMES)).all() \
+            or not (0 <= arrays["type"]).all() or not (arrays["type"] < len(PRIMITIVES)).all():
+        return None
+    shapes = {}
+    for i in range(n):
+        shapes.setdefault(LINK_NAMES[arrays["link"][i]], []).append(
+            (PRIMITIVES[arrays["type"][i]], arrays["scale"][i], arrays["rot"][i], arrays["t"][i], None))
+    return shapes
 
 
 def link_meshes(hand: HandModel) -> dict[str, trimesh.Trimesh]:
