@@ -6,9 +6,9 @@ without its Python bookkeeping); and those launches with the whole holder moved 
 that each of the kernel's holder distance queries costs its one whole-hand bounding-sphere test
 alone (no link or box is ever near). Only the calls are timed, not the explorer's choice of actions.
 
-Usage: python scripts/holder_step_cost.py [--poses P] [--steps N] [--repeats K] [--seed S]
-On the 13 development objects (``bench holder``'s), P poses each, the scripted expert's grasps
-(one attempt per pose); only the worlds whose holder holds act and count with the holder.
+Usage: python scripts/holder_step_cost.py [--poses P] [--steps N] [--repeats K] [--seed S] [--holder MODE]
+On the 13 development objects (``bench holder``'s), P poses each, the grasps of ``--holder`` (the
+scripted expert by default; one attempt per pose); only the worlds whose holder holds act and count with the holder.
 """
 
 import argparse
@@ -53,13 +53,15 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--holder", choices=("scripted", "naive", "policy"), default="scripted",
+                    help="who grasps (HolderConfig.mode): naive grasps are quick to set up")
     args = ap.parse_args()
     wp.config.log_level = wp.LOG_WARNING
     objects = _objects(None, _ycb_root(None))
     W = len(objects) * args.poses
     index = np.repeat(np.arange(len(objects)), args.poses)
     plain = TouchEnv(objects, W, seed=args.seed, device="cpu", object_index=index)
-    held = TouchEnv(objects, W, seed=args.seed, device="cpu", object_index=index, holder=HolderConfig(max_poses=1))
+    held = TouchEnv(objects, W, seed=args.seed, device="cpu", object_index=index, holder=HolderConfig(max_poses=1, mode=args.holder))
     plain.reset()
     held.reset()
     acting = int(held.model.holder_geometry.active.numpy().sum())

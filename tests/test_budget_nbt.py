@@ -9,7 +9,7 @@ from warp_touch import cli
 from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.evaluate import evaluate_run, summarise, touch_budgets
-from warp_touch.explore import explore, explore_budgets, hand_points, parse_budgets
+from warp_touch.explore import explore, explore_budgets, hand_points, holder_config, parse_budgets
 from warp_touch.explorers import LEFT, RIGHT, UP, DOWN, FORWARD, make_explorer
 from warp_touch.nbt import NextBestTouchExplorer, outcome_entropy
 from warp_touch.objects import load_object, make_primitive
@@ -44,8 +44,10 @@ def test_evaluate_scores_every_budget_as_a_run_cut_there(capsys):
     rows = out["trials"]
     assert [r["budget"] for r in rows] == budgets
     obj = load_object("box")
+    holder = holder_config(cli.HOLDER_DEFAULT)  # the command's default set-up: the shipped holder policy holds
+    assert rows[0]["holder_contacts"] > 0
     for row, budget in zip(rows, budgets):
-        alone = evaluate_run(explore(obj, "grid", budget, seed=3, progress=False), obj, seed=3)
+        alone = evaluate_run(explore(obj, "grid", budget, seed=3, progress=False, holder=holder), obj, seed=3)
         for key, value in alone.items():
             if key != "pose_s":  # wall time
                 assert row[key] == value, key

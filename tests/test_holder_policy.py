@@ -104,7 +104,7 @@ def test_policy_flags_are_checked(tmp_path, capsys, monkeypatch):
     policy = save_holder_policy(tmp_path / "p.pt", HolderPolicy())
     for argv, message in (
         (["--holder", "scripted", "--holder-policy", str(policy)], "--holder-policy needs --holder policy"),
-        (["--holder-policy", str(policy)], "--holder-policy needs --holder policy"),
+        (["--holder", "none", "--holder-policy", str(policy)], "--holder-policy needs --holder policy"),
     ):
         for command in (["explore", "--object", "box", "--steps", "5", "--out", str(out)],
                         ["evaluate", "--object", "box", "--trials", "1", "--steps", "5"]):

@@ -244,11 +244,15 @@ def test_a_run_without_a_contact_says_so(tmp_path, capsys, monkeypatch):
 
     real = explore_module.explore
 
-    def without_contacts(*args, **kwargs):  # a run that touched nothing (a huge object, a far start)
-        run = real(*args, **kwargs)
+    def cut(run):  # a run that touched nothing (a huge object, a far start)
         for key in ("points", "normals", "step", "finger", "region"):
             setattr(run, key, getattr(run, key)[:0])
+        if "on_holder" in run.holder:  # the holder's per-contact mark, one per contact
+            run.holder["on_holder"] = run.holder["on_holder"][:0]
         return run
+
+    def without_contacts(*args, **kwargs):
+        return cut(real(*args, **kwargs))
 
     monkeypatch.setattr(explore_module, "explore", without_contacts)
     out = tmp_path / "run.npz"
@@ -260,11 +264,7 @@ def test_a_run_without_a_contact_says_so(tmp_path, capsys, monkeypatch):
     real_budgets = explore_module.explore_budgets
 
     def budgets_without_contacts(*args, **kwargs):
-        runs = real_budgets(*args, **kwargs)
-        for run in runs:
-            for key in ("points", "normals", "step", "finger", "region"):
-                setattr(run, key, getattr(run, key)[:0])
-        return runs
+        return [cut(run) for run in real_budgets(*args, **kwargs)]
 
     monkeypatch.setattr("warp_touch.evaluate.explore_budgets", budgets_without_contacts)
     assert main(["evaluate", "--object", "box", "--trials", "1", "--steps", "2", "--json"]) == 0

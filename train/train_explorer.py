@@ -56,7 +56,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--alpha", type=float, default=RewardConfig.alpha, help="touch reward per touching finger")
     p.add_argument("--beta", type=float, default=RewardConfig.beta, help="weight of the curiosity bonus")
     p.add_argument("--gamma", type=float, default=RewardConfig.gamma, help="weight of the pose feedback")
-    add_holder_args(p)
+    add_holder_args(p, default="none")  # training around the holder costs 2.3 to 4.8x the time (docs/train.md)
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
     p.add_argument("--save-interval", type=int_at_least(1), default=50, metavar="N",

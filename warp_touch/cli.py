@@ -47,12 +47,17 @@ def _add_object_args(p: argparse.ArgumentParser, multiple: bool = False) -> None
     p.add_argument("--scale", type=float, default=1.0, help="multiply mesh coordinates by S (0.001 for millimetres)")
 
 
-def add_holder_args(p: argparse.ArgumentParser) -> None:
-    """``--holder MODE`` and ``--holder-policy CKPT`` (``warp_touch.explore.holder_config`` turns
-    them into a ``HolderConfig``)."""
-    p.add_argument("--holder", choices=["none", "scripted", "naive", "policy"], default="none",
-                   help="the holding hand: none (the holder's side is a plane), scripted (the scripted grasp expert), naive "
-                        "(close along the palm normal, no adjustment) or policy (the imitation-trained policy; docs/holder.md)")
+HOLDER_DEFAULT = "policy"
+"""The set-up of ``explore``, ``evaluate`` and ``demo``: the paper's bimanual one, the shipped holder policy holding."""
+
+
+def add_holder_args(p: argparse.ArgumentParser, default: str = HOLDER_DEFAULT) -> None:
+    """``--holder MODE`` (default ``default``) and ``--holder-policy CKPT``
+    (``warp_touch.explore.holder_config`` turns them into a ``HolderConfig``)."""
+    p.add_argument("--holder", choices=["none", "scripted", "naive", "policy"], default=default,
+                   help="the holding (left) hand: policy (the imitation-trained policy shipped with the package), scripted "
+                        "(the scripted grasp expert), naive (close along the palm normal, no adjustment) or none (no "
+                        "holder: the holder's side is a plane); default: %(default)s (docs/holder.md)")
     p.add_argument("--holder-policy", metavar="CKPT", default=None,
                    help="holder policy file for --holder policy (default: the one shipped with the package)")
 
@@ -68,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="explore a built-in object, estimate its pose, print metrics, write a picture")
     p.add_argument("--out", default="warp_touch_demo.png", help="picture to write (default: %(default)s)")
     p.add_argument("--seed", type=int_at_least(0), default=0)
+    add_holder_args(p)
     _add_device_arg(p)
     p.set_defaults(target="warp_touch.demo:run")
 

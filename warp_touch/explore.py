@@ -388,8 +388,8 @@ def plot_run(run_data: RunData, obj: ObjectMesh, path, hand: HandModel | None = 
     """Picture of a run, three views: the object at its pose, contacts coloured by step, the
     wrist path and the hand's links (``hand_links``) at the last step and, faded, at
     ``HAND_POSES_SHOWN - 1`` earlier steps (the palm only for run files without finger bends),
-    and the holding hand's links at its grasp (steel blue) where the run has a holder, its
-    contacts on the holder marked with crosses. ``hand``: the explorer's hand (None: ``hand_for_run``)."""
+    and the holding hand's links at its grasp (steel blue) where the run has a holder, the
+    explorer's contacts on the holder marked with crosses and the holder's own contacts with triangles. ``hand``: the explorer's hand (None: ``hand_for_run``)."""
     from warp_touch.hand_links import hand_for_run, link_meshes, link_poses, posed_link_vertices
     from warp_touch.metrics import sample_surface
     from warp_touch.plotting import VIEWS, figure_3d, mesh_3d, save_figure, scatter_3d, set_equal_3d
@@ -417,7 +417,11 @@ def plot_run(run_data: RunData, obj: ObjectMesh, path, hand: HandModel | None = 
         holder_poses = link_poses(holder_hand, run_data.holder["holder_wrist_pose"][None], run_data.holder["holder_finger_bends"][None])
         holder_links = {name: (v, holder_meshes[name].faces) for name, v in posed_link_vertices(holder_meshes, holder_poses, 0).items()}
     on_holder = run_data.holder.get("on_holder", np.zeros(len(run_data.points), np.int8)) > 0
+    holder_points = run_data.holder.get("holder_points", np.zeros((0, 3), np.float32))
     title = f"{obj.name}: {len(run_data.points)} contacts, {len(wrist) - 1} steps, hand at steps {', '.join(map(str, shown))}"
+    if holder_links:
+        title += (f"\nheld by the left hand (blue): {len(holder_points)} contacts of its own (triangles), "
+                  f"{int(on_holder.sum())} of the explorer's on it (crosses)")
     fig, axes = figure_3d(len(VIEWS), title=title)
     for ax, view in zip(axes, VIEWS):
         ax.computed_zorder = False  # drawn in order: the hand first, the object and the contacts over it
@@ -432,6 +436,8 @@ def plot_run(run_data: RunData, obj: ObjectMesh, path, hand: HandModel | None = 
         if len(run_data.points):
             ax.scatter(*run_data.points[~on_holder].T, c=run_data.step[~on_holder], cmap="viridis", s=6, depthshade=False)
             ax.scatter(*run_data.points[on_holder].T, color="tab:red", marker="x", s=12, depthshade=False)
+        if len(holder_points):
+            ax.scatter(*holder_points.T, color="navy", marker="^", s=18, depthshade=False)
         ax.plot(*wrist.T, color="tab:red", linewidth=1.0)
         set_equal_3d(ax, np.concatenate([surface, wrist, *posed[-1].values(), *(v for v, _ in holder_links.values())]), view)
     save_figure(fig, path)
