@@ -627,3 +627,24 @@ def test_explore_without_a_grasp_is_one_line_exit_2_and_writes_nothing(monkeypat
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no stable grasp of sphere" in err[0] and "Traceback" not in err[0]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_holder_closes_in_only_once_the_explorer_has_touched():
+    """The paper's order: the explorer's approach stops at its first contact, then the holder
+    closes in. An explorer whose approach cannot reach the object (an approach of 1 mm from a
+    start 5 cm clear of it) approaches again, and at a pose where it never touched the holder
+    never starts; with the usual approach every stable grasp has the explorer's support."""
+    objects = _objects()
+    short = TouchEnv(objects, WORLDS, TouchConfig(approach_distance=0.001), seed=11, device="cpu",
+                     holder=HolderConfig(mode="naive", max_poses=2))
+    short.reset()
+    report = short.holder_report
+    assert (short.state.contacts.count.numpy() == 0).all()
+    assert not report["stable"].any() and (report["rounds"] == 0).all() and (report["resets"] == 2).all()
+    short.close()
+    env = TouchEnv(objects * 4, 4 * WORLDS, TouchConfig(), seed=3, device="cpu", holder=HolderConfig(mode="naive", max_poses=1))
+    env.reset()
+    stable = env.holder_report["stable"]
+    assert stable.any()
+    assert (env.state.contacts.count.numpy()[stable] > 0).all()
+    env.close()

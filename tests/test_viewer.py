@@ -20,6 +20,7 @@ from rerun.chunk import RrdReader  # noqa: E402
 from warp_touch import metrics  # noqa: E402
 from warp_touch.cli import main  # noqa: E402
 from warp_touch.hand import HandModel  # noqa: E402
+from warp_touch.holder import holder_keep_mask  # noqa: E402
 from warp_touch.hand_links import LINK_NAMES, hand_for_run, link_meshes, link_poses, posed_link_vertices  # noqa: E402
 from warp_touch.io import RunData, read_run, write_run  # noqa: E402
 from warp_touch.objects import load_object  # noqa: E402
@@ -53,7 +54,7 @@ def rrd_verify(path) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def explored(tmp_path_factory):
-    """A short cylinder run written by ``explore --plot --rrd``."""
+    """A short cylinder run written by ``explore --plot --rrd`` (the default set-up: the holder holds)."""
     folder = tmp_path_factory.mktemp("view")
     run, png, rrd = folder / "run.npz", folder / "run.png", folder / "explore.rrd"
     assert main(["explore", "--object", "cylinder", "--explorer", "random", "--steps", str(STEPS), "--seed", "2",
@@ -105,7 +106,18 @@ def test_view_recording_reads_back(explored, capsys):
     for s, comp in poses.items():
         pose = transform_to_matrix(np.concatenate([comp["Transform3D:translation"][0], comp["Transform3D:quaternion"][0]]))
         assert add_s[s] == pytest.approx(metrics.add_s(pose, run.object_pose, model_points), abs=1e-5)
-        assert counts[s] == np.sum(run.step <= s)
+        # the cloud estimate-pose and evaluate use: the explorer's contacts less those on the holder, plus the holder's
+        keep = holder_keep_mask(run.points[run.step <= s], run.holder, run.meta)
+        assert counts[s] == keep.sum() + len(run.holder["holder_points"])
+    # the holding hand: its links at its recorded grasp, its own contacts
+    assert len(run.holder["holder_points"]) > 0
+    left = HandModel.build("left", device="cpu", thumb_rotator=run.meta["holder"]["thumb_rotator"])
+    held = link_poses(left, run.holder["holder_wrist_pose"][None], run.holder["holder_finger_bends"][None])
+    for name in LINK_NAMES:
+        (comp,) = [c for _, c in rows[f"/world/holder/{name}"] if "Transform3D:translation" in c]
+        np.testing.assert_allclose(comp["Transform3D:translation"][0], held[name][0, :3], atol=1e-6)
+    (comp,) = [c for _, c in rows["/world/holder/contacts"]]
+    np.testing.assert_allclose(comp["Points3D:positions"], run.holder["holder_points"], atol=1e-6)
     # the explore --rrd recording holds the same hand poses
     (explore_rows,) = read_recordings(folder / "explore.rrd").values()
     assert len([s for s, _ in explore_rows["/world/hand/index_L2"] if s is not None]) == STEPS + 1

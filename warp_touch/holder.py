@@ -57,6 +57,9 @@ NUM_HOLDER_ACTIONS = int(touch_kernels.NUM_ACTIONS)
 SLOTS = 1 + NUM_HOLDER_ACTIONS
 """Holder worlds per env world: the holder itself, then the expert's lookahead of each action."""
 MODES = ("scripted", "naive", "policy")
+EXPLORER_APPROACHES = 3
+"""Approaches of the explorer per object pose until it touches; a pose at which none touched
+fails without a holder start."""
 
 
 @dataclass
@@ -155,7 +158,8 @@ class Holder:
             big = int(np.argmax(radius))
             name = m.objects[int(m.object_index.numpy()[big])].name
             raise InputError(f"object {name} (radius {radius[big]:.3f} m) is too large for the two hands: "
-                             f"the holder grasps objects up to {config.max_object_radius} m radius (HolderConfig.max_object_radius)")
+                             f"the holder grasps objects up to {config.max_object_radius} m radius (HolderConfig.max_object_radius); "
+                             "--holder none explores it without the holder")
         self.policy = None
         if config.mode == "policy":
             from warp_touch.holder_policy import HolderPolicy, load_holder_policy
@@ -380,7 +384,9 @@ class Holder:
         """The holding adjustment of ``worlds`` (indices) whose explorers have just reset (approached
         and touched): per start, the holder's approach and up to ``adjust_steps`` chosen actions
         until its grasp is stable; ``rounds`` starts per object pose, then a reset with a new
-        object pose, up to ``max_poses`` poses. Writes the stable grasps into the env's holder
+        object pose, up to ``max_poses`` poses. An explorer whose approach made no contact
+        approaches again first (up to ``EXPLORER_APPROACHES`` approaches per pose, not counted as
+        poses); a pose at which it never touched runs no holder start. Writes the stable grasps into the env's holder
         state and returns per world of ``worlds``: "stable" bool, "epsilon" float, "resets" int
         (object poses given up on), "rounds" int (starts run), "steps" int (holder actions taken,
         all starts and poses, until the stable grasp; all of them where none held)."""
@@ -398,8 +404,21 @@ class Holder:
                 mask[worlds[pending]] = True
                 out["resets"][pending] += 1
                 env._reset_explorer(mask)
+            # the holder closes in once the explorer has touched (its approach stops at its first
+            # contact): an explorer whose approach missed the object approaches again, from a new
+            # start (and a new object pose unless it is fixed), up to EXPLORER_APPROACHES times
+            for _again in range(EXPLORER_APPROACHES - 1):
+                missed = pending & (env.state.contacts.count.numpy()[worlds] == 0)
+                if not missed.any():
+                    break
+                mask = np.zeros(env.num_worlds, bool)
+                mask[worlds[missed]] = True
+                env._reset_explorer(mask)
+            touched = pending & (env.state.contacts.count.numpy()[worlds] > 0)
             for _round in range(hc.rounds):
-                pos = np.flatnonzero(pending)  # positions in worlds
+                pos = np.flatnonzero(pending & touched)  # positions in worlds
+                if not len(pos):
+                    break
                 self._launch(worlds[pos] * SLOTS)
                 out["rounds"][pos] += 1
                 for step in range(hc.adjust_steps + 1):

@@ -12,6 +12,8 @@ the steps), and these entities, world frame, metres:
 - ``world/contacts/<region>`` (tip, bottom, left, right, none): each contact logged at its
   step, coloured by finger (``FINGER_COLORS``); the recording's view shows all contacts up to
   the time cursor;
+- ``world/holder/<link>`` and ``world/holder/contacts``: where the run has a holding hand, its
+  11 links at its grasp (static, steel blue) and its own contacts (static, navy);
 - ``world/free_space``: the points the hand swept (static); ``world/wrist_path`` (static);
 - ``estimate/score``, ``estimate/add_s_m`` (with the true pose), ``estimate/contacts``:
   scalars at each step an estimate was made.
@@ -130,23 +132,29 @@ def estimates_over_time(run: RunData, obj: ObjectMesh, every: int, hand: HandMod
                         device=None) -> list[dict]:
     """Re-estimate the pose at steps every, 2 every, ... and the last step (``every`` 0: the last
     step only), each from the contacts recorded up to it, skipping steps with fewer than the
-    estimator's minimum. The free space: at the last step the run's own (as ``estimate-pose``
-    and ``evaluate`` use it); before, the free space known then (``free_space_until``) when the
-    run has ``finger_bends`` and ``hand`` is given, else none.
+    estimator's minimum. With a holding hand the cloud is the one ``estimate-pose`` and
+    ``evaluate`` use (``holder.estimation_cloud``: the explorer's contacts on the holder dropped
+    from its recorded pose, the holder's own contacts added). The free space: at the last step
+    the run's own (as ``estimate-pose`` and ``evaluate`` use it); before, the free space known
+    then (``free_space_until``) when the run has ``finger_bends`` and ``hand`` is given, else none.
 
     Returns rows {"step", "contacts", "pose" (4, 4), "score", "add_s_m" (None without the
     true pose)}.
     """
+    from warp_touch.holder import estimation_cloud
     from warp_touch.metrics import add_s, sample_model_points
     from warp_touch.pose.estimator import MIN_POINTS, estimate
 
+    holder_hand = _holder_hand(run, device)
     last = len(run.wrist_poses) - 1
     steps = sorted(set(range(every, last + 1, every)) | {last}) if every > 0 else [last]
     model_points = sample_model_points(obj.vertices, obj.faces) if run.object_pose is not None else None
     rows = []
     for t in steps:
         sel = run.step <= t
-        if sel.sum() < MIN_POINTS:
+        points, normals, _keep, _added = estimation_cloud(run.points[sel], run.normals[sel], run.holder, run.meta,
+                                                          device=device, hand=holder_hand)
+        if len(points) < MIN_POINTS:
             continue
         if t == last:
             free = run.free_space
@@ -154,11 +162,22 @@ def estimates_over_time(run: RunData, obj: ObjectMesh, every: int, hand: HandMod
             free = free_space_until(run, hand, t)
         else:
             free = None
-        est = estimate(run.points[sel], run.normals[sel], obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
+        est = estimate(points, normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
                        free_space=free, seed=seed, device=device, contact_offset=run.contact_offset)
-        rows.append({"step": t, "contacts": int(sel.sum()), "pose": est.pose, "score": float(est.score),
+        rows.append({"step": t, "contacts": len(points), "pose": est.pose, "score": float(est.score),
                      "add_s_m": None if model_points is None else add_s(est.pose, run.object_pose, model_points)})
     return rows
+
+
+def _holder_hand(run: RunData, device=None) -> HandModel | None:
+    """The run's holding (left) hand with the thumb rotator its ``meta["holder"]`` records, or
+    None for a run without one."""
+    if "holder_wrist_pose" not in run.holder:
+        return None
+    from warp_touch.holder import HolderConfig
+
+    rotator = run.meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
+    return HandModel.build("left", device=device, thumb_rotator=rotator)
 
 
 def _pose_columns(rr, poses: np.ndarray):
@@ -198,6 +217,16 @@ def _log_recording(rec, rr, run: RunData, obj, hand, links_mesh, estimate_pose, 
     for name, pose in poses.items():
         _log_mesh(rec, rr, f"world/hand/{name}", links_mesh[name].vertices, links_mesh[name].faces, [222, 184, 135, 255])
         rr.send_columns(f"world/hand/{name}", indexes=per_step, columns=_pose_columns(rr, pose), recording=rec)
+    holder_hand = _holder_hand(run, hand.device)
+    if holder_hand is not None:
+        meshes = link_meshes(holder_hand)
+        held = link_poses(holder_hand, run.holder["holder_wrist_pose"][None], run.holder["holder_finger_bends"][None])
+        for name, pose in held.items():
+            _log_mesh(rec, rr, f"world/holder/{name}", meshes[name].vertices, meshes[name].faces, [70, 130, 180, 255])
+            rec.log(f"world/holder/{name}", rr.Transform3D(translation=pose[0, :3], quaternion=pose[0, 3:]), static=True)
+        if len(run.holder.get("holder_points", ())):
+            rec.log("world/holder/contacts", rr.Points3D(run.holder["holder_points"], colors=[0, 0, 128], radii=CONTACT_RADIUS),
+                    static=True)
     finger_color = np.concatenate([FINGER_COLORS, UNKNOWN_COLOR[None]])  # finger -1 (unknown) takes the last row
     regions = {k: name for k, name in enumerate(REGION_NAMES)}
     for region in np.unique(run.region):
