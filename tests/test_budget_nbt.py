@@ -100,10 +100,11 @@ def test_bad_budget_lists_are_refused(text, message):
     (["--steps", ""], "--steps '': give one or more"),
     (["--explorer", "grid,nope"], "unknown explorer 'nope'"),
     (["--explorer", "grid,grid"], "names an explorer twice"),
-    (["--explorer", "policy"], "--explorer policy needs --policy"),
+    (["--explorer", "policy"], "no explorer policy is shipped"),  # with none installed (below)
     (["--plot", "x.nopicture"], "is not a picture format"),
 ])
-def test_evaluate_bad_input_is_one_line_exit_2(capsys, args, message):
+def test_evaluate_bad_input_is_one_line_exit_2(capsys, monkeypatch, tmp_path, args, message):
+    monkeypatch.setattr("warp_touch.explorers.SHIPPED_POLICY", tmp_path / "not_shipped.pt")
     assert cli.main(["evaluate", "--object", "box", *args]) == 2
     captured = capsys.readouterr()
     lines = captured.err.strip().splitlines()

@@ -30,7 +30,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _train_module():
-    spec = importlib.util.spec_from_file_location("train_explorer", ROOT / "train" / "train_explorer.py")
+    return _module("train_explorer", ROOT / "train" / "train_explorer.py")
+
+
+def _module(name, path):
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -271,6 +275,14 @@ def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
         runs.append(read_run(run))
     np.testing.assert_array_equal(runs[0].wrist_poses, runs[1].wrist_poses)
     np.testing.assert_array_equal(runs[0].points, runs[1].points)
+    # its actor alone, written as a shipped policy would be, explores the same run
+    ship = _module("ship_explorer_policy", ROOT / "scripts" / "ship_explorer_policy.py")
+    slim = tmp_path / "slim.pt"
+    assert ship.main([str(ckpt), "--out", str(slim), "--note", "test"]) == 0
+    assert slim.stat().st_size < ckpt.stat().st_size
+    assert main(["explore", "--object", "box", "--explorer", "policy", "--policy", str(slim), "--steps", "10",
+                 "--out", str(tmp_path / "slim.npz")]) == 0
+    np.testing.assert_array_equal(read_run(tmp_path / "slim.npz").wrist_poses, runs[0].wrist_poses)
     # its actions: the actor's argmax (greedy) or seeded samples of its distribution
     env = TouchEnv([load_object("box")], 3, seed=0)
     env.reset()
@@ -298,10 +310,11 @@ def test_ppo_trains_and_the_policy_explores(tmp_path, capsys):
     env.close()
 
 
-@pytest.mark.parametrize("policy, fragment", [(None, "needs --policy"), ("missing.pt", "does not exist"),
+@pytest.mark.parametrize("policy, fragment", [(None, "no explorer policy is shipped"), ("missing.pt", "does not exist"),
                                               ("garbage.pt", "not a readable torch checkpoint"),
                                               ("plain.pt", "not an explorer checkpoint"), (".", "is a folder")])
-def test_policy_explorer_bad_checkpoints_exit_2(tmp_path, capsys, policy, fragment):
+def test_policy_explorer_bad_checkpoints_exit_2(tmp_path, capsys, monkeypatch, policy, fragment):
+    monkeypatch.setattr("warp_touch.explorers.SHIPPED_POLICY", tmp_path / "not_shipped.pt")  # None: none installed
     (tmp_path / "garbage.pt").write_text("not a checkpoint")
     torch.save({"actor_state_dict": {}}, tmp_path / "plain.pt")
     out = tmp_path / "run.npz"
@@ -312,6 +325,17 @@ def test_policy_explorer_bad_checkpoints_exit_2(tmp_path, capsys, policy, fragme
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and fragment in err[0], err
     assert not out.exists()
+
+
+def test_the_shipped_explorer_policy_is_installed_small_and_explores(tmp_path):
+    from warp_touch.explorers import SHIPPED_POLICY
+
+    assert SHIPPED_POLICY.is_file() and SHIPPED_POLICY.stat().st_size < 2_000_000
+    out = tmp_path / "run.npz"
+    assert main(["explore", "--object", "box", "--explorer", "policy", "--steps", "10", "--out", str(out)]) == 0
+    run = read_run(out)
+    assert run.meta["policy"] == str(SHIPPED_POLICY) and run.meta["explorer"] == "policy" and len(run.points) > 0
+    assert len(run.wrist_poses) == 11 and np.abs(np.diff(run.wrist_poses[:, :3], axis=0)).max() > 0  # it moved
 
 
 def test_training_objects_add_seeded_random_primitives():

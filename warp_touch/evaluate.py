@@ -14,7 +14,7 @@ import numpy as np
 from warp_touch import metrics
 from warp_touch.errors import InputError, NoGraspError
 from warp_touch.explore import explore_budgets, holder_config, parse_budgets
-from warp_touch.explorers import EXPLORERS
+from warp_touch.explorers import EXPLORERS, explorer_policy
 from warp_touch.io import RunData, check_outputs
 from warp_touch.objects import ObjectMesh, objects_from_args
 from warp_touch.pose import estimate
@@ -107,10 +107,10 @@ def parse_names(text: str, option: str, choices, noun: str, one: str) -> list[st
 
 def parse_explorers(text: str, policy=None) -> list[str]:
     """Explorer names from a comma-separated list ("grid,nbt"); InputError for an unknown name,
-    a repeated one, or "policy" without a checkpoint."""
+    a repeated one, or "policy" with no checkpoint given and none shipped (``explorer_policy``)."""
     names = parse_names(text, "--explorer", EXPLORER_NAMES, "explorer", "an explorer")
-    if "policy" in names and policy is None:
-        raise InputError("--explorer policy needs --policy CKPT (a checkpoint of train/train_explorer.py)")
+    if "policy" in names:
+        explorer_policy(policy)
     return names
 
 

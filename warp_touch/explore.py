@@ -14,7 +14,7 @@ from tqdm import tqdm
 from warp_touch import __version__
 from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError, NoGraspError
-from warp_touch.explorers import make_explorer
+from warp_touch.explorers import explorer_policy, make_explorer
 from warp_touch.hand import HandModel
 from warp_touch.io import RunData, atomic_write_all, check_outputs, ply_writer, run_writer
 from warp_touch.objects import ObjectMesh, objects_from_args
@@ -157,7 +157,8 @@ def explore(
     and warned about on stderr. The run's ``free_space``
     holds where the hand's surface was after each move, open and with the fingers stopped
     (``free_space_points``): the hand's own kinematics, no knowledge of the object.
-    ``policy``: the checkpoint of ``explorer="policy"`` (``train/train_explorer.py``).
+    ``policy``: the checkpoint of ``explorer="policy"`` (``train/train_explorer.py``; None: the
+    shipped one, ``explorers.SHIPPED_POLICY``).
     ``on_step``: called with the step number after each step (progress, ``scripts/soak_explore.py``).
     ``holder``: a ``warp_touch.holder.HolderConfig`` to explore around the holding hand's scripted
     grasp (``docs/holder.md``; its pose, bends, contacts and the per-contact on-holder mark go into
@@ -229,7 +230,7 @@ def explore_budgets(
                 "version": __version__,
                 "seed": seed,
                 "explorer": explorer,
-                "policy": None if policy is None else str(policy),
+                "policy": str(explorer_policy(policy)) if explorer == "policy" else None,
                 "object": obj.name,
                 "steps": step,
                 "terminations": list(terminations),

@@ -23,8 +23,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from warp_touch.assets import ASSET_DIR
 from warp_touch.env import NUM_ACTIONS, NUM_FINGERS, NUM_REGIONS, TouchEnv
 from warp_touch.errors import InputError
+
+SHIPPED_POLICY = ASSET_DIR / "explorer_policy.pt"
+"""The explorer policy installed with the package (``--explorer policy`` without ``--policy``;
+``docs/train.md``, "The shipped explorer policy")."""
 
 RIGHT, LEFT, UP, DOWN, FORWARD, BACK = 0, 1, 2, 3, 4, 5
 ROT_UP_POS, ROT_UP_NEG = 8, 9
@@ -132,20 +137,29 @@ class GridExplorer:
 EXPLORERS = {"grid": GridExplorer, "random": RandomExplorer}
 
 
+def explorer_policy(policy=None):
+    """The checkpoint ``--explorer policy`` runs: ``policy``, or None for the shipped one
+    (``SHIPPED_POLICY``; InputError, one line, where none is installed)."""
+    if policy is not None:
+        return policy
+    if not SHIPPED_POLICY.is_file():
+        raise InputError(f"no explorer policy is shipped ({SHIPPED_POLICY} is missing): pass --policy CKPT "
+                         "(a checkpoint of train/train_explorer.py) or reinstall the package")
+    return SHIPPED_POLICY
+
+
 def make_explorer(name: str, env: TouchEnv, seed: int = 0, policy=None):
     """An explorer by name: "grid", "random", "nbt" (next-best-touch, ``warp_touch.nbt``), or
-    "policy" (a checkpoint ``policy`` of ``train/train_explorer.py``, run by
-    ``warp_touch.rl.PolicyExplorer``)."""
+    "policy" (a checkpoint ``policy`` of ``train/train_explorer.py``, None for the shipped one,
+    run by ``warp_touch.rl.PolicyExplorer``)."""
     if name == "nbt":
         from warp_touch.nbt import NextBestTouchExplorer  # the estimator loads only for next-best-touch
 
         return NextBestTouchExplorer(env, seed=seed)
     if name == "policy":
-        if policy is None:
-            raise InputError("--explorer policy needs --policy CKPT (a checkpoint of train/train_explorer.py)")
         from warp_touch.rl import PolicyExplorer  # rsl-rl and torch models load only for a policy
 
-        return PolicyExplorer(env, policy, seed=seed)
+        return PolicyExplorer(env, explorer_policy(policy), seed=seed)
     if name == "grid":
         return GridExplorer(env)  # deterministic, nothing to seed
     return EXPLORERS[name](env, seed=seed)
