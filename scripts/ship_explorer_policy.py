@@ -5,8 +5,8 @@ Usage: python scripts/ship_explorer_policy.py CKPT [--out PATH] [--note TEXT]
 
 Only what ``rl.load_policy`` reads is kept: the actor's weights (and its observation
 normaliser) and the checkpoint's ``warp_touch`` settings (state terms, actor layout, training
-settings); the critic, the optimiser and the training's env state are left out, so the file
-cannot be resumed from. ``--note`` is stored with the settings (``"shipped"``), e.g. the
+settings); the critic, the optimiser and the training's env state (``resume``) are left out, so
+the file cannot be resumed from. ``--note`` is stored with the settings (``"shipped"``), e.g. the
 evaluation it was chosen by. Written atomically.
 """
 
@@ -33,7 +33,8 @@ def main(argv=None) -> int:
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    info = {**saved["infos"]["warp_touch"], "shipped": {"from": str(args.checkpoint), "note": args.note}}
+    info = {key: value for key, value in saved["infos"]["warp_touch"].items() if key != "resume"}  # the env's state
+    info["shipped"] = {"from": str(args.checkpoint), "note": args.note}
     slim = {"actor_state_dict": saved["actor_state_dict"], "infos": {"warp_touch": info}}
     path = atomic_write(args.out, lambda tmp: torch.save(slim, tmp))
     print(f"explorer policy -> {path} ({path.stat().st_size / 1e3:.0f} kB)")
