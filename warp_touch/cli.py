@@ -84,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_object_args(p)
     p.add_argument("--object-pose", default="random", help='"random" or "x y z qx qy qz qw" (object-to-world)')
     p.add_argument("--explorer", choices=["grid", "random", "nbt", "policy"], default="grid")
-    p.add_argument("--policy", metavar="CKPT", help="policy checkpoint for --explorer policy")
+    p.add_argument("--policy", metavar="CKPT",
+                   help="checkpoint of train/train_explorer.py for --explorer policy (default: the one shipped with the package)")
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--hand-urdf", metavar="PATH", help="load an Ability Hand URDF instead of the built-in description")
@@ -129,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_object_args(p, multiple=True)
     p.add_argument("--explorer", default="grid", metavar="NAMES",
                    help="comma-separated explorers from grid, random, nbt, policy (default: %(default)s)")
-    p.add_argument("--policy", metavar="CKPT")
+    p.add_argument("--policy", metavar="CKPT",
+                   help="checkpoint of train/train_explorer.py for the policy explorer (default: the one shipped with the package)")
     p.add_argument("--trials", type=int_at_least(1), default=4)
     p.add_argument("--steps", default="100", metavar="BUDGETS",
                    help="comma-separated, increasing touch budgets: one run to the largest, scored at each (default: %(default)s)")
