@@ -3,6 +3,7 @@ bad policy files and flags are one-line errors with exit code 2, seeded runs are
 the training script writes its checkpoints, curve and demonstrations."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +16,7 @@ from warp_touch import holder_policy
 from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.holder import HolderConfig
-from warp_touch.holder_policy import OBS_SIZE, HolderPolicy, load_holder_policy, save_holder_policy
+from warp_touch.holder_policy import OBS_SIZE, HolderPolicy, load_holder_policy, save_holder_policy, soft_targets
 from warp_touch.objects import random_primitive
 
 REPO = Path(__file__).resolve().parents[1]
@@ -128,21 +129,87 @@ def test_explore_with_the_policy_holder_records_it(tmp_path):
     assert meta["mode"] == "policy" and meta["epsilon"] > 0 and meta["steps"] >= 0
 
 
-def test_training_writes_both_policies_the_curve_and_the_demonstrations(tmp_path):
-    """A tiny training (two objects, one demonstration collection, one DAgger round): both
-    checkpoints load as holder policies, the demonstrations are (state, expert action) pairs and
-    the curve has a loss per epoch and an entry per collection."""
+def _soft_reference(scores, temperature):
+    """The soft target by hand, state by state: softmax of the finite scores at temperature x
+    (largest - smallest finite score, 1 where they are equal), 0 elsewhere."""
+    out = np.zeros((len(scores), 12))
+    for i, row in enumerate(scores):
+        valid = [a for a in range(12) if np.isfinite(row[a])]
+        spread = max(row[a] for a in valid) - min(row[a] for a in valid)
+        scale = temperature * (spread if spread > 0 else 1.0)
+        weights = {a: math.exp((row[a] - max(row[v] for v in valid)) / scale) for a in valid}
+        for a in valid:
+            out[i, a] = weights[a] / sum(weights.values())
+    return out
+
+
+def test_soft_targets_are_a_softmax_of_the_valid_scores_over_their_spread():
+    """A hand-made outcome table: a state with excluded actions, one whose scores are all equal
+    (uniform over all 12), one with a single valid action (one-hot on it), one on another scale
+    (the same target as the first: the spread sets the temperature's scale), one of the
+    expert's gap tier; each against the by-hand softmax, and the limits of small and large
+    temperatures (the argmax one-hot, uniform over the valid actions)."""
+    inf = np.inf
+    first = [0.002, -0.001, -inf, 0.0015, -0.01, -inf, 0.0, 0.001, -0.004, 0.002, -inf, -0.0005]
+    table = np.array([
+        first,
+        [0.003] * 12,
+        [-inf] * 5 + [-0.2] + [-inf] * 6,
+        [v * 1000 for v in first],
+        [0.01, 0.02, 0.015, 0.005, 0.0, 0.012, 0.018, 0.02 - 1e-4, 0.001, -inf, 0.007, 0.003],
+    ], dtype=np.float32)
+    for temperature in (0.05, 0.1, 0.5):
+        target = soft_targets(table, temperature)
+        assert target.shape == (5, 12) and target.dtype == np.float32
+        np.testing.assert_allclose(target, _soft_reference(table.astype(np.float64), temperature), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(target.sum(axis=1), 1.0, rtol=1e-6)
+        assert (target[~np.isfinite(table)] == 0).all()
+        np.testing.assert_allclose(target[3], target[0], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(soft_targets(table, 1.0)[1], np.full(12, 1 / 12), rtol=1e-6)
+    np.testing.assert_array_equal(soft_targets(table, 1.0)[2], np.eye(12)[5])
+    sharp = soft_targets(table[[0, 2, 3]], 1e-4)
+    np.testing.assert_allclose(sharp, np.eye(12)[[0, 5, 0]] * 0.5 + np.eye(12)[[9, 5, 9]] * 0.5, atol=1e-6)  # a tie at the top
+    flat = soft_targets(table[[0]], 1e6)[0]
+    np.testing.assert_allclose(flat, np.isfinite(table[0]) / np.isfinite(table[0]).sum(), rtol=1e-4)
+
+
+@pytest.mark.parametrize("target", ["argmax", "soft"])
+def test_training_writes_both_policies_the_curve_and_the_demonstrations(tmp_path, target):
+    """A tiny training (two objects, one demonstration collection, one DAgger round) with either
+    target: both checkpoints load as holder policies and record it, the demonstrations are
+    (state, expert action, expert scores) with the action the largest score and the undo of
+    the last action excluded (-inf), and the curve has a loss per epoch and an entry per
+    collection."""
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, str(REPO / "train" / "train_holder.py"), "--out", str(out), "--primitives", "1",
                            "--shapes", "1", "--demo-collections", "1", "--dagger-rounds", "1", "--epochs", "2",
-                           "--adjust-steps", "3", "--rounds", "1"], capture_output=True, text=True, timeout=900)
+                           "--adjust-steps", "3", "--rounds", "1", "--target", target], capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
     for name in ("holder_bc.pt", "holder_dagger.pt"):
         load_holder_policy(out / name)
+        assert torch.load(out / name, weights_only=True)["warp_touch_holder"]["target"] == target
     data = np.load(out / "demonstrations.npz")
-    assert data["observations"].shape[1] == OBS_SIZE and len(data["observations"]) == len(data["actions"]) > 0
-    assert ((0 <= data["actions"]) & (data["actions"] < 12)).all()
+    obs, act, scores = data["observations"], data["actions"], data["scores"]
+    assert obs.shape[1] == OBS_SIZE and len(obs) == len(act) == len(scores) > 0 and scores.shape[1] == 12
+    assert ((0 <= act) & (act < 12)).all()
+    np.testing.assert_array_equal(scores[np.arange(len(act)), act], scores.max(axis=1))  # the expert's is the best
+    assert np.isfinite(scores[np.arange(len(act)), act]).all()
+    last = np.argmax(obs[:, 32:], axis=1)
+    acted = obs[:, 32:].sum(axis=1) > 0
+    assert acted.any() and np.isneginf(scores[np.flatnonzero(acted), last[acted] ^ 1]).all()
     curve = json.loads((out / "curve.json").read_text())
     assert len(curve["loss"]) == 4 and [c["name"] for c in curve["collections"]] == ["demonstrations", "dagger 1"]
     assert (out / "curve.png").stat().st_size > 0
     assert not list(out.glob(".*.tmp*"))  # no temporary file left behind
+
+
+@pytest.mark.parametrize("argv, message", [(["--target", "best"], "invalid choice: 'best'"),
+                                           (["--temperature", "0"], "--temperature 0.0 is not a positive number"),
+                                           (["--temperature", "nan"], "--temperature nan is not a positive number")])
+def test_bad_training_targets_exit_2_with_one_line(tmp_path, argv, message):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(REPO / "train" / "train_holder.py"), "--out", str(out)] + argv,
+                          capture_output=True, text=True, timeout=300)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1 and message in err[0], proc.stderr
+    assert not out.exists()

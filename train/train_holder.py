@@ -8,12 +8,17 @@ The objects are random primitives and generated shapes (``warp_touch.objects.ran
 object w. Every collection is one holding adjustment of every world (a new random object pose
 each, one pose per attempt): with the expert acting for the demonstrations, then in DAgger round k
 with the policy acting and the expert's action taken instead with probability 0.5^k; the expert
-labels every state in which an action is chosen. The policy (``warp_touch.holder_policy``, 44 ->
-12 logits) is fitted by cross-entropy on all the labelled states so far after each collection.
+labels every state in which an action is chosen, with its action and its score of all 12
+actions (``Holder.expert_outcomes``). The policy (``warp_touch.holder_policy``, 44 -> 12 logits) is
+fitted by cross-entropy on all the labelled states so far after each collection, against the
+expert's action (``--target argmax``) or against a distribution over the actions from its
+scores (``--target soft``, ``holder_policy.soft_targets``: a softmax of the valid actions' scores
+at ``--temperature`` times the state's spread of scores, the actions the expert excludes 0).
 
 Writes (atomically) ``OUT/holder_bc.pt`` (behaviour cloning only), ``OUT/holder_dagger.pt`` (after
 the last DAgger round; the policy ``--holder policy --holder-policy`` runs), ``OUT/demonstrations.npz``
-(all labelled states), ``OUT/curve.json`` (loss per epoch, and per collection its stable-grasp
+(all labelled states: "observations" (n, 44) float32, "actions" (n,) the expert's, "scores"
+(n, 12) float32 its scores of the 12 actions, -inf where it excludes one), ``OUT/curve.json`` (loss per epoch, and per collection its stable-grasp
 rate, steps and wall time) and ``OUT/curve.png``.
 """
 
@@ -30,7 +35,9 @@ import torch
 
 from warp_touch.cli import OneLineParser, int_at_least
 from warp_touch.errors import InputError
-from warp_touch.holder_policy import OBS_SIZE
+from warp_touch.holder_policy import NUM_ACTIONS, OBS_SIZE, SOFT_TEMPERATURE, soft_targets
+
+TARGETS = ("argmax", "soft")
 from warp_touch.io import atomic_write, atomic_write_text
 
 
@@ -46,6 +53,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--hidden", default="64,64", help="hidden layer widths")
     p.add_argument("--adjust-steps", type=int_at_least(1), default=12, help="holder actions per start (HolderConfig.adjust_steps)")
     p.add_argument("--rounds", type=int_at_least(1), default=3, help="starts per object pose (HolderConfig.rounds)")
+    p.add_argument("--target", choices=TARGETS, default="argmax",
+                   help="fit the expert's action (argmax) or a distribution from its scores of all actions (soft)")
+    p.add_argument("--temperature", type=float, default=SOFT_TEMPERATURE,
+                   help="--target soft: the softmax temperature as a fraction of each state's spread of scores")
     p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--device", default=None, help='Warp device, e.g. "cpu" or "cuda:0"')
     return p.parse_args(argv)
@@ -60,28 +71,32 @@ def training_objects(primitives: int, shapes: int, seed: int) -> list:
     return [random_primitive(rng) for _ in range(primitives)] + [random_shape(rng) for _ in range(shapes)]
 
 
-def collect(env, share: float) -> tuple[np.ndarray, np.ndarray, dict]:
+def collect(env, share: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """One holding adjustment of every world of ``env`` (a holder in mode "policy") with the
     expert's action taken with probability ``share``; returns the labelled states (observations
-    (n, OBS_SIZE), the expert's actions (n,)) and the adjustment's outcome."""
+    (n, OBS_SIZE), the expert's actions (n,), its scores (n, NUM_ACTIONS) float32) and the
+    adjustment's outcome."""
     h = env.holder
     h.record, h.expert_share = [], share
     env.reset()
     record, h.record, h.expert_share = h.record, None, 0.0
-    obs = np.concatenate([o for o, _ in record]) if record else np.zeros((0, OBS_SIZE), np.float32)
-    act = np.concatenate([a for _, a in record]) if record else np.zeros(0, np.int64)
+    obs = np.concatenate([o for o, _, _ in record]) if record else np.zeros((0, OBS_SIZE), np.float32)
+    act = np.concatenate([a for _, a, _ in record]) if record else np.zeros(0, np.int64)
+    score = np.concatenate([c for _, _, c in record]).astype(np.float32) if record else np.zeros((0, NUM_ACTIONS), np.float32)
     r = env.holder_report
     stable = r["stable"]
-    return obs, act, {"stable": float(stable.mean()), "steps": float(r["steps"][stable].mean()) if stable.any() else None,
+    return obs, act, score, {"stable": float(stable.mean()), "steps": float(r["steps"][stable].mean()) if stable.any() else None,
                       "epsilon": float(r["epsilon"][stable].mean()) if stable.any() else None}
 
 
-def fit(policy, obs: np.ndarray, act: np.ndarray, epochs: int, generator: torch.Generator, lr: float = 1e-3,
+def fit(policy, obs: np.ndarray, target: np.ndarray, epochs: int, generator: torch.Generator, lr: float = 1e-3,
         batch_size: int = 256) -> list[float]:
-    """Cross-entropy fit of ``policy``'s logits to the expert's ``act`` on ``obs`` (Adam, batches of
-    about ``batch_size``); the input normalisation is reset to these observations. Returns the
-    mean loss of each epoch."""
-    x, y = torch.as_tensor(obs), torch.as_tensor(act, dtype=torch.int64)
+    """Cross-entropy fit of ``policy``'s logits on ``obs`` to ``target``: the expert's actions (n,)
+    int, or a distribution over the actions per state (n, NUM_ACTIONS) (``soft_targets``) (Adam,
+    batches of about ``batch_size``); the input normalisation is reset to these observations.
+    Returns the mean loss of each epoch."""
+    x = torch.as_tensor(obs)
+    y = torch.as_tensor(target, dtype=torch.int64 if np.ndim(target) == 1 else torch.float32)
     policy.set_normalisation(x)
     optimizer = torch.optim.Adam(policy.net.parameters(), lr=lr)
     policy.train()
@@ -126,6 +141,9 @@ def main(argv=None) -> int:
     except ValueError:
         print(f"error: --hidden {args.hidden!r} is not a comma-separated list of positive widths, e.g. 64,64", file=sys.stderr)
         return 2
+    if not np.isfinite(args.temperature) or args.temperature <= 0:
+        print(f"error: --temperature {args.temperature} is not a positive number, e.g. {SOFT_TEMPERATURE}", file=sys.stderr)
+        return 2
     try:
         return _train(args, hidden)
     except InputError as e:
@@ -152,16 +170,19 @@ def _train(args, hidden) -> int:
     config = HolderConfig(mode="policy", policy=policy, adjust_steps=args.adjust_steps, rounds=args.rounds, max_poses=1)
     env = TouchEnv(objects, len(objects), TouchConfig(), seed=args.seed, device=args.device, holder=config)
     info = {"seed": args.seed, "objects": {"primitives": args.primitives, "shapes": args.shapes},
-            "adjust_steps": args.adjust_steps, "rounds": args.rounds}
+            "adjust_steps": args.adjust_steps, "rounds": args.rounds, "target": args.target}
+    if args.target == "soft":
+        info["temperature"] = args.temperature
     curve = {"loss": [], "collections": []}
-    data_obs, data_act = [], []
+    data_obs, data_act, data_score = [], [], []
     t0 = time.perf_counter()
     schedule = [("demonstrations", 1.0)] * args.demo_collections + [(f"dagger {k}", 0.5 ** k) for k in range(1, args.dagger_rounds + 1)]
     for i, (name, share) in enumerate(schedule):
         t = time.perf_counter()
-        obs, act, outcome = collect(env, share)
+        obs, act, score, outcome = collect(env, share)
         data_obs.append(obs)
         data_act.append(act)
+        data_score.append(score)
         n = sum(len(a) for a in data_act)
         print(f"[{time.perf_counter() - t0:7.0f} s] {name}: expert share {share:.3f}, stable {outcome['stable']:.2f}, "
               f"{len(act)} states labelled ({n} in all), {time.perf_counter() - t:.0f} s", flush=True)
@@ -169,12 +190,13 @@ def _train(args, hidden) -> int:
                                      "seconds": time.perf_counter() - t})
         if i + 1 < args.demo_collections:
             continue  # behaviour cloning fits all demonstrations at once
-        losses = fit(policy, np.concatenate(data_obs), np.concatenate(data_act), args.epochs, generator)
+        obs_all, act_all, score_all = np.concatenate(data_obs), np.concatenate(data_act), np.concatenate(data_score)
+        target = act_all if args.target == "argmax" else soft_targets(score_all, args.temperature)
+        losses = fit(policy, obs_all, target, args.epochs, generator)
         curve["loss"] += losses
         curve["collections"][-1]["epochs_before_next"] = len(curve["loss"])
         with torch.no_grad():
-            x = torch.as_tensor(np.concatenate(data_obs))
-            agree = float((policy(x).argmax(1).numpy() == np.concatenate(data_act)).mean())
+            agree = float((policy.act(obs_all) == act_all).mean())
         print(f"[{time.perf_counter() - t0:7.0f} s]   fit: loss {losses[0]:.3f} -> {losses[-1]:.3f}, "
               f"agrees with the expert on {agree:.2f} of the labelled states", flush=True)
         meta = {**info, "trained_on": name, "states": n, "seconds": time.perf_counter() - t0, "agreement": agree}
@@ -182,8 +204,8 @@ def _train(args, hidden) -> int:
             save_holder_policy(out / "holder_bc.pt", policy, meta)
         if i + 1 == len(schedule) or name != "demonstrations":
             save_holder_policy(out / "holder_dagger.pt", policy, meta)
-        obs_all, act_all = np.concatenate(data_obs), np.concatenate(data_act)
-        atomic_write(out / "demonstrations.npz", lambda tmp: np.savez_compressed(tmp, observations=obs_all, actions=act_all))
+        atomic_write(out / "demonstrations.npz",
+                     lambda tmp: np.savez_compressed(tmp, observations=obs_all, actions=act_all, scores=score_all))
         curve["seconds"] = time.perf_counter() - t0
         atomic_write_text(out / "curve.json", json.dumps(curve, indent=1))
     _plot(curve, out / "curve.png")

@@ -142,7 +142,8 @@ class Holder:
 
     Built by ``TouchEnv(..., holder=HolderConfig())``; :meth:`grasp` runs the holding adjustment.
     For training (``train/train_holder.py``): where ``record`` is a list, every state in which a
-    chooser acts appends (observations (n, 44), the expert's actions (n,)); in mode "policy"
+    chooser acts appends (observations (n, 44), the expert's actions (n,), its scores of all 12
+    actions (n, 12), ``expert_outcomes``' "score"); in mode "policy"
     ``expert_share`` is the probability that the expert's action is taken instead of the
     policy's (DAgger's mixing; 0 by default).
     """
@@ -334,11 +335,12 @@ class Holder:
         """The expert's one-step lookahead from the current holder (slot 0) of env ``worlds`` (n
         indices): each of the 12 actions simulated in its lookahead slot (one launch). Returns
         "quality" (n, 12) the outcomes' signed distance, "gap" (n, 12) their hands' gap [m],
-        "moved" (n, 12) bool (the move was not blocked outright), and "action" (n,) the expert's
-        choice: the largest quality among the outcomes that keep the hands' clearance and move
-        (a blocked move would leave the holder where it is), else among those that keep the
-        clearance, else the largest gap (away from the explorer); the move that undoes the
-        holder's last one is never chosen (a greedy lookahead would swing between two poses)."""
+        "moved" (n, 12) bool (the move was not blocked outright), "score" (n, 12) the expert's
+        ranking of the actions and "action" (n,) its choice, the largest score: the quality of the
+        outcomes that keep the hands' clearance and move (a blocked move would leave the holder
+        where it is), else of those that keep the clearance, else the gap (away from the
+        explorer), -inf for the others; the move that undoes the holder's last one is always
+        -inf (a greedy lookahead would swing between two poses)."""
         worlds = np.asarray(worlds, dtype=np.int64)
         n, s = len(worlds), self.state
         here = worlds * SLOTS
@@ -361,17 +363,18 @@ class Holder:
         score = np.where(valid, quality, -np.inf)
         score = np.where(valid.any(axis=1, keepdims=True), score, np.where(clear, quality, -np.inf))
         score = np.where(clear.any(axis=1, keepdims=True), score, gap)
-        return {"quality": quality, "gap": gap, "moved": moved, "action": np.argmax(score, axis=1)}
+        return {"quality": quality, "gap": gap, "moved": moved, "score": score, "action": np.argmax(score, axis=1)}
 
     def _choose(self, worlds: np.ndarray, grasps: dict) -> np.ndarray:
         """The actions (n,) of the holders of env ``worlds`` in their current ``grasps``
         (``touches`` of their slot 0), by the configured chooser; records demonstrations."""
-        expert = None
+        expert = score = None
         if self.config.mode == "scripted" or self.record is not None or self.expert_share > 0.0:
-            expert = self.expert_outcomes(worlds)["action"]
+            outcome = self.expert_outcomes(worlds)
+            expert, score = outcome["action"], outcome["score"]
         obs = self.observation(grasps)
         if self.record is not None:
-            self.record.append((obs, expert))
+            self.record.append((obs, expert, score))
         if self.config.mode == "scripted":
             return expert
         action = self.policy.act(obs)

@@ -29,6 +29,8 @@ NUM_ACTIONS = 12
 SHIPPED_POLICY = ASSET_DIR / "holder_policy.pt"
 """The policy installed with the package (``HolderConfig(mode="policy", policy=None)``)."""
 INFO_KEY = "warp_touch_holder"
+SOFT_TEMPERATURE = 0.1
+"""``soft_targets``' default temperature, a fraction of each state's spread of scores."""
 
 
 class HolderPolicy(torch.nn.Module):
@@ -62,6 +64,22 @@ class HolderPolicy(torch.nn.Module):
         """(N,) int64 greedy actions (the largest logit) of (N, OBS_SIZE) observations."""
         x = torch.as_tensor(np.asarray(observations, dtype=np.float32))
         return self(x).argmax(dim=1).numpy().astype(np.int64)
+
+
+def soft_targets(scores: np.ndarray, temperature: float = SOFT_TEMPERATURE) -> np.ndarray:
+    """(n, NUM_ACTIONS) float32 training targets from the expert's scores of every action
+    (``Holder.expert_outcomes``' "score", (n, NUM_ACTIONS), -inf for the actions it excludes; at
+    least one finite per state): per state, the softmax of its finite scores at ``temperature``
+    times their spread (largest minus smallest; 1 where they are all equal), 0 for the excluded
+    actions. A small temperature tends to the expert's argmax, a large one to uniform over the
+    valid actions; the spread makes it independent of the scores' scale."""
+    s = np.asarray(scores, dtype=np.float64)
+    finite = np.isfinite(s)
+    top = np.where(finite, s, -np.inf).max(axis=1, keepdims=True)
+    spread = top - np.where(finite, s, np.inf).min(axis=1, keepdims=True)
+    scale = temperature * np.where(spread > 0, spread, 1.0)
+    weight = np.where(finite, np.exp((np.where(finite, s, top) - top) / scale), 0.0)
+    return (weight / weight.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
 def save_holder_policy(path, policy: HolderPolicy, info: dict | None = None) -> Path:
