@@ -470,7 +470,8 @@ def _quality(env, w, points, normals):
 def test_the_expert_takes_the_best_of_the_twelve_simulated_outcomes(started):
     """Each action stepped on the holder itself (not the lookahead slots), its outcome's quality
     recomputed from the kernel's contacts and the hands' gap with SciPy's cdist: the lookahead's
-    qualities agree, and the expert's action is the best clear outcome that moves."""
+    qualities agree, and the expert's scores are the qualities of the clear outcomes that move
+    (-inf elsewhere) and its action the best of them."""
     from scipy.spatial.distance import cdist
 
     env = started
@@ -498,6 +499,7 @@ def test_the_expert_takes_the_best_of_the_twelve_simulated_outcomes(started):
     valid = (outcome["gap"] >= h.config.hand_clearance) & outcome["moved"]
     assert valid.any(axis=1).sum() >= 2, "too few worlds with a clear move: the check would be weak"
     for w in np.flatnonzero(valid.any(axis=1)):
+        np.testing.assert_array_equal(outcome["score"][w], np.where(valid[w], outcome["quality"][w], -np.inf))
         assert outcome["action"][w] == np.argmax(np.where(valid[w], outcome["quality"][w], -np.inf))
     assert checked == 12 * WORLDS
 
