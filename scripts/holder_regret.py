@@ -7,7 +7,7 @@ Usage: python scripts/holder_regret.py DEMONSTRATIONS.npz [--temperatures 0.05,0
 
 A seeded split of the states (``--holdout`` of them held out); on the others one fit (the
 training's ``fit``, same epochs and widths) per target: the expert's argmax and ``soft_targets``
-at each temperature. Prints per target, on the held-out states: the share of picks that are
+at each temperature. Prints per target, on the held-out states the expert ranks (a finite score): the share of picks that are
 valid (a finite expert score: the hands stay clear, the move is not blocked, not the undo of the
 last move), the mean regret of the valid picks (the expert's best score minus the picked
 action's: the signed Ferrari-Canny distance, or the hands' gap in the few states where no action
@@ -35,8 +35,11 @@ def _train_module():
 
 
 def pick_stats(scores: np.ndarray, actions: np.ndarray, picks: np.ndarray) -> dict:
-    """The picks (n,) scored by the expert's ``scores`` (n, 12): valid share, mean regret of the
-    valid picks, the share within 10 % of the state's spread of the best, agreement with ``actions``."""
+    """The picks (n,) scored by the expert's ``scores`` (n, 12) (states with a finite score only:
+    ``ranked_by_expert``): valid share, mean regret of the valid picks, the share within 10 % of
+    the state's spread of the best, agreement with ``actions``."""
+    ranked = ranked_by_expert(scores)
+    scores, actions, picks = scores[ranked], actions[ranked], picks[ranked]
     rows = np.arange(len(picks))
     picked = scores[rows, picks].astype(np.float64)
     finite = np.isfinite(scores)
@@ -48,6 +51,12 @@ def pick_stats(scores: np.ndarray, actions: np.ndarray, picks: np.ndarray) -> di
     near[valid] = regret <= 0.1 * spread[valid]
     return {"valid": float(valid.mean()), "regret": float(regret.mean()), "near_best": float(near.mean()),
             "agreement": float((picks == actions).mean())}
+
+
+def ranked_by_expert(scores: np.ndarray) -> np.ndarray:
+    """(n,) bool: the states with a finite score (in the others no outcome the expert may take has
+    a contact: it ranks no action, and its argmax is action 0 by default)."""
+    return np.isfinite(scores).any(axis=1)
 
 
 def main() -> None:
@@ -70,7 +79,8 @@ def main() -> None:
     targets = [("argmax", act[train])] + [(f"soft T={t}", soft_targets(scores[train], float(t)))
                                           for t in args.temperatures.split(",")]
     print(f"{len(act)} labelled states: {len(train)} fitted, {len(test)} held out (seed {args.seed}); "
-          f"{np.isfinite(scores).mean(axis=1).mean() * 12:.1f} valid actions per state on average")
+          f"{np.isfinite(scores).mean(axis=1).mean() * 12:.1f} valid actions per state on average; "
+          f"{int((~ranked_by_expert(scores[test])).sum())} held-out states without a finite score left out of the figures")
     chance = np.random.default_rng([args.seed, 1]).integers(0, 12, len(test))
     print(f"{'random action':>14}  " + "  ".join(f"{k} {v:.4g}" for k, v in pick_stats(scores[test], act[test], chance).items()))
     for name, target in targets:

@@ -131,10 +131,13 @@ def test_explore_with_the_policy_holder_records_it(tmp_path):
 
 def _soft_reference(scores, temperature):
     """The soft target by hand, state by state: softmax of the finite scores at temperature x
-    (largest - smallest finite score, 1 where they are equal), 0 elsewhere."""
+    (largest - smallest finite score, 1 where they are equal), 0 elsewhere; uniform without any."""
     out = np.zeros((len(scores), 12))
     for i, row in enumerate(scores):
         valid = [a for a in range(12) if np.isfinite(row[a])]
+        if not valid:
+            out[i] = 1 / 12
+            continue
         spread = max(row[a] for a in valid) - min(row[a] for a in valid)
         scale = temperature * (spread if spread > 0 else 1.0)
         weights = {a: math.exp((row[a] - max(row[v] for v in valid)) / scale) for a in valid}
@@ -147,8 +150,9 @@ def test_soft_targets_are_a_softmax_of_the_valid_scores_over_their_spread():
     """A hand-made outcome table: a state with excluded actions, one whose scores are all equal
     (uniform over all 12), one with a single valid action (one-hot on it), one on another scale
     (the same target as the first: the spread sets the temperature's scale), one of the
-    expert's gap tier; each against the by-hand softmax, and the limits of small and large
-    temperatures (the argmax one-hot, uniform over the valid actions)."""
+    expert's gap tier, one without a finite score (uniform); each against the by-hand softmax,
+    and the limits of small and large temperatures (the argmax one-hot, uniform over the valid
+    actions)."""
     inf = np.inf
     first = [0.002, -0.001, -inf, 0.0015, -0.01, -inf, 0.0, 0.001, -0.004, 0.002, -inf, -0.0005]
     table = np.array([
@@ -157,13 +161,15 @@ def test_soft_targets_are_a_softmax_of_the_valid_scores_over_their_spread():
         [-inf] * 5 + [-0.2] + [-inf] * 6,
         [v * 1000 for v in first],
         [0.01, 0.02, 0.015, 0.005, 0.0, 0.012, 0.018, 0.02 - 1e-4, 0.001, -inf, 0.007, 0.003],
+        [-inf] * 12,
     ], dtype=np.float32)
     for temperature in (0.05, 0.1, 0.5):
         target = soft_targets(table, temperature)
-        assert target.shape == (5, 12) and target.dtype == np.float32
+        assert target.shape == (6, 12) and target.dtype == np.float32
         np.testing.assert_allclose(target, _soft_reference(table.astype(np.float64), temperature), rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(target.sum(axis=1), 1.0, rtol=1e-6)
-        assert (target[~np.isfinite(table)] == 0).all()
+        assert (target[:5][~np.isfinite(table[:5])] == 0).all()
+        np.testing.assert_allclose(target[5], np.full(12, 1 / 12), rtol=1e-6)
         np.testing.assert_allclose(target[3], target[0], rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(soft_targets(table, 1.0)[1], np.full(12, 1 / 12), rtol=1e-6)
     np.testing.assert_array_equal(soft_targets(table, 1.0)[2], np.eye(12)[5])

@@ -68,12 +68,15 @@ class HolderPolicy(torch.nn.Module):
 
 def soft_targets(scores: np.ndarray, temperature: float = SOFT_TEMPERATURE) -> np.ndarray:
     """(n, NUM_ACTIONS) float32 training targets from the expert's scores of every action
-    (``Holder.expert_outcomes``' "score", (n, NUM_ACTIONS), -inf for the actions it excludes; at
-    least one finite per state): per state, the softmax of its finite scores at ``temperature``
-    times their spread (largest minus smallest; 1 where they are all equal), 0 for the excluded
-    actions. A small temperature tends to the expert's argmax, a large one to uniform over the
-    valid actions; the spread makes it independent of the scores' scale."""
+    (``Holder.expert_outcomes``' "score", (n, NUM_ACTIONS), -inf for the actions it excludes):
+    per state, the softmax of its finite scores at ``temperature`` times their spread (largest
+    minus smallest; 1 where they are all equal), 0 for the excluded actions. A small
+    temperature tends to the expert's argmax, a large one to uniform over the valid actions; the
+    spread makes it independent of the scores' scale. A state without a finite score (no
+    outcome the expert may take has a contact: it ranks none) gets the uniform distribution."""
     s = np.asarray(scores, dtype=np.float64)
+    ranked = np.isfinite(s).any(axis=1, keepdims=True)
+    s = np.where(ranked, s, 0.0)
     finite = np.isfinite(s)
     top = np.where(finite, s, -np.inf).max(axis=1, keepdims=True)
     spread = top - np.where(finite, s, np.inf).min(axis=1, keepdims=True)
