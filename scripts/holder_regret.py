@@ -3,9 +3,10 @@ targets from its whole outcome table, on the labelled states of a training run (
 ``demonstrations.npz``: observations, the expert's actions, its scores of all 12 actions).
 
 Usage: python scripts/holder_regret.py DEMONSTRATIONS.npz [--temperatures 0.05,0.1,0.2] [--epochs E]
-                                       [--hidden 64,64] [--seed S] [--holdout 0.2]
+                                       [--hidden 64,64] [--seed S] [--holdout 0.2] [--states N]
 
-A seeded split of the states (``--holdout`` of them held out); on the others one fit (the
+A seeded split of the states (the first ``--states`` only where given: the demonstrations are the
+first states of a training's file) (``--holdout`` of them held out); on the others one fit (the
 training's ``fit``, same epochs and widths) per target: the expert's argmax and ``soft_targets``
 at each temperature. Prints per target, on the held-out states the expert ranks (a finite score): the share of picks that are
 valid (a finite expert score: the hands stay clear, the move is not blocked, not the undo of the
@@ -67,11 +68,12 @@ def main() -> None:
     ap.add_argument("--hidden", default="64,64")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--holdout", type=float, default=0.2)
+    ap.add_argument("--states", type=int, default=None, help="only the first N labelled states")
     args = ap.parse_args()
     torch.set_num_threads(1)
     fit = _train_module().fit
     data = np.load(args.demonstrations)
-    obs, act, scores = data["observations"], data["actions"], data["scores"]
+    obs, act, scores = (data[k][: args.states] for k in ("observations", "actions", "scores"))
     rng = np.random.default_rng(args.seed)
     order = rng.permutation(len(act))
     test, train = order[: round(args.holdout * len(act))], order[round(args.holdout * len(act)):]
