@@ -410,10 +410,9 @@ def plot_run(run_data: RunData, obj: ObjectMesh, path, hand: HandModel | None = 
     posed = [posed_link_vertices(meshes, poses, k) for k in range(len(shown))]
     holder_links = {}
     if "holder_wrist_pose" in run_data.holder:
-        from warp_touch.holder import HolderConfig
+        from warp_touch.holder import run_holder_hand
 
-        rotator = run_data.meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
-        holder_hand = HandModel.build("left", device=hand.device, thumb_rotator=rotator)
+        holder_hand = run_holder_hand(run_data.meta, hand.device)
         holder_meshes = link_meshes(holder_hand)
         holder_poses = link_poses(holder_hand, run_data.holder["holder_wrist_pose"][None], run_data.holder["holder_finger_bends"][None])
         holder_links = {name: (v, holder_meshes[name].faces) for name, v in posed_link_vertices(holder_meshes, holder_poses, 0).items()}

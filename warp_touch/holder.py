@@ -573,18 +573,23 @@ def holder_contact_mask(hand: HandModel, wrist, bends, points, tol: float = DROP
     return hand_distance(hand, wrist, bends, points) <= tol
 
 
+def run_holder_hand(meta: dict, device=None) -> HandModel:
+    """The holding hand of a run: the built-in left hand with the thumb rotator its
+    ``meta["holder"]`` records (the ``HolderConfig`` default when absent)."""
+    rotator = meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
+    return HandModel.build("left", device=device, thumb_rotator=rotator)
+
+
 def holder_keep_mask(points, holder: dict, meta: dict, device=None, hand: HandModel | None = None) -> np.ndarray:
     """(N,) bool: the contacts ``points`` (N, 3) to keep for a pose estimate, dropping those on
     the holder (``holder_contact_mask``) where the run's ``holder`` entries (``io.HOLDER_RUN_KEYS``)
-    record its wrist pose and bends; all kept otherwise. The holder is ``hand`` or, when None, the
-    built-in left hand with the thumb rotator ``meta["holder"]`` records (the ``HolderConfig``
-    default when absent)."""
+    record its wrist pose and bends; all kept otherwise. The holder is ``hand`` or, when None,
+    ``run_holder_hand(meta)``."""
     keep = np.ones(len(points), dtype=bool)
     if "holder_wrist_pose" not in holder or not len(points):
         return keep
     if hand is None:
-        rotator = meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
-        hand = HandModel.build("left", device=device, thumb_rotator=rotator)
+        hand = run_holder_hand(meta, device)
     return ~holder_contact_mask(hand, holder["holder_wrist_pose"], holder["holder_finger_bends"], points)
 
 

@@ -170,14 +170,12 @@ def estimates_over_time(run: RunData, obj: ObjectMesh, every: int, hand: HandMod
 
 
 def _holder_hand(run: RunData, device=None) -> HandModel | None:
-    """The run's holding (left) hand with the thumb rotator its ``meta["holder"]`` records, or
-    None for a run without one."""
+    """The run's holding (left) hand (``holder.run_holder_hand``), or None for a run without one."""
     if "holder_wrist_pose" not in run.holder:
         return None
-    from warp_touch.holder import HolderConfig
+    from warp_touch.holder import run_holder_hand
 
-    rotator = run.meta.get("holder", {}).get("thumb_rotator", HolderConfig.thumb_rotator)
-    return HandModel.build("left", device=device, thumb_rotator=rotator)
+    return run_holder_hand(run.meta, device)
 
 
 def _pose_columns(rr, poses: np.ndarray):
