@@ -181,17 +181,18 @@ def test_soft_targets_are_a_softmax_of_the_valid_scores_over_their_spread():
 
 @pytest.mark.parametrize("target", ["argmax", "soft"])
 def test_training_writes_both_policies_the_curve_and_the_demonstrations(tmp_path, target):
-    """A tiny training (two objects, one demonstration collection, one DAgger round) with either
-    target: both checkpoints load as holder policies and record it, the demonstrations are
+    """A tiny training (two objects, one demonstration collection, one DAgger round, one
+    self-imitation round) with either target: the three checkpoints load as holder policies and record it, the demonstrations are
     (state, expert action, expert scores) with the action the largest score and the undo of
     the last action excluded (-inf), and the curve has a loss per epoch and an entry per
     collection."""
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, str(REPO / "train" / "train_holder.py"), "--out", str(out), "--primitives", "1",
                            "--shapes", "1", "--demo-collections", "1", "--dagger-rounds", "1", "--epochs", "2",
-                           "--adjust-steps", "3", "--rounds", "1", "--target", target], capture_output=True, text=True, timeout=900)
+                           "--adjust-steps", "3", "--rounds", "1", "--target", target, "--self-rounds", "1"],
+                          capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    for name in ("holder_bc.pt", "holder_dagger.pt"):
+    for name in ("holder_bc.pt", "holder_dagger.pt", "holder_self.pt"):
         load_holder_policy(out / name)
         assert torch.load(out / name, weights_only=True)["warp_touch_holder"]["target"] == target
     data = np.load(out / "demonstrations.npz")
@@ -204,9 +205,60 @@ def test_training_writes_both_policies_the_curve_and_the_demonstrations(tmp_path
     acted = obs[:, 32:].sum(axis=1) > 0
     assert acted.any() and np.isneginf(scores[np.flatnonzero(acted), last[acted] ^ 1]).all()
     curve = json.loads((out / "curve.json").read_text())
-    assert len(curve["loss"]) == 4 and [c["name"] for c in curve["collections"]] == ["demonstrations", "dagger 1"]
+    assert len(curve["loss"]) == 6 and [c["name"] for c in curve["collections"]] == ["demonstrations", "dagger 1", "self 1"]
     assert (out / "curve.png").stat().st_size > 0
     assert not list(out.glob(".*.tmp*"))  # no temporary file left behind
+
+
+def _demonstrations(path, n=40):
+    rng = np.random.default_rng(1)
+    np.savez(path, observations=rng.normal(size=(n, OBS_SIZE)).astype(np.float32), actions=rng.integers(0, 12, n),
+             scores=rng.normal(size=(n, 12)).astype(np.float32))
+    return path
+
+
+def test_self_imitation_from_a_given_policy_runs_no_expert_and_fits_beside_the_demonstrations(tmp_path):
+    """``--init`` (the shipped policy) ``--demonstrations`` ``--self-rounds 2``: only
+    ``holder_self.pt`` is written (no expert collection), it records the stage's settings, and
+    the curve has two self-imitation collections whose kept states and the fits' epochs add up."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(REPO / "train" / "train_holder.py"), "--out", str(out), "--primitives", "2",
+                           "--shapes", "1", "--epochs", "3", "--adjust-steps", "4", "--rounds", "2", "--init",
+                           str(holder_policy.SHIPPED_POLICY), "--demonstrations", str(_demonstrations(tmp_path / "d.npz")),
+                           "--self-rounds", "2", "--self-temperature", "0.5"], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert sorted(p.name for p in out.glob("*.pt")) == ["holder_self.pt"] and not (out / "demonstrations.npz").exists()
+    load_holder_policy(out / "holder_self.pt")
+    info = torch.load(out / "holder_self.pt", weights_only=True)["warp_touch_holder"]
+    assert info["self_rounds"] == 2 and info["self_temperature"] == 0.5 and info["trained_on"] == "self 2"
+    curve = json.loads((out / "curve.json").read_text())
+    assert [c["name"] for c in curve["collections"]] == ["self 1", "self 2"] and len(curve["loss"]) == 6
+    assert info["states"] == 40 + sum(c["states"] for c in curve["collections"])
+    assert "self 2: temperature 0.5, stable" in proc.stdout
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--self-temperature", "0"], "--self-temperature 0.0 is not a positive number"),
+    (["--self-temperature", "inf"], "--self-temperature inf is not a positive number"),
+    (["--self-rounds", "-1"], "--self-rounds"),
+    (["--init", "x.pt", "--self-rounds", "1"], "--init and --demonstrations go together"),
+    (["--init", "x.pt", "--demonstrations", "d.npz"], "--init starts the self-imitation rounds: pass --self-rounds"),
+    (["--init", "missing.pt", "--demonstrations", "DEMO", "--self-rounds", "1"], "missing.pt"),
+    (["--init", "SHIPPED", "--demonstrations", "missing.npz", "--self-rounds", "1"], "--demonstrations"),
+    (["--init", "SHIPPED", "--demonstrations", "DEMO", "--self-rounds", "1", "--target", "soft"], "DEMO"),
+])
+def test_bad_self_imitation_flags_exit_2_with_one_line(tmp_path, argv, message):
+    demo = _demonstrations(tmp_path / "d.npz")
+    if "--target" in argv:  # a file without the scores soft targets need
+        np.savez(demo, observations=np.zeros((3, OBS_SIZE), np.float32), actions=np.zeros(3, np.int64))
+    argv = [{"DEMO": str(demo), "SHIPPED": str(holder_policy.SHIPPED_POLICY)}.get(a, a) for a in argv]
+    message = message.replace("DEMO", str(demo))
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(REPO / "train" / "train_holder.py"), "--out", str(out), "--primitives", "1",
+                           "--shapes", "0"] + argv, capture_output=True, text=True, timeout=300)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1 and message in err[0], proc.stderr
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("argv, message", [(["--target", "best"], "invalid choice: 'best'"),
@@ -219,3 +271,90 @@ def test_bad_training_targets_exit_2_with_one_line(tmp_path, argv, message):
     err = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(err) == 1 and message in err[0], proc.stderr
     assert not out.exists()
+
+
+def test_sampled_actions_follow_the_softmax_at_the_temperature_and_the_seed():
+    """``HolderPolicy.sample``: the same seed gives the same actions; the frequencies of 20,000
+    draws of one observation match a NumPy softmax of its logits over the temperature (within 4
+    standard errors); a tiny temperature gives the greedy ``act``."""
+    with torch.random.fork_rng():
+        torch.manual_seed(3)
+        policy = HolderPolicy((16,)).eval()
+    obs = np.random.default_rng(4).normal(size=(5, OBS_SIZE)).astype(np.float32)
+    a = policy.sample(obs, 1.0, np.random.default_rng(7))
+    np.testing.assert_array_equal(a, policy.sample(obs, 1.0, np.random.default_rng(7)))
+    with torch.no_grad():
+        logits = policy(torch.as_tensor(obs)).numpy().astype(np.float64)
+    for temperature in (0.5, 2.0):
+        z = logits[0] / temperature
+        p = np.exp(z - z.max()) / np.exp(z - z.max()).sum()
+        draws = policy.sample(np.repeat(obs[:1], 20000, axis=0), temperature, np.random.default_rng(8))
+        freq = np.bincount(draws, minlength=12) / len(draws)
+        assert (np.abs(freq - p) <= 4 * np.sqrt(p * (1 - p) / len(draws)) + 1e-9).all(), (freq, p)
+    np.testing.assert_array_equal(policy.sample(obs, 1e-6, np.random.default_rng(9)), policy.act(obs))
+
+
+def test_stable_pairs_keep_the_steps_of_the_starts_that_held():
+    """``train_holder.stable_pairs`` on a hand-made trace of three worlds against a loop over its
+    rows: world 0 held in its second start (only that start's pairs are kept), world 1 never held
+    (none), world 2 held in its first start (all of its pairs)."""
+    sys.path.insert(0, str(REPO / "train"))
+    from train_holder import stable_pairs
+
+    rng = np.random.default_rng(0)
+    rows = [(np.array([0, 1, 2]), np.array([1, 1, 1])), (np.array([0, 1, 2]), np.array([1, 1, 1])),
+            (np.array([0, 1]), np.array([2, 1])), (np.array([0, 1]), np.array([2, 2])), (np.array([1]), np.array([2]))]
+    trace = [(w, s, rng.normal(size=(len(w), OBS_SIZE)).astype(np.float32), rng.integers(0, 12, len(w))) for w, s in rows]
+    stable, starts = np.array([True, False, True]), np.array([2, 2, 1])
+    want_obs, want_act = [], []
+    for worlds, start, obs, act in trace:
+        for i, w in enumerate(worlds):
+            if stable[w] and start[i] == starts[w]:
+                want_obs.append(obs[i])
+                want_act.append(act[i])
+    obs, act = stable_pairs(trace, stable, starts)
+    assert len(act) == 4  # world 2's two steps, world 0's two steps of its second start
+    np.testing.assert_array_equal(obs, np.array(want_obs))
+    np.testing.assert_array_equal(act, np.array(want_act))
+    empty_obs, empty_act = stable_pairs([], stable, starts)
+    assert empty_obs.shape == (0, OBS_SIZE) and empty_act.shape == (0,)
+
+
+def test_self_imitation_records_the_actions_it_takes_and_keeps_those_of_stable_starts():
+    """The Holder's trace in a sampled collection (the shipped policy, four primitives): the same
+    seed gives the same actions; every recorded action is the one the env took (the holder's
+    last action in the next observation of the same start); a world that held in its first start
+    has as many trace rows as the holder report's steps, all of them kept by ``stable_pairs``;
+    ``collect_stable`` gives the same pairs for the same seed."""
+    sys.path.insert(0, str(REPO / "train"))
+    from train_holder import collect_stable, stable_pairs
+
+    def run():
+        env = TouchEnv(_primitives(11, 4), 4, TouchConfig(), seed=5, holder=HolderConfig(mode="policy", max_poses=1, rounds=2))
+        h = env.holder
+        h.trace, h.temperature = [], 1.0
+        env.reset()
+        trace, report = h.trace, {k: v.copy() for k, v in env.holder_report.items()}
+        h.trace, h.temperature = None, 0.0
+        obs, act, outcome = collect_stable(env, 1.0)
+        env.close()
+        return trace, report, obs, act, outcome
+
+    (trace, report, obs, act, outcome), again = run(), run()
+    assert len(trace) > 0 and all((a == b).all() for t, u in zip(trace, again[0]) for a, b in zip(t, u))
+    np.testing.assert_array_equal(act, again[3])
+    # a step's observation records the action taken at the step before it in the same start
+    for (w0, s0, _, a0), (w1, s1, o1, _) in zip(trace[:-1], trace[1:]):
+        for i, w in enumerate(w1):
+            j = np.flatnonzero((w0 == w) & (s0 == s1[i]))
+            if len(j):
+                assert np.argmax(o1[i, 32:]) == a0[j[0]] and o1[i, 32:].sum() == 1
+    world, start = np.concatenate([t[0] for t in trace]), np.concatenate([t[1] for t in trace])
+    first = np.flatnonzero(report["stable"] & (report["rounds"] == 1))
+    assert len(first) > 0
+    for w in first:
+        assert (world == w).sum() == report["steps"][w]
+    kept_obs, _ = stable_pairs(trace, report["stable"], report["rounds"])
+    held = report["stable"][world] & (start == report["rounds"][world])
+    assert len(kept_obs) == held.sum() >= report["steps"][first].sum()
+    assert 0.0 <= outcome["stable"] <= 1.0 and len(act) == len(obs)

@@ -145,7 +145,11 @@ class Holder:
     chooser acts appends (observations (n, 44), the expert's actions (n,), its scores of all 12
     actions (n, 12), ``expert_outcomes``' "score"); in mode "policy"
     ``expert_share`` is the probability that the expert's action is taken instead of the
-    policy's (DAgger's mixing; 0 by default).
+    policy's (DAgger's mixing; 0 by default), ``temperature`` > 0 draws the policy's action from
+    its softmax at that temperature (``HolderPolicy.sample``; 0, the default: its greedy action),
+    and where ``trace`` is a list every state in which it acts appends (env worlds (n,), their
+    start counts so far in this adjustment (n,) (the ``grasp`` result's "rounds" then), observations (n,
+    44), the actions taken (n,)), without the expert's lookahead (self-imitation's collections).
     """
 
     def __init__(self, env, config: HolderConfig, seed: int):
@@ -168,9 +172,12 @@ class Holder:
             self.policy = config.policy if isinstance(config.policy, HolderPolicy) else load_holder_policy(config.policy)
         self.record = None
         self.expert_share = 0.0
+        self.temperature = 0.0
+        self.trace = None
         self._trees: dict[int, cKDTree] | None = None  # inside grasp: the explorers' trees
         self.rng = np.random.default_rng([seed, 2])
-        """The generator of DAgger's mixing draws (``expert_share``)."""
+        """The generator of DAgger's mixing draws (``expert_share``) and the policy's samples
+        (``temperature``)."""
         self.hand = HandModel.build("left", device=dev, thumb_rotator=config.thumb_rotator)
         self.data = touch_kernels.hand_data(self.hand, dev)
         self._axes = self.data.axes.numpy().astype(np.float64)
@@ -365,9 +372,10 @@ class Holder:
         score = np.where(clear.any(axis=1, keepdims=True), score, gap)
         return {"quality": quality, "gap": gap, "moved": moved, "score": score, "action": np.argmax(score, axis=1)}
 
-    def _choose(self, worlds: np.ndarray, grasps: dict) -> np.ndarray:
+    def _choose(self, worlds: np.ndarray, grasps: dict, starts: np.ndarray) -> np.ndarray:
         """The actions (n,) of the holders of env ``worlds`` in their current ``grasps``
-        (``touches`` of their slot 0), by the configured chooser; records demonstrations."""
+        (``touches`` of their slot 0), by the configured chooser; records demonstrations, and the
+        actions taken with the worlds' start counts ``starts`` (n,) into ``trace``."""
         expert = score = None
         if self.config.mode == "scripted" or self.record is not None or self.expert_share > 0.0:
             outcome = self.expert_outcomes(worlds)
@@ -377,10 +385,12 @@ class Holder:
             self.record.append((obs, expert, score))
         if self.config.mode == "scripted":
             return expert
-        action = self.policy.act(obs)
+        action = self.policy.act(obs) if self.temperature <= 0.0 else self.policy.sample(obs, self.temperature, self.rng)
         if self.expert_share > 0.0:
             take = self.rng.random(len(worlds)) < self.expert_share
             action[take] = expert[take]
+        if self.trace is not None:
+            self.trace.append((worlds.copy(), np.array(starts, dtype=np.int64), obs, action.copy()))
         return action
 
     def grasp(self, worlds: np.ndarray) -> dict[str, np.ndarray]:
@@ -434,7 +444,7 @@ class Holder:
                     pos = pos[~held]
                     if not len(pos) or step == hc.adjust_steps or hc.mode == "naive":
                         break
-                    action = self._choose(worlds[pos], {key: v[~held] for key, v in grasps.items()})
+                    action = self._choose(worlds[pos], {key: v[~held] for key, v in grasps.items()}, out["rounds"][pos])
                     out["steps"][pos] += 1
                     self._launch(worlds[pos] * SLOTS, action)
                 if not pending.any():

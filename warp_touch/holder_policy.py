@@ -65,6 +65,17 @@ class HolderPolicy(torch.nn.Module):
         x = torch.as_tensor(np.asarray(observations, dtype=np.float32))
         return self(x).argmax(dim=1).numpy().astype(np.int64)
 
+    @torch.no_grad()
+    def sample(self, observations: np.ndarray, temperature: float, rng: np.random.Generator) -> np.ndarray:
+        """(N,) int64 actions of (N, OBS_SIZE) observations drawn from the softmax of the logits
+        over ``temperature`` (> 0; 1 the policy's own distribution, towards 0 the greedy ``act``),
+        one uniform draw of the seeded ``rng`` per row (inverse of the cumulative distribution)."""
+        x = torch.as_tensor(np.asarray(observations, dtype=np.float32))
+        p = torch.softmax(self(x).double() / temperature, dim=1).numpy()
+        cdf = np.cumsum(p, axis=1)
+        u = rng.random(len(p))[:, None] * cdf[:, -1:]
+        return np.minimum((cdf <= u).sum(axis=1), NUM_ACTIONS - 1).astype(np.int64)
+
 
 def soft_targets(scores: np.ndarray, temperature: float = SOFT_TEMPERATURE) -> np.ndarray:
     """(n, NUM_ACTIONS) float32 training targets from the expert's scores of every action
