@@ -154,14 +154,16 @@ def load_demonstrations(path, soft: bool) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 def fit(policy, obs: np.ndarray, target: np.ndarray, epochs: int, generator: torch.Generator, lr: float = 1e-3,
-        batch_size: int = 256) -> list[float]:
+        batch_size: int = 256, normalise: bool = True) -> list[float]:
     """Cross-entropy fit of ``policy``'s logits on ``obs`` to ``target``: the expert's actions (n,)
     int, or a distribution over the actions per state (n, NUM_ACTIONS) (``soft_targets``) (Adam,
-    batches of about ``batch_size``); the input normalisation is reset to these observations.
+    batches of about ``batch_size``); the input normalisation is reset to these observations
+    unless ``normalise`` is False (fine-tuning: the weights keep the inputs they were fitted on).
     Returns the mean loss of each epoch."""
     x = torch.as_tensor(obs)
     y = torch.as_tensor(target, dtype=torch.int64 if np.ndim(target) == 1 else torch.float32)
-    policy.set_normalisation(x)
+    if normalise:
+        policy.set_normalisation(x)
     optimizer = torch.optim.Adam(policy.net.parameters(), lr=lr)
     policy.train()
     losses = []
@@ -307,7 +309,8 @@ def _train(args, hidden) -> int:
         curve["collections"].append({"name": f"self {k}", "temperature": args.self_temperature, **outcome,
                                      "states": int(len(act)), "seconds": time.perf_counter() - t})
         own = kept_act if args.target == "argmax" else np.eye(NUM_ACTIONS, dtype=np.float32)[kept_act]
-        losses = fit(policy, np.concatenate([demo_obs, kept_obs]), np.concatenate([expert_target, own]), args.epochs, generator)
+        losses = fit(policy, np.concatenate([demo_obs, kept_obs]), np.concatenate([expert_target, own]), args.epochs, generator,
+                     normalise=False)
         curve["loss"] += losses
         curve["collections"][-1]["epochs_before_next"] = len(curve["loss"])
         print(f"[{time.perf_counter() - t0:7.0f} s]   fit on {len(demo_act)} expert-labelled and {len(kept_act)} own "
