@@ -189,18 +189,21 @@ def test_commands_import_only_what_they_need():
     import none of Newton, torch, rsl-rl, Open3D (ball pivoting, off by default, imports it
     when it runs) and matplotlib (pictures import it)."""
     HandModel.build("right", device="cpu", thumb_rotator=0.0)
-    code = (
-        "import sys\n"
-        "import warp as wp\n"
-        "wp.config.log_level = wp.LOG_WARNING\n"
+    assert _last_line_of_fresh_process(
         "import warp_touch.explore, warp_touch.pose.command\n"
         "from warp_touch.hand import HandModel\n"
         "HandModel.build('right', device='cpu', thumb_rotator=0.0)\n"
         "print(sorted(m for m in ('newton', 'torch', 'open3d', 'rsl_rl', 'matplotlib') if m in sys.modules))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ), timeout=300)
+    ) == "[]"
+
+
+def _last_line_of_fresh_process(code: str) -> str:
+    """The last line ``code`` prints in a fresh Python process (``sys`` imported, Warp quiet), which must succeed."""
+    prelude = "import sys\nimport warp as wp\nwp.config.log_level = wp.LOG_WARNING\n"
+    out = subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, env=dict(os.environ),
+                         timeout=300)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().splitlines()[-1] == "[]"
+    return out.stdout.strip().splitlines()[-1]
 
 
 def test_link_shapes_cached_identical_and_read_without_newton():
@@ -229,16 +232,10 @@ def test_link_shapes_cached_identical_and_read_without_newton():
     hand_links._urdf_link_shapes.cache_clear()
     same(parsed, hand_links.link_shapes(left))
     assert cache.read_npz(entry) is not None  # rewritten whole
-    code = (
-        "import sys\n"
-        "import warp as wp\n"
-        "wp.config.log_level = wp.LOG_WARNING\n"
+    assert _last_line_of_fresh_process(
         "from warp_touch.hand import HandModel\n"
         "from warp_touch.holder import link_boxes\n"
         "boxes = link_boxes(HandModel.build('left', device='cpu'))\n"
         "print(len(boxes), 'newton' in sys.modules)\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ), timeout=300)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().splitlines()[-1] == f"{len(hand_links.LINK_NAMES)} False"
+    ) == f"{len(hand_links.LINK_NAMES)} False"
     hand_links._urdf_link_shapes.cache_clear()

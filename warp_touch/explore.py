@@ -190,6 +190,8 @@ def explore_budgets(
     returns for ``steps=budgets[i]`` with the same arguments. ``budgets``: increasing positive
     integers (``check_budgets``)."""
     budgets = check_budgets(budgets)
+    if explorer == "policy":
+        policy = explorer_policy(policy)
     steps = budgets[-1]
     if steps > MAX_STEPS:
         raise InputError(f"--steps must be between 1 and {MAX_STEPS:,}, got {steps}")
@@ -230,7 +232,7 @@ def explore_budgets(
                 "version": __version__,
                 "seed": seed,
                 "explorer": explorer,
-                "policy": str(explorer_policy(policy)) if explorer == "policy" else None,
+                "policy": None if policy is None else str(policy),
                 "object": obj.name,
                 "steps": step,
                 "terminations": list(terminations),

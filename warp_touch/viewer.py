@@ -145,15 +145,17 @@ def estimates_over_time(run: RunData, obj: ObjectMesh, every: int, hand: HandMod
     from warp_touch.metrics import add_s, sample_model_points
     from warp_touch.pose.estimator import MIN_POINTS, estimate
 
-    holder_hand = _holder_hand(run, device)
     last = len(run.wrist_poses) - 1
     steps = sorted(set(range(every, last + 1, every)) | {last}) if every > 0 else [last]
     model_points = sample_model_points(obj.vertices, obj.faces) if run.object_pose is not None else None
+    # the whole run's cloud once (the drop is per contact); a step's cloud is its kept contacts up
+    # to then and the holder's own, recorded at its grasp before the exploration
+    cloud, cloud_normals, keep, added = estimation_cloud(run.points, run.normals, run.holder, run.meta, device=device)
+    cloud_step = np.concatenate([run.step[keep], np.zeros(added, dtype=run.step.dtype)])
     rows = []
     for t in steps:
-        sel = run.step <= t
-        points, normals, _keep, _added = estimation_cloud(run.points[sel], run.normals[sel], run.holder, run.meta,
-                                                          device=device, hand=holder_hand)
+        sel = cloud_step <= t
+        points, normals = cloud[sel], cloud_normals[sel]
         if len(points) < MIN_POINTS:
             continue
         if t == last:
