@@ -131,18 +131,22 @@ class HolderGeometry:
 
 
 @wp.func
-def holder_distance(holder: HolderGeometry, hw: int, p: wp.vec3) -> float:
-    """Distance [m] from ``p`` (object frame) to the holder's links in world ``hw`` (``_BIG`` for
-    ``hw < 0``: no holder). Exact (the least box signed distance) wherever it is below
-    ``HOLDER_EXACT``; beyond, a lower bound: a link's bounding sphere stands in for its boxes
-    more than ``HOLDER_NEAR`` away, a box's bounding sphere for the box more than
-    ``HOLDER_EXACT`` away, and a link or box whose sphere is no nearer than the least distance
-    so far is passed over; more than ``HOLDER_NEAR`` beyond the sphere that bounds all links, that
-    sphere stands in for the whole hand."""
-    d = float(_BIG)
+def holder_distance(holder: HolderGeometry, hw: int, p: wp.vec3, bound: float) -> float:
+    """The lesser of ``bound`` and the distance [m] from ``p`` (object frame) to the holder's links
+    in world ``hw`` (``bound`` for ``hw < 0``: no holder). The distance is exact (the least box
+    signed distance) wherever it is below ``HOLDER_EXACT``; beyond, a lower bound: a link's
+    bounding sphere stands in for its boxes more than ``HOLDER_NEAR`` away, a box's bounding
+    sphere for the box more than ``HOLDER_EXACT`` away; more than ``HOLDER_NEAR`` beyond the
+    sphere that bounds all links, that sphere stands in for the whole hand. A link or box whose
+    sphere is no nearer than the least distance so far (``bound`` to begin with: callers pass the
+    object's distance, so the holder's links behind the object cost one sphere test) is passed
+    over, which leaves the result unchanged."""
+    d = float(bound)
     if hw < 0:
         return d
     dh = wp.length(p - holder.hand_center[hw]) - holder.hand_radius[hw]
+    if dh >= d:
+        return d
     if dh > HOLDER_NEAR:
         return dh
     for k in range(holder.link_radius.shape[0]):
@@ -189,7 +193,7 @@ def _cluster_clearance(
     the object's grid lower bounds), so a negative value means a proxy may be closer than ``margin``."""
     c = wp.transform_point(T, hand.sweep_cluster_center[k])
     gap, _upper = object_distance_bounds(sdf, obj, c)
-    gap = wp.min(gap, holder_distance(holder, hw, c)) - hand.sweep_cluster_radius[k] - margin
+    gap = holder_distance(holder, hw, c, gap) - hand.sweep_cluster_radius[k] - margin
     if gap >= 0.0:
         return gap
     gap = float(_BIG)
@@ -200,7 +204,7 @@ def _cluster_clearance(
             d = object_distance_near(sdf, obj, x, margin, True)
         else:
             d, _up = object_distance_bounds(sdf, obj, x)
-        gap = wp.min(gap, wp.min(d, holder_distance(holder, hw, x)) - margin)
+        gap = wp.min(gap, holder_distance(holder, hw, x, d) - margin)
     return gap
 
 
@@ -335,13 +339,13 @@ def _finger_gap(
                 T = T2
             c = wp.transform_point(T, hand.cluster_center[k])
             gap, _upper = object_distance_bounds(sdf, obj, c)
-            gap = wp.min(gap, holder_distance(holder, hw, c)) - hand.cluster_radius[k]
+            gap = holder_distance(holder, hw, c, gap) - hand.cluster_radius[k]
             if gap <= near:
                 resolved = True
                 gap = float(_BIG)
                 for i in range(hand.cluster_start[k], hand.cluster_start[k + 1]):
                     x = wp.transform_point(T, hand.proxy_pos[i])
-                    d = wp.min(object_distance_near(sdf, obj, x, exact_within, exact), holder_distance(holder, hw, x))
+                    d = holder_distance(holder, hw, x, object_distance_near(sdf, obj, x, exact_within, exact))
                     gap = wp.min(gap, d)
                     r = hand.proxy_region[i]
                     if r >= 0 and d <= firing_d[r]:
@@ -467,7 +471,7 @@ def _close_finger(
         if i >= 0:
             x = wp.transform_point(T2, hand.proxy_pos[i])
             band = params.contact_tol + params.converge_tol
-            if object_surface_within(sdf, obj, x, band) or holder_distance(holder, hw, x) <= band:
+            if object_surface_within(sdf, obj, x, band) or holder_distance(holder, hw, x, _BIG) <= band:
                 kept += 1
             else:
                 firing[r] = -1
@@ -523,7 +527,8 @@ def _touch_finger(
                 if hw >= 0:
                     x = wp.transform_point(X_obj_inv, p)
                     band = params.contact_tol + params.converge_tol
-                    if holder_distance(holder, hw, x) < object_distance_near(sdf, obj, x, band, True):
+                    d_object = object_distance_near(sdf, obj, x, band, True)
+                    if holder_distance(holder, hw, x, d_object) < d_object:
                         on_holder = 1
                 contact_append(w, contacts_io, p, n, step_index, f, r, on_holder)
         if fired == 1:

@@ -4,6 +4,7 @@ the same run).
 
 Usage: python scripts/holder_grasp_stats.py [--worlds W] [--objects N] [--seed S] [--thumb-rotator R|none]
                                             [--holders scripted,naive,NAME=POLICY.pt,...] [--max-poses P]
+                                            [--cone-deg D]
                                             [--bench-steps N] [--repeats K]
 Prints one line per object family and holder (each holder on the same objects, worlds and seed):
 attempts, stable share, mean epsilon and mean holder actions (steps) of the stable grasps, object
@@ -44,6 +45,7 @@ def main() -> None:
     ap.add_argument("--thumb-rotator", default="0")
     ap.add_argument("--holders", default="scripted")
     ap.add_argument("--max-poses", type=int, default=HolderConfig.max_poses)
+    ap.add_argument("--cone-deg", type=float, default=HolderConfig.cone_deg)
     ap.add_argument("--bench-steps", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
@@ -51,8 +53,9 @@ def main() -> None:
     holders = {}
     for item in args.holders.split(","):
         name, _, path = item.partition("=")
-        holders[name] = HolderConfig(mode="policy", policy=path, thumb_rotator=rotator, max_poses=args.max_poses) if path \
-            else HolderConfig(mode=name, thumb_rotator=rotator, max_poses=args.max_poses)
+        holders[name] = HolderConfig(mode="policy", policy=path, thumb_rotator=rotator, max_poses=args.max_poses,
+                                       cone_deg=args.cone_deg) if path \
+            else HolderConfig(mode=name, thumb_rotator=rotator, max_poses=args.max_poses, cone_deg=args.cone_deg)
     rng = np.random.default_rng(args.seed)
     families = {
         "primitives": [random_primitive(rng) for _ in range(args.objects)],

@@ -5,12 +5,14 @@ distances (``hand.shape_sdf``), the Ferrari-Canny epsilon recomputed from the re
 import numpy as np
 import pytest
 import trimesh
+import warp as wp
 
 from warp_touch import grasp
 from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.hand import HandModel
 from warp_touch.hand_links import link_meshes, link_poses
+from warp_touch.kernels import touch as touch_kernels
 from warp_touch.holder import NUM_HOLDER_TOUCH, SLOTS, HolderConfig, hand_distance, holder_contact_mask
 from warp_touch.objects import make_primitive
 from warp_touch.shapes import random_shape
@@ -59,6 +61,49 @@ def _object_world(env, w, pose=None):
     """World ``w``'s object mesh at ``pose`` (4, 4) (default: its current pose)."""
     obj = env.model.objects[int(env.model.object_index.numpy()[w])].to_trimesh()
     return obj.apply_transform(env.object_pose_matrix(w) if pose is None else pose)
+
+
+@wp.kernel
+def _holder_distance_kernel(
+    holder: touch_kernels.HolderGeometry, hw: wp.array(dtype=wp.int32), points: wp.array(dtype=wp.vec3),
+    bound: wp.array(dtype=float), out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    out[i] = touch_kernels.holder_distance(holder, hw[i], points[i], bound[i])
+
+
+def test_the_holder_distance_is_exact_near_its_links_and_a_lower_bound_beyond(held):
+    """``kernels.touch.holder_distance`` against the description's link boxes in NumPy
+    (``hand_distance`` at the holder's recorded wrist and bends): the lesser of the bound and the
+    exact distance below ``HOLDER_EXACT``, never more than either beyond; the bound where a world
+    has no holder."""
+    geometry, hand = held.model.holder_geometry, held.holder.hand
+    worlds = np.flatnonzero(geometry.active.numpy())
+    rng = np.random.default_rng(0)
+    hw, local, exact = [], [], []
+    for w in worlds:
+        wrist, bend = held.state.holder_wrist.numpy()[w], held.state.holder_bend.numpy()[w]
+        points = _posed_link_points(hand, wrist, bend, count=1000, seed=int(w))
+        points = points + rng.normal(0.0, 0.015, points.shape)  # inside the links, near them and beyond 1 cm
+        pose = held.object_pose_matrix(w)
+        hw.append(np.full(len(points), w))
+        local.append((points - pose[:3, 3]) @ pose[:3, :3])
+        exact.append(hand_distance(hand, wrist, bend, points))
+    hw, local, exact = np.concatenate(hw), np.concatenate(local), np.concatenate(exact)
+    bound = np.where(rng.random(len(hw)) < 0.5, 1.0e6, rng.uniform(0.0, 0.04, len(hw)))
+    hw[:200] = -1  # no holder
+    out = wp.zeros(len(hw), dtype=float, device="cpu")
+    wp.launch(_holder_distance_kernel, len(hw), [geometry, wp.array(hw.astype(np.int32), dtype=wp.int32, device="cpu"),
+              wp.array(local.astype(np.float32), dtype=wp.vec3, device="cpu"),
+              wp.array(bound.astype(np.float32), dtype=float, device="cpu"), out], device="cpu")
+    out = out.numpy().astype(np.float64)
+    np.testing.assert_allclose(out[:200], bound[:200], rtol=1e-6)
+    out, exact, bound = out[200:], exact[200:], bound[200:]
+    reference = np.minimum(bound, exact)
+    near = reference < float(touch_kernels.HOLDER_EXACT)
+    assert near.sum() > 1000 and (~near).sum() > 1000 and (exact < 0.0).sum() > 100
+    np.testing.assert_allclose(out[near], reference[near], atol=1e-5)
+    assert (out <= reference + 1e-5).all()
 
 
 def test_the_expert_finds_stable_grasps(held):
