@@ -140,7 +140,8 @@ def holder_distance(holder: HolderGeometry, hw: int, p: wp.vec3, bound: float) -
     sphere that bounds all links, that sphere stands in for the whole hand. A link or box whose
     sphere is no nearer than the least distance so far (``bound`` to begin with: callers pass the
     object's distance, so the holder's links behind the object cost one sphere test) is passed
-    over, which leaves the result unchanged."""
+    over: where the distance is exact the result is the same as a search from infinity's, and
+    beyond its lower bound is as tight or tighter."""
     d = float(bound)
     if hw < 0:
         return d
