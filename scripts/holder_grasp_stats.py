@@ -50,12 +50,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     rotator = None if args.thumb_rotator == "none" else float(args.thumb_rotator)
+    common = {"thumb_rotator": rotator, "max_poses": args.max_poses, "cone_deg": args.cone_deg}
     holders = {}
     for item in args.holders.split(","):
         name, _, path = item.partition("=")
-        holders[name] = HolderConfig(mode="policy", policy=path, thumb_rotator=rotator, max_poses=args.max_poses,
-                                       cone_deg=args.cone_deg) if path \
-            else HolderConfig(mode=name, thumb_rotator=rotator, max_poses=args.max_poses, cone_deg=args.cone_deg)
+        holders[name] = HolderConfig(mode="policy", policy=path, **common) if path else HolderConfig(mode=name, **common)
     rng = np.random.default_rng(args.seed)
     families = {
         "primitives": [random_primitive(rng) for _ in range(args.objects)],
