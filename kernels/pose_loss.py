@@ -29,11 +29,14 @@ Terms (index into the ``(H, NUM_TERMS)`` outputs):
 ``placement_gap`` measures how far apart two placements of the model are (``distinct_placements``
 in the estimator: symmetric copies of one placement count once).
 
-The model is object 0 of a ``kernels.sdf.ObjectSDFData`` baked with node normals
+Each model is an object of a ``kernels.sdf.ObjectSDFData`` baked with node normals
 (``warp_touch.sdf.ObjectSDF.build(..., normals=True)``): its distance comes from the grid
 (``sdf.object_grid_distance_grad``: trilinear, plus the distance to the grid box outside it;
 normals from the nearest node), or, with ``exact`` set, from ``sdf.mesh_signed_distance`` within
 ``max_dist`` (the grid is the fallback beyond it); the free-space term always uses the grid.
+``cloud_pose_system`` refines hypotheses of many clouds, each with its own model, in one launch
+(a ``CloudLayout`` says where each cloud's contacts, free balls and rays lie in flat arrays);
+``pose_system`` is the one-cloud case against object 0.
 
 The residuals are functions (``_contact_residuals``, ``_free_residual``, ``_ray_residual``,
 ``_robust``). After ``warp_touch.kernels.enable_gradients()`` a ``wp.Tape`` differentiates
@@ -42,6 +45,7 @@ free balls and the depth rays (``robust_loss`` launches it for that, loss only);
 ``kernels.pose_tape.apply_twist`` gives the gradient with respect to a twist.
 """
 
+import numpy as np
 import warp as wp
 
 from warp_touch.kernels.sdf import (ObjectSDFData, mesh_signed_distance, object_grid_distance_grad, object_matching_normal,
@@ -66,11 +70,11 @@ def _robust(weight: float, r2: float):
 
 @wp.func
 def _contact_residuals(
-    sdf: ObjectSDFData, exact: int, max_dist: float, inv: wp.transform, rot: wp.quat, p: wp.vec3, n: wp.vec3,
+    sdf: ObjectSDFData, obj: int, exact: int, max_dist: float, inv: wp.transform, rot: wp.quat, p: wp.vec3, n: wp.vec3,
     contact_offset: float, sigma: wp.vec4,
 ):
-    """Residuals of contact p (world, metres) with measured normal n (world, unit) against the model
-    at the pose whose inverse is ``inv`` and rotation ``rot``.
+    """Residuals of contact p (world, metres) with measured normal n (world, unit) against model
+    ``obj`` at the pose whose inverse is ``inv`` and rotation ``rot``.
 
     Returns (r, gw, e, mw): the point residual (signed distance - contact_offset) / sigma[0], the
     distance's gradient in the world frame (vec3, 1 per metre), the normal residual
@@ -80,26 +84,26 @@ def _contact_residuals(
     to it is the gradient even though the query's own adjoint ignores the sign).
     """
     x = wp.transform_point(inv, p)
-    d, g = object_grid_distance_grad(sdf, 0, x)
-    m = object_node_normal(sdf, 0, x)
+    d, g = object_grid_distance_grad(sdf, obj, x)
+    m = object_node_normal(sdf, obj, x)
     if exact == 1:
-        mesh = sdf.mesh_id[0]
+        mesh = sdf.mesh_id[obj]
         found, de, ge, face = mesh_signed_distance(mesh, x, max_dist)
         if found == 1:
             d = de
             g = ge
             m = wp.mesh_eval_face_normal(mesh, face)
-    m = object_matching_normal(sdf, 0, x, m, wp.quat_rotate_inv(rot, n))
+    m = object_matching_normal(sdf, obj, x, m, wp.quat_rotate_inv(rot, n))
     mw = wp.quat_rotate(rot, m)
     return (d - contact_offset) / sigma[0], wp.quat_rotate(rot, g), (mw - n) / sigma[1], mw
 
 
 @wp.func
-def _free_residual(sdf: ObjectSDFData, inv: wp.transform, rot: wp.quat, ball: wp.vec4, sigma_free: float):
-    """(r, gw): the overlap (radius - grid signed distance of the ball's centre) / sigma_free of a
-    free-space ball (x, y, z, radius; world, metres), positive when model surface lies inside it,
-    and the distance's gradient in the world frame."""
-    d, g = object_grid_distance_grad(sdf, 0, wp.transform_point(inv, wp.vec3(ball[0], ball[1], ball[2])))
+def _free_residual(sdf: ObjectSDFData, obj: int, inv: wp.transform, rot: wp.quat, ball: wp.vec4, sigma_free: float):
+    """(r, gw): the overlap (radius - grid signed distance of the ball's centre to model ``obj``) /
+    sigma_free of a free-space ball (x, y, z, radius; world, metres), positive when model surface
+    lies inside it, and the distance's gradient in the world frame."""
+    d, g = object_grid_distance_grad(sdf, obj, wp.transform_point(inv, wp.vec3(ball[0], ball[1], ball[2])))
     return (ball[3] - d) / sigma_free, wp.quat_rotate(rot, g)
 
 
@@ -123,23 +127,56 @@ def _ray_residual(mesh: wp.uint64, inv: wp.transform, rot: wp.quat, o: wp.vec3, 
     return 0, MISS_RESIDUAL, wp.vec3(0.0), dw, 0.0
 
 
+@wp.struct
+class CloudLayout:
+    """Where each of C contact clouds lies in the flat arrays of ``cloud_pose_system``, and its settings.
+
+    object_index: (C,) int32, the cloud's model in the ``ObjectSDFData``; pivot: (C,) vec3, the
+    world point its twists rotate about, metres; contact_offset: (C,) float32, its point
+    residual's zero, metres (the contacts lie this far outside the surface); weight: (C,) vec4,
+    its four terms' weights (each already divided by the cloud's residual count);
+    point_start, free_start, ray_start: (C + 1,) int32, cloud c's contacts are
+    ``points[point_start[c]:point_start[c + 1]]`` (likewise its free balls and depth rays).
+    """
+
+    object_index: wp.array(dtype=wp.int32)
+    pivot: wp.array(dtype=wp.vec3)
+    contact_offset: wp.array(dtype=wp.float32)
+    weight: wp.array(dtype=wp.vec4)
+    point_start: wp.array(dtype=wp.int32)
+    free_start: wp.array(dtype=wp.int32)
+    ray_start: wp.array(dtype=wp.int32)
+
+
+def cloud_layout(object_index, pivot, contact_offset, weight, n_points, n_free, n_rays, device=None) -> CloudLayout:
+    """A ``CloudLayout`` from NumPy: (C,) object indices, (C, 3) pivots [m], (C,) offsets [m],
+    (C, 4) weights and the (C,) counts of each cloud's contacts, free balls and depth rays."""
+    starts = lambda n: wp.array(np.concatenate([[0], np.cumsum(n)]).astype(np.int32), dtype=wp.int32, device=device)
+    layout = CloudLayout()
+    layout.object_index = wp.array(np.asarray(object_index, dtype=np.int32), dtype=wp.int32, device=device)
+    layout.pivot = wp.array(np.asarray(pivot, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
+    layout.contact_offset = wp.array(np.asarray(contact_offset, dtype=np.float32), dtype=wp.float32, device=device)
+    layout.weight = wp.array(np.asarray(weight, dtype=np.float32).reshape(-1, 4), dtype=wp.vec4, device=device)
+    layout.point_start, layout.free_start, layout.ray_start = starts(n_points), starts(n_free), starts(n_rays)
+    return layout
+
+
 @wp.kernel
 def _pose_system_kernel(
     # model
     sdf: ObjectSDFData,
     exact: int,
     max_dist: float,
+    layout: CloudLayout,
     # data in
     poses_in: wp.array(dtype=wp.transform),
-    pivot: wp.vec3,
+    cloud_in: wp.array(dtype=wp.int32),
     points_in: wp.array(dtype=wp.vec3),
     normals_in: wp.array(dtype=wp.vec3),
-    contact_offset: float,
     free_in: wp.array(dtype=wp.vec4),
     ray_origin_in: wp.array(dtype=wp.vec3),
     ray_target_in: wp.array(dtype=wp.vec3),
     sigma: wp.vec4,
-    weight: wp.vec4,
     # data out
     loss_out: wp.array2d(dtype=float),
     grad_out: wp.array2d(dtype=wp.spatial_vector),
@@ -147,30 +184,33 @@ def _pose_system_kernel(
 ):
     """Robust loss per term, its gradient w.r.t. the twist xi, and the Gauss-Newton matrix.
 
-    One thread per hypothesis h (launch dim = H); each loops over all residuals.
+    One thread per hypothesis h (launch dim = H); each loops over the residuals of its cloud.
 
     Args:
-        sdf: the model as object 0 (grid with node normals; its mesh, object frame, metres, is
-            used when ``exact`` is 1 and for the depth rays).
+        sdf: the models (grids with node normals; a model's mesh, object frame, metres, is used
+            when ``exact`` is 1 and for the depth rays).
         exact: 1 to take distances and normals from the mesh (within ``max_dist``), 0 for the grid.
         max_dist: search radius of the exact query, metres.
+        layout: the clouds' model, pivot, offset, weights and spans in the flat arrays below.
         poses_in: (H,) object-to-world transforms, quaternion xyzw.
-        pivot: world point the twist's rotation acts about, metres.
-        points_in: (N,) contact points, world, metres.
+        cloud_in: (H,) int32, the cloud hypothesis h explains.
+        points_in: (N,) contact points of all clouds, world, metres.
         normals_in: (N,) measured outward unit normals, world.
-        contact_offset: the point residual's zero, metres: the contacts lie this far outside the
-            surface.
         free_in: (M,) free-space balls (x, y, z, radius), world, metres.
         ray_origin_in: (Q,) depth ray origins (camera centres), world, metres.
         ray_target_in: (Q,) observed surface points seen along each ray, world, metres.
         sigma: scales of the (point, normal, free, depth) residuals (metres, unitless, metres, metres).
-        weight: weights of the four terms (each already divided by its residual count).
         loss_out: (H, 4) float32 weighted robust loss per term.
         grad_out: (H, 4) spatial_vector gradient of each term's loss w.r.t. xi (linear first).
         jtj_out: (H,) spatial_matrix Gauss-Newton matrix sum_i w_i J_i^T J_i of the weighted total.
     """
     h = wp.tid()
-    mesh = sdf.mesh_id[0]
+    c = cloud_in[h]
+    obj = layout.object_index[c]
+    pivot = layout.pivot[c]
+    weight = layout.weight[c]
+    contact_offset = layout.contact_offset[c]
+    mesh = sdf.mesh_id[obj]
     pose = poses_in[h]
     inv = wp.transform_inverse(pose)
     rot = wp.transform_get_rotation(pose)
@@ -182,9 +222,9 @@ def _pose_system_kernel(
     ln = float(0.0)
     gp = wp.spatial_vector()
     gn = wp.spatial_vector()
-    for i in range(points_in.shape[0]):
+    for i in range(layout.point_start[c], layout.point_start[c + 1]):
         p = points_in[i]
-        r, gw, e, mw = _contact_residuals(sdf, exact, max_dist, inv, rot, p, normals_in[i], contact_offset, sigma)
+        r, gw, e, mw = _contact_residuals(sdf, obj, exact, max_dist, inv, rot, p, normals_in[i], contact_offset, sigma)
         jac = wp.spatial_vector(-gw, wp.cross(gw, p - pivot))
         w = 1.0 / (1.0 + r * r)
         lp += _robust(weight[0], r * r)
@@ -205,9 +245,9 @@ def _pose_system_kernel(
     # free-space balls: penalise model surface closer than the radius
     lf = float(0.0)
     gf = wp.spatial_vector()
-    for i in range(free_in.shape[0]):
+    for i in range(layout.free_start[c], layout.free_start[c + 1]):
         ball = free_in[i]
-        r, gw = _free_residual(sdf, inv, rot, ball, sigma[2])
+        r, gw = _free_residual(sdf, obj, inv, rot, ball, sigma[2])
         if r > 0.0:
             jac = wp.spatial_vector(gw, -wp.cross(gw, wp.vec3(ball[0], ball[1], ball[2]) - pivot)) / sigma[2]
             w = weight[2] / (1.0 + r * r)
@@ -218,7 +258,7 @@ def _pose_system_kernel(
     # render and compare: model depth along observed rays
     ld = float(0.0)
     gd = wp.spatial_vector()
-    for i in range(ray_origin_in.shape[0]):
+    for i in range(layout.ray_start[c], layout.ray_start[c + 1]):
         o = ray_origin_in[i]
         hit, r, mw, dw, s = _ray_residual(mesh, inv, rot, o, ray_target_in[i], sigma[3])
         ld += _robust(weight[3], r * r)
@@ -240,6 +280,36 @@ def _pose_system_kernel(
     jtj_out[h] = jtj
 
 
+def cloud_pose_system(
+    sdf: ObjectSDFData,
+    exact: bool,
+    max_dist: float,
+    layout: CloudLayout,
+    poses: wp.array,
+    cloud: wp.array,
+    points: wp.array,
+    normals: wp.array,
+    free: wp.array,
+    ray_origin: wp.array,
+    ray_target: wp.array,
+    sigma,
+    loss: wp.array,
+    grad: wp.array,
+    jtj: wp.array,
+    device=None,
+):
+    """Launch ``_pose_system_kernel`` over the H hypotheses of ``poses``, hypothesis h explaining
+    cloud ``cloud[h]`` of ``layout`` (arguments as there): many clouds, each with its own model,
+    in one launch."""
+    wp.launch(
+        _pose_system_kernel,
+        dim=poses.shape[0],
+        inputs=[sdf, int(exact), float(max_dist), layout, poses, cloud, points, normals, free, ray_origin, ray_target, wp.vec4(*sigma)],
+        outputs=[loss, grad, jtj],
+        device=device,
+    )
+
+
 def pose_system(
     sdf: ObjectSDFData,
     exact: bool,
@@ -259,28 +329,13 @@ def pose_system(
     jtj: wp.array,
     device=None,
 ):
-    """Launch ``_pose_system_kernel`` over the H hypotheses of ``poses`` (arguments as there)."""
-    wp.launch(
-        _pose_system_kernel,
-        dim=poses.shape[0],
-        inputs=[
-            sdf,
-            int(exact),
-            float(max_dist),
-            poses,
-            wp.vec3(*pivot),
-            points,
-            normals,
-            float(contact_offset),
-            free,
-            ray_origin,
-            ray_target,
-            wp.vec4(*sigma),
-            wp.vec4(*weight),
-        ],
-        outputs=[loss, grad, jtj],
-        device=device,
-    )
+    """``cloud_pose_system`` for one cloud against object 0 of ``sdf``: every hypothesis of
+    ``poses`` explains all of ``points``, ``free`` and the rays; ``pivot`` (3,) metres,
+    ``contact_offset`` metres, ``weight`` the four terms' weights."""
+    layout = cloud_layout([0], [pivot], [contact_offset], [weight], [points.shape[0]], [free.shape[0]], [ray_origin.shape[0]], device)
+    cloud = wp.zeros(poses.shape[0], dtype=wp.int32, device=device)
+    cloud_pose_system(sdf, exact, max_dist, layout, poses, cloud, points, normals, free, ray_origin, ray_target, sigma,
+                      loss, grad, jtj, device)
 
 
 def robust_loss(

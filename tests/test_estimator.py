@@ -1,5 +1,4 @@
 import json
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -14,8 +13,8 @@ from warp_touch.io import write_run
 from warp_touch.kernels import pose_loss
 from warp_touch.metrics import add_s, sample_model_points
 from warp_touch.pose import estimate
-from warp_touch.pose.estimator import (PoseConfig, _Problem, apply_twist, distinct_best, distinct_placements,
-                                       prepare_model, to_transforms)
+from warp_touch.pose.estimator import (ContactCloud, PoseConfig, _prepare, apply_twist, distinct_best, distinct_placements,
+                                       estimate_batch, prepare_model, to_transforms)
 from warp_touch.pose.reconstruct import reconstruct_surface
 from warp_touch.pose.synthetic import make_cloud
 
@@ -163,6 +162,33 @@ def test_same_seed_gives_the_same_pose(device):
     assert np.array_equal(runs[0].pose, runs[1].pose)
 
 
+def test_a_batch_of_clouds_gives_each_the_estimate_it_gets_alone(device):
+    """``estimate_batch`` refines the hypotheses of clouds of different models (a cube, a banana,
+    the tool; sparse and local synthetic clouds, with free space and without) in the same launches;
+    each result equals ``estimate`` on that cloud alone, bit for bit, and a cloud too small to
+    estimate gets None with ``skip_invalid`` and a named error without it."""
+    banana, tool = concave_mesh("011_banana"), concave_mesh("tool")
+    clouds = []
+    for k, (mesh, density) in enumerate([(CUBE, "sparse"), (banana, "local"), (tool, "sparse"), (CUBE, "local")]):
+        c = make_cloud(mesh.vertices, mesh.faces, density, seed=10 + k)
+        clouds.append(ContactCloud(c.points, c.normals, mesh.vertices, mesh.faces, c.viewpoint_origin,
+                                   c.free_space if k % 2 == 0 else None, contact_offset=0.001 * k))
+    config = PoseConfig(grid_viewpoints=12, grid_inplane=6)
+    alone = [estimate(c.points, c.normals, c.vertices, c.faces, c.viewpoint_origin, c.free_space, seed=5, device=device,
+                      config=config, contact_offset=c.contact_offset) for c in clouds]
+    small = ContactCloud(clouds[0].points[:5], clouds[0].normals[:5], CUBE.vertices, CUBE.faces)
+    batch = estimate_batch(clouds[:2] + [small] + clouds[2:], seed=5, device=device, config=config, skip_invalid=True)
+    assert batch[2] is None
+    batch = batch[:2] + batch[3:]
+    for one, many in zip(alone, batch):
+        np.testing.assert_array_equal(many.pose, one.pose)
+        assert many.score == one.score and len(many.ranked) == len(one.ranked)
+        np.testing.assert_array_equal(np.array([p for p, _ in many.ranked]), np.array([p for p, _ in one.ranked]))
+        assert many.loss_terms == one.loss_terms and many.fit == one.fit
+    with pytest.raises(InputError, match="cloud 1: the contact cloud has 5 points"):
+        estimate_batch([clouds[0], small], device=device, config=config)
+
+
 def test_ball_pivoting_surface_and_splat_fallback():
     g = np.stack(np.meshgrid(np.arange(10), np.arange(10)), -1).reshape(-1, 2) * 0.003
     plane = np.hstack([g, np.zeros((100, 1))])
@@ -285,11 +311,9 @@ def test_uncovered_fraction_prefers_the_pose_the_contacts_cover(device):
     g = np.stack(np.meshgrid(np.linspace(-0.045, 0.045, 10), np.linspace(-0.045, 0.045, 10)), -1).reshape(-1, 2)
     points = np.hstack([np.full((100, 1), 0.05), g]) + [0.0, 0.0, 0.15]
     normals = np.tile([1.0, 0.0, 0.0], (100, 1))
-    empty = np.zeros((0, 3))
-    with ThreadPoolExecutor(1) as pool:
-        problem = _Problem(model, PoseConfig(), points, normals, np.zeros((0, 4)), (empty, empty),
-                           np.array([0.4, 0.0, 0.15]), wp.get_device(device), pool)
-        frac = problem.uncovered(np.stack([np.eye(3)] * 2), np.array([[0.0, 0.0, 0.15], [0.0, 0.04, 0.15]]))
+    cloud = _prepare(ContactCloud(points, normals, CUBE.vertices, CUBE.faces, np.array([0.4, 0.0, 0.15])), 0, wp.get_device(device), PoseConfig())
+    assert cloud.model is model
+    frac = cloud.uncovered(PoseConfig(), np.stack([np.eye(3)] * 2), np.array([[0.0, 0.0, 0.15], [0.0, 0.04, 0.15]]))
     assert frac[0] == 0.0 and frac[1] > 0.0
 
 

@@ -38,7 +38,7 @@ import warp as wp
 from warp_touch.env import NUM_FINGERS, NUM_REGIONS, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.metrics import add_s, auc_add_s, sample_model_points
-from warp_touch.pose import PoseConfig, estimate
+from warp_touch.pose import ContactCloud, PoseConfig, estimate_batch
 from warp_touch.pose.estimator import Stage
 
 TERMS = "TMBPD"
@@ -138,20 +138,21 @@ def repeated(memory: ShortMemory, wrist: torch.Tensor, action: torch.Tensor) -> 
 def pose_feedback(env: TouchEnv, worlds: np.ndarray, model_points: list[np.ndarray], seed: int = 0, pose_config=None) -> torch.Tensor:
     """R_P (W,) float32: AUC of ADD-S of the pose estimated from each listed world's contacts
     (``worlds``, indices), against the world's true object pose; 0 for the other worlds and for
-    worlds with too few contacts to estimate. ``model_points[o]``: ADD-S sample points of object o."""
+    worlds with too few contacts to estimate. ``model_points[o]``: ADD-S sample points of object o.
+    All listed worlds are estimated in one ``estimate_batch`` call."""
     reward = torch.zeros(env.num_worlds)
     object_index = env.model.object_index.numpy()
     start = env.state.wrist_start.numpy()
+    clouds = []
     for w in worlds:
         contacts = env.contacts(int(w))
         obj = env.model.objects[object_index[w]]
-        try:
-            est = estimate(contacts["points"], contacts["normals"], obj.vertices, obj.faces,
-                           viewpoint_origin=start[w, :3], seed=seed, device=env.device, config=pose_config,
-                           contact_offset=env.config.contact_offset)
-        except InputError:
-            continue
-        reward[w] = auc_add_s([add_s(est.pose, env.object_pose_matrix(int(w)), model_points[object_index[w]])])
+        clouds.append(ContactCloud(contacts["points"], contacts["normals"], obj.vertices, obj.faces,
+                                   viewpoint_origin=start[w, :3], contact_offset=env.config.contact_offset))
+    estimates = estimate_batch(clouds, seed=seed, device=env.device, config=pose_config, skip_invalid=True)
+    for w, est in zip(worlds, estimates):
+        if est is not None:
+            reward[w] = auc_add_s([add_s(est.pose, env.object_pose_matrix(int(w)), model_points[object_index[w]])])
     return reward
 
 

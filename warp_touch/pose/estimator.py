@@ -329,93 +329,147 @@ def _farthest_points(points, k, rng):
     return np.array(idx)
 
 
-class _Problem:
-    """The Warp arrays of one estimate and the batched Levenberg-Marquardt refinement."""
+@dataclass
+class _Cloud:
+    """One estimate's validated inputs and what the search derives from them once.
 
-    def __init__(self, model, config, points, normals, free, rays, viewpoint_origin, device, pool, residual_offset=0.0):
-        self.model, self.config, self.device = model, config, device
-        self.residual_offset = residual_offset
-        self.pool = pool
-        self.threads = config.cpu_threads if device.is_cpu else 1
-        self.pivot = points.mean(axis=0)
-        self.tree = cKDTree(points)
-        self.radius = float(np.max(np.linalg.norm(points - self.pivot, axis=1)))
-        self.toward = (viewpoint_origin - self.pivot) / np.linalg.norm(viewpoint_origin - self.pivot)
-        vec3 = lambda a: wp.array(np.asarray(a, dtype=np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
-        self.points_all, self.normals_all = vec3(points), vec3(normals)
-        idx = _farthest_points(points, config.coarse_points, np.random.default_rng(0))
-        self.points_coarse, self.normals_coarse = vec3(points[idx]), vec3(normals[idx])
-        self.counts = {"all": len(points), "coarse": len(idx)}
-        vec4 = lambda a: wp.array(np.asarray(a, dtype=np.float32).reshape(-1, 4), dtype=wp.vec4, device=device)
-        self.free_all = vec4(free)
-        self.free_coarse = vec4(free[_farthest_points(free[:, :3], config.coarse_free, np.random.default_rng(0))])
-        self.n_free = {"all": len(free), "coarse": min(len(free), config.coarse_free)}
-        self.ray_origin, self.ray_target = vec3(rays[0]), vec3(rays[1])
-        self.empty_rays = vec3(np.zeros((0, 3)))
-        self.n_rays = len(rays[0])
+    model: its ``PoseModel``; points, normals: (N, 3) contacts moved against their normals by the
+    offset's share and their unit normals, world, metres; contacts: (N, 3) the contacts as given
+    (for the fit verdict); free: (M, 4) free-space balls; rays: (origins, targets), each (Q, 3),
+    the depth rays; viewpoint_origin: (3,); contact_offset: the given offset, metres, and
+    residual_offset the point residual's zero; surface: the reconstruction method.
+    """
 
-    def evaluate(self, rot, trans, stage):
-        """Per-hypothesis loss per term (H, 4), gradient (H, 4, 6) and Gauss-Newton matrix (H, 6, 6)."""
-        c, m, h = self.config, self.model, len(rot)
-        if stage.all_points:
-            pts, nrm, free = self.points_all, self.normals_all, self.free_all
-        else:
-            pts, nrm, free = self.points_coarse, self.normals_coarse, self.free_coarse
-        subset = "all" if stage.all_points else "coarse"
-        n, n_free = self.counts[subset], self.n_free[subset]
-        rays = (self.ray_origin, self.ray_target) if stage.exact and self.n_rays else (self.empty_rays, self.empty_rays)
-        n_rays = self.n_rays if stage.exact else 0
-        weight = term_weights(c, n, n_free, n_rays)
-        sigma = term_scales(c, stage)
+    model: PoseModel
+    points: np.ndarray
+    normals: np.ndarray
+    contacts: np.ndarray
+    free: np.ndarray
+    rays: tuple
+    viewpoint_origin: np.ndarray
+    contact_offset: float
+    residual_offset: float
+    surface: str
 
-        def launch(part):
-            r, t = part
-            loss = wp.zeros((len(r), pose_loss.NUM_TERMS), dtype=float, device=self.device)
-            grad = wp.zeros((len(r), pose_loss.NUM_TERMS), dtype=wp.spatial_vector, device=self.device)
-            jtj = wp.zeros(len(r), dtype=wp.spatial_matrix, device=self.device)
-            pose_loss.pose_system(
-                m.sdf.data, stage.exact, c.exact_max_dist,
-                to_transforms(r, t, self.device), self.pivot, pts, nrm, self.residual_offset, free, rays[0], rays[1],
-                sigma, weight, loss, grad, jtj, device=self.device,
-            )
-            return loss.numpy(), grad.numpy(), jtj.numpy()
+    def __post_init__(self):
+        self.pivot = self.points.mean(axis=0)
+        self.tree = cKDTree(self.points)
+        self.radius = float(np.max(np.linalg.norm(self.points - self.pivot, axis=1)))
+        self.toward = (self.viewpoint_origin - self.pivot) / np.linalg.norm(self.viewpoint_origin - self.pivot)
 
-        # a CPU launch runs on one thread and releases the GIL: shard large batches over threads
-        shards = self.threads if h >= MIN_SHARD * self.threads else 1
-        parts = list(zip(np.array_split(rot, shards), np.array_split(trans, shards)))
-        results = list(self.pool.map(launch, parts)) if shards > 1 else [launch(parts[0])]
-        return tuple(np.concatenate([res[k] for res in results]).astype(np.float64) for k in range(3))
+    def subset(self, config, coarse: bool) -> tuple:
+        """(points, normals, free) of the stages without ``all_points`` (farthest-point subsets of
+        ``coarse_points`` contacts and ``coarse_free`` balls) or of the others (all)."""
+        if not coarse:
+            return self.points, self.normals, self.free
+        idx = _farthest_points(self.points, config.coarse_points, np.random.default_rng(0))
+        free = self.free[_farthest_points(self.free[:, :3], config.coarse_free, np.random.default_rng(0))]
+        return self.points[idx], self.normals[idx], free
 
-    def uncovered(self, rot, trans, coarse=False):
+    def uncovered(self, config, rot, trans, coarse=False):
         """(H,) fraction of the model's coverage samples, at each pose, that face the explorer
         (normal within acos(coverage_cos) of the direction to ``viewpoint_origin``), lie within the
         cloud's radius of its centroid, and are farther than ``coverage_gap`` from every contact:
         surface the explorer would have touched had the object been there. ``coarse``: the
         ``model_samples`` surface samples instead (4x fewer, for pruning large batches)."""
-        c, m = self.config, self.model
+        m = self.model
         samples, normals = (m.samples, m.sample_normals) if coarse else (m.coverage_samples, m.coverage_normals)
         # facing and nearness in the object frame: the explorer direction and the cloud centre mapped back
         toward = np.einsum("hji,j->hi", rot, self.toward)
         centre = np.einsum("hji,hj->hi", rot, self.pivot - trans)
         near = ((samples[None] - centre[:, None]) ** 2).sum(axis=2) < self.radius**2
-        candidate = (toward @ normals.T > c.coverage_cos) & near
+        candidate = (toward @ normals.T > config.coverage_cos) & near
         h, s = np.nonzero(candidate)
         world = np.einsum("nij,nj->ni", rot[h], samples[s]) + trans[h]
         uncovered = np.zeros_like(candidate)
-        uncovered[h, s] = np.isinf(self.tree.query(world, distance_upper_bound=c.coverage_gap)[0])
+        uncovered[h, s] = np.isinf(self.tree.query(world, distance_upper_bound=config.coverage_gap)[0])
         return uncovered.mean(axis=1)
 
-    def refine(self, rot, trans, stage):
+
+_SDF_CACHE: list = []
+"""The last few packed model sets of ``_packed_sdf``: [(models, ObjectSDF)], newest last."""
+
+
+def _packed_sdf(models: list) -> ObjectSDF:
+    """One ``ObjectSDF`` holding the grids and meshes of ``models`` (``PoseModel``s, object i the
+    i-th); a single model's own. Kept for the last two sets (a training's worlds ask for the same
+    set every time)."""
+    if len(models) == 1:
+        return models[0].sdf
+    for cached, sdf in _SDF_CACHE:
+        if len(cached) == len(models) and all(a is b for a, b in zip(cached, models)):
+            return sdf
+    sdfs = [m.sdf for m in models]
+    sdf = ObjectSDF([s.meshes[0] for s in sdfs], [s.wp_meshes[0] for s in sdfs], [s.grids[0] for s in sdfs], sdfs[0].band, sdfs[0].device)
+    _SDF_CACHE.append((list(models), sdf))
+    del _SDF_CACHE[:-2]
+    return sdf
+
+
+class _Problem:
+    """The Warp arrays of one batch of clouds (``_Cloud``) and the batched Levenberg-Marquardt
+    refinement of hypotheses of all of them at once: hypothesis h explains cloud ``owner[h]``."""
+
+    def __init__(self, clouds: list, config, device, pool):
+        self.clouds, self.config, self.device, self.pool = clouds, config, device, pool
+        self.threads = config.cpu_threads if device.is_cpu else 1
+        models = list({id(c.model): c.model for c in clouds}.values())
+        self.sdf = _packed_sdf(models)
+        self.object_index = np.array([next(i for i, m in enumerate(models) if m is c.model) for c in clouds])
+        self.pivot = np.array([c.pivot for c in clouds])
+        vec = lambda parts, n: wp.array(np.concatenate(parts).astype(np.float32).reshape(-1, n), dtype=wp.vec3 if n == 3 else wp.vec4, device=device)
+        self.data, self.layouts = {}, {}
+        for coarse in (True, False):
+            pts, nrm, free = zip(*(c.subset(config, coarse) for c in clouds))
+            self.data[coarse] = (vec(pts, 3), vec(nrm, 3), vec(free, 4))
+            for exact in (False, True):
+                # the depth rays count in the exact stages only
+                n_rays = [len(c.rays[0]) if exact else 0 for c in clouds]
+                weight = [term_weights(config, len(p), len(f), q) for p, f, q in zip(pts, free, n_rays)]
+                self.layouts[coarse, exact] = pose_loss.cloud_layout(
+                    self.object_index, self.pivot, [c.residual_offset for c in clouds], weight,
+                    [len(p) for p in pts], [len(f) for f in free], n_rays, device)
+        self.rays = {False: (vec([np.zeros((0, 3))], 3), vec([np.zeros((0, 3))], 3)),
+                     True: (vec([c.rays[0] for c in clouds], 3), vec([c.rays[1] for c in clouds], 3))}
+
+    def evaluate(self, rot, trans, owner, stage):
+        """Per-hypothesis loss per term (H, 4), gradient (H, 4, 6) and Gauss-Newton matrix (H, 6, 6)."""
+        pts, nrm, free = self.data[not stage.all_points]
+        layout = self.layouts[not stage.all_points, stage.exact]
+        rays = self.rays[stage.exact]
+        sigma = term_scales(self.config, stage)
+
+        def launch(part):
+            r, t, o = part
+            loss = wp.zeros((len(r), pose_loss.NUM_TERMS), dtype=float, device=self.device)
+            grad = wp.zeros((len(r), pose_loss.NUM_TERMS), dtype=wp.spatial_vector, device=self.device)
+            jtj = wp.zeros(len(r), dtype=wp.spatial_matrix, device=self.device)
+            pose_loss.cloud_pose_system(
+                self.sdf.data, stage.exact, self.config.exact_max_dist, layout, to_transforms(r, t, self.device),
+                wp.array(o.astype(np.int32), dtype=wp.int32, device=self.device), pts, nrm, free, rays[0], rays[1],
+                sigma, loss, grad, jtj, device=self.device,
+            )
+            return loss.numpy(), grad.numpy(), jtj.numpy()
+
+        # a CPU launch runs on one thread and releases the GIL: shard large batches over threads
+        h = len(rot)
+        shards = self.threads if h >= MIN_SHARD * self.threads else 1
+        parts = list(zip(np.array_split(rot, shards), np.array_split(trans, shards), np.array_split(owner, shards)))
+        results = list(self.pool.map(launch, parts)) if shards > 1 else [launch(parts[0])]
+        return tuple(np.concatenate([res[k] for res in results]).astype(np.float64) for k in range(3))
+
+    def refine(self, rot, trans, owner, stage):
         """``stage.iterations`` damped Gauss-Newton steps on every hypothesis; returns rot, trans, loss (H, 4)."""
-        loss, grad, jtj = self.evaluate(rot, trans, stage)
+        pivot = self.pivot[owner]
+        loss, grad, jtj = self.evaluate(rot, trans, owner, stage)
         lam = np.full(len(rot), 1e-3)
         eye = np.eye(6)
         for _ in range(stage.iterations):
             diag = np.einsum("hii->hi", jtj)
             a = jtj + (lam[:, None] * diag + 1e-9 + 1e-6 * diag.mean(axis=1, keepdims=True))[:, :, None] * eye
             xi = -np.linalg.solve(a, grad.sum(axis=1)[:, :, None])[:, :, 0]
-            rot_new, trans_new = apply_twist(rot, trans, xi, self.pivot)
-            loss_new, grad_new, jtj_new = self.evaluate(rot_new, trans_new, stage)
+            rot_new, trans_new = apply_twist(rot, trans, xi, pivot)
+            loss_new, grad_new, jtj_new = self.evaluate(rot_new, trans_new, owner, stage)
             ok = loss_new.sum(axis=1) < loss.sum(axis=1)
             rot, trans = np.where(ok[:, None, None], rot_new, rot), np.where(ok[:, None], trans_new, trans)
             loss = np.where(ok[:, None], loss_new, loss)
@@ -539,19 +593,19 @@ def _observed_rays(surface, viewpoint_origin, config, device):
     return origins, targets
 
 
-def _prune(problem, model, config, rot, trans, total, stage):
-    """Indices of the hypotheses entering ``stage``: its ``keep`` best distinct ones by loss, then
-    up to ``coverage_keep`` more by loss plus the weighted uncovered fraction. Entering an exact
-    stage, distinctness is by placement (symmetric copies count once)."""
+def _prune(cloud, config, rot, trans, total, stage):
+    """Indices of one cloud's hypotheses entering ``stage``: its ``keep`` best distinct ones by
+    loss, then up to ``coverage_keep`` more by loss plus the weighted uncovered fraction. Entering
+    an exact stage, distinctness is by placement (symmetric copies count once)."""
     def distinct(score, keep):
         if stage.exact:  # few finalists: spend none on symmetric copies of one placement
-            return distinct_placements(rot, trans, score, keep, model, config.distinct_m)
+            return distinct_placements(rot, trans, score, keep, cloud.model, config.distinct_m)
         return distinct_best(rot, trans, score, keep, np.radians(config.distinct_deg), config.distinct_m)
 
     order = distinct(total, stage.keep)
     if stage.coverage_keep:
         # the ones already chosen first (in their order), then the rest by the covered score
-        score = total + config.weight_coverage * problem.uncovered(rot, trans, coarse=not stage.exact)
+        score = total + config.weight_coverage * cloud.uncovered(config, rot, trans, coarse=not stage.exact)
         score[order] = score.min() - len(order) + np.arange(len(order))
         order = distinct(score, len(order) + stage.coverage_keep)
     return order
@@ -565,36 +619,51 @@ def _ranking_loss(terms, config):
     return terms.sum(axis=1) + (config.free_rank_factor - 1.0) * terms[:, pose_loss.TERM_FREE]
 
 
-def _search(problem, model, config, points, normals, seed):
-    """Rotation-grid hypotheses refined stage by stage; returns ranked poses (K, 4, 4), scores (K,),
-    the best one's terms (5,): the four loss terms and the weighted uncovered fraction."""
-    rot = rotation_grid(config.grid_viewpoints, config.grid_inplane, seed)
-    rot, trans = _hypotheses(rot, model, points, normals, config.anchors, np.random.default_rng(seed))
+def _search(problem, config, seed):
+    """Rotation-grid hypotheses of every cloud of ``problem``, refined stage by stage in one batch;
+    returns per cloud ranked poses (K, 4, 4), scores (K,) and the best one's terms (5,): the four
+    loss terms and the weighted uncovered fraction. Each cloud's hypotheses and choices are its
+    own: a cloud comes out as it would alone."""
+    clouds = problem.clouds
+    grid = rotation_grid(config.grid_viewpoints, config.grid_inplane, seed)
+    starts = [_hypotheses(grid, c.model, c.points, c.normals, config.anchors, np.random.default_rng(seed)) for c in clouds]
+    rot, trans = np.concatenate([s[0] for s in starts]), np.concatenate([s[1] for s in starts])
+    owner = np.repeat(np.arange(len(clouds)), [len(s[0]) for s in starts])
     *search, final = config.stages
     loss = None
     for stage in search:
         if loss is not None:
-            order = _prune(problem, model, config, rot, trans, loss.sum(axis=1), stage)
-            rot, trans = rot[order], trans[order]
-        rot, trans, loss = problem.refine(rot, trans, stage)
+            total = loss.sum(axis=1)
+            keep = []
+            for k, cloud in enumerate(clouds):
+                mine = np.flatnonzero(owner == k)
+                keep.append(mine[_prune(cloud, config, rot[mine], trans[mine], total[mine], stage)])
+            order = np.concatenate(keep)
+            rot, trans, owner = rot[order], trans[order], owner[order]
+        rot, trans, loss = problem.refine(rot, trans, owner, stage)
 
-    # refine the best further; rank it among the other finalists under the final stage's loss plus
-    # the weighted uncovered fraction (which of the poses that fit the contacts equally well
-    # leaves the least explorer-facing surface untouched)
-    best = int(np.argmin(_ranking_loss(loss, config) + config.weight_coverage * problem.uncovered(rot, trans)))
-    rot_best, trans_best, loss_best = problem.refine(rot[best : best + 1], trans[best : best + 1], final)
-    others = np.delete(np.arange(len(rot)), best)
-    loss_others = problem.evaluate(rot[others], trans[others], final)[0]
-    rot_all = np.concatenate([rot_best, rot[others]])
-    trans_all = np.concatenate([trans_best, trans[others]])
-    terms = np.concatenate([loss_best, loss_others])
-    terms = np.concatenate([terms, config.weight_coverage * problem.uncovered(rot_all, trans_all)[:, None]], axis=1)
-    total = _ranking_loss(terms, config)
-    order = np.argsort(total, kind="stable")
-    poses = np.tile(np.eye(4), (len(order), 1, 1))
-    poses[:, :3, :3], poses[:, :3, 3] = rot_all[order], trans_all[order]
-    scores = np.exp(-total[order])
-    return poses, scores, terms[order[0]]
+    # refine each cloud's best further; rank it among its other finalists under the final stage's
+    # loss plus the weighted uncovered fraction (which of the poses that fit the contacts equally
+    # well leaves the least explorer-facing surface untouched)
+    mine = [np.flatnonzero(owner == k) for k in range(len(clouds))]
+    best = np.array([m[np.argmin(_ranking_loss(loss[m], config) + config.weight_coverage * c.uncovered(config, rot[m], trans[m]))]
+                     for m, c in zip(mine, clouds)])
+    rot_best, trans_best, loss_best = problem.refine(rot[best], trans[best], owner[best], final)
+    others = np.setdiff1d(np.arange(len(rot)), best)
+    loss_others = problem.evaluate(rot[others], trans[others], owner[others], final)[0]
+    results = []
+    for k, cloud in enumerate(clouds):
+        theirs = others[owner[others] == k]
+        rot_all = np.concatenate([rot_best[k : k + 1], rot[theirs]])
+        trans_all = np.concatenate([trans_best[k : k + 1], trans[theirs]])
+        terms = np.concatenate([loss_best[k : k + 1], loss_others[owner[others] == k]])
+        terms = np.concatenate([terms, config.weight_coverage * cloud.uncovered(config, rot_all, trans_all)[:, None]], axis=1)
+        total = _ranking_loss(terms, config)
+        order = np.argsort(total, kind="stable")
+        poses = np.tile(np.eye(4), (len(order), 1, 1))
+        poses[:, :3, :3], poses[:, :3, 3] = rot_all[order], trans_all[order]
+        results.append((poses, np.exp(-total[order]), terms[order[0]]))
+    return results
 
 
 def default_viewpoint(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -604,6 +673,108 @@ def default_viewpoint(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     mean_n = mean_n / np.linalg.norm(mean_n) if np.linalg.norm(mean_n) > 1e-6 else np.array([0.0, 0.0, 1.0])
     radius = float(np.max(np.linalg.norm(points - centre, axis=1)))
     return centre + mean_n * max(0.3, 4.0 * radius)
+
+
+@dataclass(frozen=True)
+class ContactCloud:
+    """One cloud for ``estimate_batch``: the arguments of ``estimate`` that belong to one cloud
+    (points, normals, vertices, faces, viewpoint_origin, free_space, contact_offset; as there)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    viewpoint_origin: np.ndarray | None = None
+    free_space: np.ndarray | None = None
+    contact_offset: float = 0.0
+
+
+def _prepare(cloud: ContactCloud, seed: int, device, config: PoseConfig) -> _Cloud:
+    """Validate one cloud and its model and derive what the search needs (raises InputError)."""
+    points, normals = validate_cloud(cloud.points, cloud.normals)
+    points, normals = downsample_cloud(points, normals, seed=seed)
+    contact_offset = check_contact_offset(cloud.contact_offset)
+    model = prepare_model(cloud.vertices, cloud.faces, config, device)
+    check_cloud_extent(points, cloud.vertices)
+    contacts = points
+    points = points - config.offset_along_normal * contact_offset * normals
+    free = free_balls(cloud.free_space, config.free_space_radius)
+    viewpoint_origin = cloud.viewpoint_origin
+    if viewpoint_origin is None:
+        viewpoint_origin = default_viewpoint(points, normals)
+    viewpoint_origin = np.asarray(viewpoint_origin, dtype=np.float64).reshape(-1)
+    if viewpoint_origin.shape != (3,) or not np.isfinite(viewpoint_origin).all():
+        raise InputError("viewpoint_origin must be a finite (3,) position in metres: fix the run file or omit it")
+    if np.linalg.norm(viewpoint_origin - points.mean(axis=0)) < 1e-3:
+        raise InputError("viewpoint_origin coincides with the cloud centre: pass the explorer's start position")
+    surface_method, rays = "none", (np.zeros((0, 3)), np.zeros((0, 3)))
+    if config.weight_depth > 0.0:  # the render-and-compare term: reconstruct and render the cloud
+        surface = reconstruct_surface(points, normals, config.n_surface_samples, seed)
+        surface_method, rays = surface.method, _observed_rays(surface, viewpoint_origin, config, device)
+    return _Cloud(model, points, normals, contacts, free, rays, viewpoint_origin, contact_offset,
+                  (1.0 - config.offset_along_normal) * contact_offset, surface_method)
+
+
+def estimate_batch(clouds, seed: int = 0, device=None, config: PoseConfig | None = None,
+                   skip_invalid: bool = False) -> list[PoseEstimate | None]:
+    """``estimate`` for many clouds at once: the hypotheses of all of them, each cloud with its
+    own model, are refined in the same launches, and every cloud's result is the one ``estimate``
+    gives it alone (the same seed, rotation grid and choices).
+
+    Args:
+        clouds: a sequence of ``ContactCloud``.
+        seed, device, config: as ``estimate``'s, shared by every cloud.
+        skip_invalid: a cloud that ``estimate`` would refuse (InputError) gets None in its place
+            instead of raising; the others are estimated.
+
+    Returns:
+        A list of ``PoseEstimate`` (or None), one per cloud in order; each one's ``time_s`` is the
+        batch's wall time over its number of clouds.
+
+    Raises:
+        InputError: as ``estimate`` (the cloud's index named first when there are several), unless
+        ``skip_invalid``.
+    """
+    start = time.perf_counter()
+    config = config or PoseConfig()
+    device = wp.get_device(device)
+    clouds = list(clouds)
+    prepared = []
+    for k, cloud in enumerate(clouds):
+        try:
+            prepared.append(_prepare(cloud, seed, device, config))
+        except InputError as err:
+            if not skip_invalid:
+                raise InputError(f"cloud {k}: {err}" if len(clouds) > 1 else str(err)) from None
+            prepared.append(None)
+    valid = [c for c in prepared if c is not None]
+    results = []
+    if valid:
+        with ThreadPoolExecutor(max_workers=config.cpu_threads) as pool:
+            results = _search(_Problem(valid, config, device, pool), config, seed)
+    time_s = (time.perf_counter() - start) / max(len(clouds), 1)
+    out, found = [], iter(results)
+    for cloud, prep in zip(clouds, prepared):
+        if prep is None:
+            out.append(None)
+            continue
+        poses, scores, best_terms = next(found)
+        out.append(PoseEstimate(
+            pose=poses[0],
+            score=float(scores[0]),
+            ranked=[(p, float(sc)) for p, sc in zip(poses, scores)],
+            time_s=time_s,
+            loss_terms={
+                "point": float(best_terms[pose_loss.TERM_POINT]),
+                "normal": float(best_terms[pose_loss.TERM_NORMAL]),
+                "free": float(best_terms[pose_loss.TERM_FREE]),
+                "depth": float(best_terms[pose_loss.TERM_DEPTH]),
+                "uncovered": float(best_terms[pose_loss.NUM_TERMS]),
+            },
+            surface=prep.surface,
+            fit=fit_verdict(poses[0], prep.contacts, cloud.vertices, cloud.faces, prep.contact_offset, mesh=prep.model.sdf.wp_meshes[0]),
+        ))
+    return out
 
 
 def estimate(
@@ -646,45 +817,5 @@ def estimate(
         malformed viewpoint or free space. A pose that explains too few contacts is returned
         with ``fit.accepted`` False (``fit_verdict``), not raised.
     """
-    start = time.perf_counter()
-    config = config or PoseConfig()
-    device = wp.get_device(device)
-    points, normals = validate_cloud(points, normals)
-    points, normals = downsample_cloud(points, normals, seed=seed)
-    contact_offset = check_contact_offset(contact_offset)
-    model = prepare_model(vertices, faces, config, device)
-    check_cloud_extent(points, vertices)
-    contacts = points
-    points = points - config.offset_along_normal * contact_offset * normals
-    free = free_balls(free_space, config.free_space_radius)
-    if viewpoint_origin is None:
-        viewpoint_origin = default_viewpoint(points, normals)
-    viewpoint_origin = np.asarray(viewpoint_origin, dtype=np.float64).reshape(-1)
-    if viewpoint_origin.shape != (3,) or not np.isfinite(viewpoint_origin).all():
-        raise InputError("viewpoint_origin must be a finite (3,) position in metres: fix the run file or omit it")
-    if np.linalg.norm(viewpoint_origin - points.mean(axis=0)) < 1e-3:
-        raise InputError("viewpoint_origin coincides with the cloud centre: pass the explorer's start position")
-
-    surface_method, rays = "none", (np.zeros((0, 3)), np.zeros((0, 3)))
-    if config.weight_depth > 0.0:  # the render-and-compare term: reconstruct and render the cloud
-        surface = reconstruct_surface(points, normals, config.n_surface_samples, seed)
-        surface_method, rays = surface.method, _observed_rays(surface, viewpoint_origin, config, device)
-    with ThreadPoolExecutor(max_workers=config.cpu_threads) as pool:
-        problem = _Problem(model, config, points, normals, free, rays, viewpoint_origin, device, pool,
-                           residual_offset=(1.0 - config.offset_along_normal) * contact_offset)
-        poses, scores, best_terms = _search(problem, model, config, points, normals, seed)
-    return PoseEstimate(
-        pose=poses[0],
-        score=float(scores[0]),
-        ranked=[(p, float(sc)) for p, sc in zip(poses, scores)],
-        time_s=time.perf_counter() - start,
-        loss_terms={
-            "point": float(best_terms[pose_loss.TERM_POINT]),
-            "normal": float(best_terms[pose_loss.TERM_NORMAL]),
-            "free": float(best_terms[pose_loss.TERM_FREE]),
-            "depth": float(best_terms[pose_loss.TERM_DEPTH]),
-            "uncovered": float(best_terms[pose_loss.NUM_TERMS]),
-        },
-        surface=surface_method,
-        fit=fit_verdict(poses[0], contacts, vertices, faces, contact_offset, mesh=model.sdf.wp_meshes[0]),
-    )
+    cloud = ContactCloud(points, normals, vertices, faces, viewpoint_origin, free_space, contact_offset)
+    return estimate_batch([cloud], seed=seed, device=device, config=config)[0]
