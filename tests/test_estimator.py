@@ -166,7 +166,7 @@ def test_a_batch_of_clouds_gives_each_the_estimate_it_gets_alone(device):
     """``estimate_batch`` refines the hypotheses of clouds of different models (a cube, a banana,
     the tool; sparse and local synthetic clouds, with free space and without) in the same launches;
     each result equals ``estimate`` on that cloud alone, bit for bit, and a cloud too small to
-    estimate gets None with ``skip_invalid`` and a named error without it."""
+    estimate gets its InputError in its place with ``skip_invalid`` and raises it, named, without."""
     banana, tool = concave_mesh("011_banana"), concave_mesh("tool")
     clouds = []
     for k, (mesh, density) in enumerate([(CUBE, "sparse"), (banana, "local"), (tool, "sparse"), (CUBE, "local")]):
@@ -178,7 +178,7 @@ def test_a_batch_of_clouds_gives_each_the_estimate_it_gets_alone(device):
                       config=config, contact_offset=c.contact_offset) for c in clouds]
     small = ContactCloud(clouds[0].points[:5], clouds[0].normals[:5], CUBE.vertices, CUBE.faces)
     batch = estimate_batch(clouds[:2] + [small] + clouds[2:], seed=5, device=device, config=config, skip_invalid=True)
-    assert batch[2] is None
+    assert isinstance(batch[2], InputError) and "has 5 points" in str(batch[2])
     batch = batch[:2] + batch[3:]
     for one, many in zip(alone, batch):
         np.testing.assert_array_equal(many.pose, one.pose)

@@ -430,6 +430,35 @@ def test_a_checkpoint_with_the_holder_resumes_to_the_same_next_update(tmp_path):
         _train_module().main(["--out", str(tmp_path / "x"), "--iterations", "1", "--resume", str(tmp_path / "half" / "explorer.pt"), *without])
 
 
+def test_a_run_started_from_a_checkpoint_takes_its_models_and_optimiser_under_another_reward(tmp_path, monkeypatch):
+    """--init: a TMB checkpoint starts a TM run of another horizon and objects with the
+    checkpoint's actor, critic and optimiser exactly (PPO's learning is skipped here, so the
+    saved checkpoint is the run's start); a checkpoint of other state terms, and --init beside
+    --resume, are refused."""
+    from warp_touch import rl
+
+    train = _train_module()
+    common = ["--worlds", "2", "--steps-per-env", "2", "--iterations", "1", "--demo-steps", "0"]
+    assert train.main(["--out", str(tmp_path / "tmb"), "--rewards", "TMB", "--objects", "box", *common]) == 0
+    start = torch.load(tmp_path / "tmb" / "explorer.pt", weights_only=True)
+    monkeypatch.setattr(rl.ExplorerRunner, "learn", lambda self, iterations: None)
+    assert train.main(["--out", str(tmp_path / "tm"), "--rewards", "TM", "--objects", "cylinder", "--max-steps", "7",
+                       "--init", str(tmp_path / "tmb" / "explorer.pt"), *common]) == 0
+    got = torch.load(tmp_path / "tm" / "explorer.pt", weights_only=True)
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name in start[key]:
+            torch.testing.assert_close(got[key][name], start[key][name], rtol=0, atol=0, msg=name)
+    for a, b in zip(start["optimizer_state_dict"]["state"].values(), got["optimizer_state_dict"]["state"].values()):
+        torch.testing.assert_close(b["exp_avg"], a["exp_avg"], rtol=0, atol=0)
+    assert got["optimizer_state_dict"]["param_groups"][0]["lr"] == start["optimizer_state_dict"]["param_groups"][0]["lr"]
+    assert got["infos"]["warp_touch"]["reward"]["terms"] == "TM" and got["infos"]["warp_touch"]["init"].endswith("explorer.pt")
+    with pytest.raises(InputError, match="trained with obs_terms"):
+        train.main(["--out", str(tmp_path / "x"), "--obs", "BFTR", "--init", str(tmp_path / "tmb" / "explorer.pt"), *common])
+    with pytest.raises(InputError, match="exclude each other"):
+        train.main(["--out", str(tmp_path / "x"), "--init", str(tmp_path / "tmb" / "explorer.pt"),
+                    "--resume", str(tmp_path / "tmb" / "explorer.pt"), *common])
+
+
 @pytest.mark.parametrize("ckpt, fragment", [("missing.pt", "does not exist"), ("garbage.pt", "not a readable torch checkpoint"),
                                             ("plain.pt", "not an explorer checkpoint"), ("other.pt", "trained with obs_terms")])
 def test_resume_from_a_bad_checkpoint_exits_2(tmp_path, ckpt, fragment):

@@ -64,6 +64,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resume", default=None, metavar="CKPT",
                    help="continue from a checkpoint of this script (OUT/model_<it>.pt or explorer.pt) trained with the "
                         "same settings: --iterations more PPO iterations, continuing exactly where it stopped")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start from the actor, critic and optimiser of a checkpoint of this script with the same --obs "
+                        "and actor, trained with any reward, horizon or objects (fine-tuning; no warm start)")
     return p.parse_args(argv)
 
 
@@ -115,8 +118,11 @@ def main(argv=None) -> int:
     reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta, gamma=args.gamma)
     check_terms(args.obs)
     holder = holder_config(args.holder, args.holder_policy)
-    if args.resume is not None:
-        read_checkpoint(args.resume)  # a missing or unreadable checkpoint fails before any work
+    if args.resume is not None and args.init is not None:
+        raise InputError("--resume and --init exclude each other: resume a training, or start a new one from a checkpoint")
+    for ckpt in (args.resume, args.init):
+        if ckpt is not None:
+            read_checkpoint(ckpt)  # a missing or unreadable checkpoint fails before any work
     objects = training_objects(args.objects, args.random_primitives, args.seed, args.generated_shapes)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -133,11 +139,14 @@ def main(argv=None) -> int:
                 "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,
                 "pose_fast": args.pose_fast,
                 "holder": None if holder is None else {"mode": holder.mode, "policy": args.holder_policy},
-                "seed": args.seed, "demo_steps": args.demo_steps, "clone_accuracy": None}
+                "seed": args.seed, "demo_steps": args.demo_steps, "clone_accuracy": None, "init": args.init}
         runner = ExplorerRunner(vec, cfg, info, log_dir=str(out), device=device)
         if args.resume is not None:
             done = runner.resume(args.resume)
             print(f"resumed from {args.resume} after {done} iterations")
+        elif args.init is not None:
+            runner.init_from(args.init)
+            print(f"started from the models and optimiser of {args.init}")
         elif args.demo_steps:
             obs, actions = collect_demonstrations(vec, GridExplorer(env), args.demo_steps)
             info["clone_accuracy"] = behaviour_clone(runner.alg.actor, obs, actions, seed=args.seed)

@@ -26,7 +26,7 @@ Parts (1, 2 and 4 per object and over "ALL", "YCB" and "PRIMITIVES"):
    100 steps per pose, scored at each budget) from the same object poses, without a holder,
    with the first set-up's holder (the explorer's contacts only, after the on-holder drop), and
    with its contacts as evidence (``holder.estimation_cloud``), scored by ``evaluate``'s
-   ``evaluate_run`` and ``summarise``. A pose at which the holder finds no stable grasp in the
+   ``evaluate_runs`` and ``summarise``. A pose at which the holder finds no stable grasp in the
    one-world run is left out of all three (counted in ``no_grasp``).
 """
 
@@ -241,12 +241,12 @@ EXPLORE_SETUPS = ("none", "holder", "holder+contacts")
 
 def explore_auc(objects, object_poses: np.ndarray, holder, seed: int = 0, device=None, budgets=EXPLORE_BUDGETS) -> dict:
     """The grid explorer from each object's poses ``object_poses`` (O, P, 4, 4), with and without
-    ``holder``, scored at each of ``budgets`` by ``evaluate.evaluate_run`` three ways
+    ``holder``, scored at each of ``budgets`` by ``evaluate.evaluate_runs`` three ways
     (``EXPLORE_SETUPS``; trial p of an object has seed ``seed + p``): "trials" (one row per object,
     pose, set-up and budget; "setup" names the set-up), "summary" (``evaluate.summarise`` per
     set-up, with the "YCB" and "PRIMITIVES" groups' rows added), "no_grasp" (poses left out: no
     stable grasp) and "budgets"."""
-    from warp_touch.evaluate import evaluate_run, summarise
+    from warp_touch.evaluate import evaluate_runs, summarise
     from warp_touch.explore import explore_budgets
 
     budgets = list(budgets)
@@ -263,10 +263,11 @@ def explore_auc(objects, object_poses: np.ndarray, holder, seed: int = 0, device
                     bar.update(1)
                     continue
                 free = explore_budgets(obj, "grid", budgets, trial_seed, pose, device, progress=False)
-                for budget, run_free, run_held in zip(budgets, free, held):
-                    for setup, run, contacts in zip(EXPLORE_SETUPS, (run_free, run_held, run_held), (True, False, True)):
-                        row = evaluate_run(run, obj, seed=trial_seed, device=device, holder_contacts=contacts)
-                        rows.append({**row, "setup": setup, "explorer": "grid", "trial": p, "budget": budget})
+                scored = [evaluate_runs(runs, obj, seed=trial_seed, device=device, holder_contacts=contacts)
+                          for runs, contacts in zip((free, held, held), (True, False, True))]
+                for k, budget in enumerate(budgets):
+                    for setup, setup_rows in zip(EXPLORE_SETUPS, scored):
+                        rows.append({**setup_rows[k], "setup": setup, "explorer": "grid", "trial": p, "budget": budget})
                 bar.update(1)
     primitive = {o.name: o.source.startswith("primitive:") for o in objects}
     summary = []

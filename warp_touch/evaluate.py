@@ -17,7 +17,7 @@ from warp_touch.explore import explore_budgets, holder_config, parse_budgets
 from warp_touch.explorers import EXPLORERS, explorer_policy
 from warp_touch.io import RunData, check_outputs
 from warp_touch.objects import ObjectMesh, objects_from_args
-from warp_touch.pose import estimate
+from warp_touch.pose import ContactCloud, estimate_batch
 
 
 NO_ESTIMATE = {"add_s_m": None, "auc_add_s": None, "add_m": None, "pose_s": None, "pose": None, "fit": None, "error": None}
@@ -38,34 +38,44 @@ def evaluate_run(run: RunData, obj: ObjectMesh, seed: int = 0, device=None, hold
     ``warp_touch.pose.fit`` verdict as a dict); the pose metrics are None when the run has too
     few contacts for an estimate (the reason is in ``error``).
     """
+    return evaluate_runs([run], obj, seed, device, holder_contacts)[0]
+
+
+def evaluate_runs(runs: list[RunData], obj: ObjectMesh, seed: int = 0, device=None, holder_contacts: bool = True) -> list[dict]:
+    """``evaluate_run`` of several runs of ``obj`` (a trial cut at each of its budgets), their
+    estimates in one ``estimate_batch`` call: the same rows as one call per run (``pose_s`` is
+    the batch's time over its runs)."""
     from warp_touch.holder import estimation_cloud
 
-    points, normals, keep, added = estimation_cloud(run.points, run.normals, run.holder, run.meta, holder_contacts, device)
-    explorer = run.points[keep]
-    row = {
-        "object": obj.name,
-        "contacts": int(len(explorer)),
-        "holder_dropped": int((~keep).sum()),
-        "holder_contacts": added,
-        "steps": int(run.meta.get("steps", len(run.wrist_poses) - 1)),
-        "iou": metrics.coverage_iou(explorer, obj.vertices, obj.faces, run.object_pose),
-        "voxel_iou": metrics.voxel_iou(explorer, obj.vertices, obj.faces, run.object_pose),
-        **NO_ESTIMATE,
-    }
-    try:
-        est = estimate(points, normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
-                       free_space=run.free_space, seed=seed, device=device, contact_offset=run.contact_offset)
-    except InputError as e:
-        row["error"] = str(e)
-        return row
+    rows, clouds = [], []
+    for run in runs:
+        points, normals, keep, added = estimation_cloud(run.points, run.normals, run.holder, run.meta, holder_contacts, device)
+        explorer = run.points[keep]
+        rows.append({
+            "object": obj.name,
+            "contacts": int(len(explorer)),
+            "holder_dropped": int((~keep).sum()),
+            "holder_contacts": added,
+            "steps": int(run.meta.get("steps", len(run.wrist_poses) - 1)),
+            "iou": metrics.coverage_iou(explorer, obj.vertices, obj.faces, run.object_pose),
+            "voxel_iou": metrics.voxel_iou(explorer, obj.vertices, obj.faces, run.object_pose),
+            **NO_ESTIMATE,
+        })
+        clouds.append(ContactCloud(points, normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
+                                   free_space=run.free_space, contact_offset=run.contact_offset))
+    estimates = estimate_batch(clouds, seed=seed, device=device, skip_invalid=True)
     model_points = metrics.sample_model_points(obj.vertices, obj.faces)
-    row["add_s_m"] = metrics.add_s(est.pose, run.object_pose, model_points)
-    row["auc_add_s"] = metrics.auc_add_s([row["add_s_m"]])
-    row["add_m"] = metrics.add(est.pose, run.object_pose, model_points)
-    row["pose_s"] = est.time_s
-    row["pose"] = est.pose.tolist()
-    row["fit"] = est.fit.as_dict()
-    return row
+    for row, run, est in zip(rows, runs, estimates):
+        if isinstance(est, InputError):
+            row["error"] = str(est)
+            continue
+        row["add_s_m"] = metrics.add_s(est.pose, run.object_pose, model_points)
+        row["auc_add_s"] = metrics.auc_add_s([row["add_s_m"]])
+        row["add_m"] = metrics.add(est.pose, run.object_pose, model_points)
+        row["pose_s"] = est.time_s
+        row["pose"] = est.pose.tolist()
+        row["fit"] = est.fit.as_dict()
+    return rows
 
 
 def no_grasp_row(obj: ObjectMesh, error: str) -> dict:
@@ -206,8 +216,8 @@ def run(args) -> int:
                                   stacklevel=1)
                     continue
                 scored = []
-                for budget, run_data in zip(budgets, runs):
-                    row = evaluate_run(run_data, obj, seed=seed, device=args.device, holder_contacts=not args.no_holder_contacts)
+                budget_rows = evaluate_runs(runs, obj, seed=seed, device=args.device, holder_contacts=not args.no_holder_contacts)
+                for budget, row in zip(budgets, budget_rows):
                     row.update(explorer=explorer, trial=trial, budget=budget)
                     rows.append(row)
                     if row["error"] is not None:

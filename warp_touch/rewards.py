@@ -151,7 +151,7 @@ def pose_feedback(env: TouchEnv, worlds: np.ndarray, model_points: list[np.ndarr
                                    viewpoint_origin=start[w, :3], contact_offset=env.config.contact_offset))
     estimates = estimate_batch(clouds, seed=seed, device=env.device, config=pose_config, skip_invalid=True)
     for w, est in zip(worlds, estimates):
-        if est is not None:
+        if not isinstance(est, InputError):
             reward[w] = auc_add_s([add_s(est.pose, env.object_pose_matrix(int(w)), model_points[object_index[w]])])
     return reward
 

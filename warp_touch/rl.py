@@ -310,6 +310,27 @@ class ExplorerRunner(OnPolicyRunner):
         return self.current_learning_iteration
 
 
+    def init_from(self, path) -> None:
+        """Start from the actor, critic and optimiser (its adapted learning rate included) of a
+        checkpoint of this script that has the same state terms and actor but any reward,
+        horizon, objects or worlds: fine-tuning with another training signal. The env, the
+        iteration count and the random state start fresh. InputError when the file is missing,
+        unreadable, not a checkpoint of this script, or of other state terms or actor."""
+        saved = read_checkpoint(path)
+        info = saved["infos"]["warp_touch"]
+        if "critic_state_dict" not in saved or "optimizer_state_dict" not in saved:
+            raise InputError(f"{path} holds no training state to start from: pass a checkpoint written by train/train_explorer.py")
+        for key in ("obs_terms", "actor"):
+            if info.get(key) != self.info.get(key):
+                raise InputError(f"{path} was trained with {key} {info.get(key)!r}, this run has {self.info.get(key)!r}: "
+                                 "start from a checkpoint of the same state and actor")
+        try:
+            self.alg.load(saved, {"actor": True, "critic": True, "optimizer": True}, strict=True)
+        except (RuntimeError, KeyError, ValueError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise InputError(f"{path}: its models do not fit this run ({first})") from None
+
+
 def _hidden(model):
     """A recurrent model's hidden state (a tensor, or a list of two for an LSTM; None before
     its first step), None for an MLP."""

@@ -17,9 +17,12 @@ Pipeline (paper, Sec. Pose Estimation, with our own refinement in place of Found
    depth rays. On the CPU a large batch is split over ``cpu_threads`` threads (one Warp launch
    runs on one thread); the split does not change any hypothesis's arithmetic. The finalists are
    distinct placements (``distinct_placements``: symmetric copies of one placement count once).
+   ``estimate_batch`` refines the hypotheses of many clouds, each with its own model, in the
+   same launches (``pose_loss.cloud_pose_system``); pruning and ranking stay per cloud, so each
+   cloud comes out as it does alone (``estimate`` is the batch of one).
 5. Rank the finalists by the loss (its free-space term counted ``free_rank_factor`` times) plus
    ``weight_coverage`` times the fraction of explorer-facing model surface near the cloud that no
-   contact touched (``_Problem.uncovered``), refine the best further, return it with a ranked
+   contact touched (``_Cloud.uncovered``), refine the best further, return it with a ranked
    list.
 
 Poses are 4x4 object-to-world matrices (float64) at this interface; Warp transforms (quaternion
@@ -60,7 +63,7 @@ class Stage:
 
     keep: number of best distinct hypotheses entering the stage (ignored for the first stage);
     coverage_keep: number of further distinct hypotheses entering it, best by the loss plus the
-    weighted uncovered fraction (``_Problem.uncovered``);
+    weighted uncovered fraction (``_Cloud.uncovered``);
     iterations: Gauss-Newton steps; sigma_point: scale of the point residuals, metres;
     sigma_normal: scale of the normal residuals; exact: exact mesh distances and the depth rays
     (else the baked grid, no rays); all_points: every contact (else the farthest-point subset of
@@ -716,7 +719,7 @@ def _prepare(cloud: ContactCloud, seed: int, device, config: PoseConfig) -> _Clo
 
 
 def estimate_batch(clouds, seed: int = 0, device=None, config: PoseConfig | None = None,
-                   skip_invalid: bool = False) -> list[PoseEstimate | None]:
+                   skip_invalid: bool = False) -> list[PoseEstimate | InputError]:
     """``estimate`` for many clouds at once: the hypotheses of all of them, each cloud with its
     own model, are refined in the same launches, and every cloud's result is the one ``estimate``
     gives it alone (the same seed, rotation grid and choices).
@@ -724,12 +727,12 @@ def estimate_batch(clouds, seed: int = 0, device=None, config: PoseConfig | None
     Args:
         clouds: a sequence of ``ContactCloud``.
         seed, device, config: as ``estimate``'s, shared by every cloud.
-        skip_invalid: a cloud that ``estimate`` would refuse (InputError) gets None in its place
-            instead of raising; the others are estimated.
+        skip_invalid: a cloud that ``estimate`` would refuse gets that ``InputError`` (not
+            raised) in its place; the others are estimated.
 
     Returns:
-        A list of ``PoseEstimate`` (or None), one per cloud in order; each one's ``time_s`` is the
-        batch's wall time over its number of clouds.
+        A list of ``PoseEstimate`` (or, with ``skip_invalid``, ``InputError``), one per cloud in
+        order; each estimate's ``time_s`` is the batch's wall time over its number of clouds.
 
     Raises:
         InputError: as ``estimate`` (the cloud's index named first when there are several), unless
@@ -746,8 +749,8 @@ def estimate_batch(clouds, seed: int = 0, device=None, config: PoseConfig | None
         except InputError as err:
             if not skip_invalid:
                 raise InputError(f"cloud {k}: {err}" if len(clouds) > 1 else str(err)) from None
-            prepared.append(None)
-    valid = [c for c in prepared if c is not None]
+            prepared.append(err)
+    valid = [c for c in prepared if not isinstance(c, InputError)]
     results = []
     if valid:
         with ThreadPoolExecutor(max_workers=config.cpu_threads) as pool:
@@ -755,8 +758,8 @@ def estimate_batch(clouds, seed: int = 0, device=None, config: PoseConfig | None
     time_s = (time.perf_counter() - start) / max(len(clouds), 1)
     out, found = [], iter(results)
     for cloud, prep in zip(clouds, prepared):
-        if prep is None:
-            out.append(None)
+        if isinstance(prep, InputError):
+            out.append(prep)
             continue
         poses, scores, best_terms = next(found)
         out.append(PoseEstimate(
