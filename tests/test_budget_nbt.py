@@ -212,3 +212,44 @@ def test_hand_points_are_the_open_and_stopped_proxies_of_every_world():
         expected, _ = hand.proxy_points_world(np.tile(wrist[w, :3], (2, 1)), np.tile(wrist[w, 3:], (2, 1)), bends)
         np.testing.assert_allclose(points[w], expected.reshape(-1, 3), atol=1e-6)
     env.close()
+
+
+def _evaluate_output(path, explorer, success, auc, budget_90):
+    """A minimal ``evaluate --json`` output: the "ALL" row per budget (and one object row, ignored)."""
+    rows = [{"explorer": explorer, "budget": b, "object": o, "success_5mm": s, "auc_add_s": a}
+            for b, s, a in zip((5, 10), success, auc) for o in ("ALL", "box")]
+    path.write_text(json.dumps({"trials": [], "summary": rows, "touch_budget_90": {explorer: budget_90}}))
+    return str(path)
+
+
+def test_budget_seeds_gives_each_arm_the_mean_and_spread_over_its_seeds(tmp_path, capsys):
+    """scripts/budget_seeds.py: "+" pools one seed's evaluation seeds, "," separates training
+    seeds; the table's cells are NumPy's mean and sample standard deviation over the seeds; a
+    file that is no evaluate output, or holds two explorers, is one line and exit code 2."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("budget_seeds", Path(__file__).resolve().parents[1] / "scripts" / "budget_seeds.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    a = _evaluate_output(tmp_path / "a.json", "policy", (0.5, 0.7), (0.80, 0.90), None)
+    a2 = _evaluate_output(tmp_path / "a2.json", "policy", (0.3, 0.9), (0.60, 0.94), 10)
+    b = _evaluate_output(tmp_path / "b.json", "policy", (0.6, 1.0), (0.85, 0.99), 10)
+    png = tmp_path / "seeds.png"
+    assert script.main([f"pol={a}+{a2},{b}", f"grid={b}", "--plot", str(png)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    seeds_5 = np.array([(0.5 + 0.3) / 2, 0.6])
+    auc_5 = np.array([(0.80 + 0.60) / 2, 0.85])
+    auc_10 = np.array([(0.90 + 0.94) / 2, 0.99])
+    assert out[2] == f"| 5 | {seeds_5.mean():.2f} ± {seeds_5.std(ddof=1):.2f} / {auc_5.mean():.3f} ± {auc_5.std(ddof=1):.3f} | 0.60 / 0.850 |"
+    assert f"/ {auc_10.mean():.3f} ± {auc_10.std(ddof=1):.3f} | 1.00 / 0.990 |" in out[3]
+    assert out[4] == "pol: touch budget to 90 % per file: not reached, 10, 10" and png.stat().st_size > 0
+    (tmp_path / "junk.json").write_text("{}")
+    two = json.loads((tmp_path / "b.json").read_text())
+    two["touch_budget_90"]["grid"] = 25
+    (tmp_path / "two.json").write_text(json.dumps(two))
+    for bad, fragment in (("junk.json", "not the --json output"), ("two.json", "holds 2 explorers"), ("none.json", "not the --json output")):
+        assert script.main([f"x={tmp_path / bad}"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and fragment in err[0]
+    assert script.main([f"x{a}"]) == 2 and "write NAME=" in capsys.readouterr().err
