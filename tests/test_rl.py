@@ -432,19 +432,27 @@ def test_a_checkpoint_with_the_holder_resumes_to_the_same_next_update(tmp_path):
 
 def test_a_run_started_from_a_checkpoint_takes_its_models_and_optimiser_under_another_reward(tmp_path, monkeypatch):
     """--init: a TMB checkpoint starts a TM run of another horizon and objects with the
-    checkpoint's actor, critic and optimiser exactly (PPO's learning is skipped here, so the
-    saved checkpoint is the run's start); a checkpoint of other state terms, and --init beside
-    --resume, are refused."""
+    checkpoint's actor, critic and optimiser exactly (the run's state is saved where PPO's
+    learning would begin, and the run stopped there); a checkpoint of other state terms, and
+    --init beside --resume, are refused."""
     from warp_touch import rl
+
+    class Started(Exception):
+        pass
+
+    def save_and_stop(self, iterations):
+        self.save(str(tmp_path / "start.pt"))
+        raise Started
 
     train = _train_module()
     common = ["--worlds", "2", "--steps-per-env", "2", "--iterations", "1", "--demo-steps", "0"]
     assert train.main(["--out", str(tmp_path / "tmb"), "--rewards", "TMB", "--objects", "box", *common]) == 0
     start = torch.load(tmp_path / "tmb" / "explorer.pt", weights_only=True)
-    monkeypatch.setattr(rl.ExplorerRunner, "learn", lambda self, iterations: None)
-    assert train.main(["--out", str(tmp_path / "tm"), "--rewards", "TM", "--objects", "cylinder", "--max-steps", "7",
-                       "--init", str(tmp_path / "tmb" / "explorer.pt"), *common]) == 0
-    got = torch.load(tmp_path / "tm" / "explorer.pt", weights_only=True)
+    monkeypatch.setattr(rl.ExplorerRunner, "learn", save_and_stop)
+    with pytest.raises(Started):
+        train.main(["--out", str(tmp_path / "tm"), "--rewards", "TM", "--objects", "cylinder", "--max-steps", "7",
+                    "--init", str(tmp_path / "tmb" / "explorer.pt"), *common])
+    got = torch.load(tmp_path / "start.pt", weights_only=True)
     for key in ("actor_state_dict", "critic_state_dict"):
         for name in start[key]:
             torch.testing.assert_close(got[key][name], start[key][name], rtol=0, atol=0, msg=name)
