@@ -163,13 +163,16 @@ def test_same_seed_gives_the_same_pose(device):
 
 
 def test_a_batch_of_clouds_gives_each_the_estimate_it_gets_alone(device):
-    """``estimate_batch`` refines the hypotheses of clouds of different models (a cube, a banana,
-    the tool; sparse and local synthetic clouds, with free space and without) in the same launches;
+    """``estimate_batch`` refines the hypotheses of clouds of different models (a cube, a seeded
+    generated shape, the tool; sparse and local synthetic clouds, with free space and without) in
+    the same launches;
     each result equals ``estimate`` on that cloud alone, bit for bit, and a cloud too small to
     estimate gets its InputError in its place with ``skip_invalid`` and raises it, named, without."""
-    banana, tool = concave_mesh("011_banana"), concave_mesh("tool")
+    from warp_touch.shapes import random_shape
+
+    shape, tool = random_shape(np.random.default_rng(4)), concave_mesh("tool")
     clouds = []
-    for k, (mesh, density) in enumerate([(CUBE, "sparse"), (banana, "local"), (tool, "sparse"), (CUBE, "local")]):
+    for k, (mesh, density) in enumerate([(CUBE, "sparse"), (shape, "local"), (tool, "sparse"), (CUBE, "local")]):
         c = make_cloud(mesh.vertices, mesh.faces, density, seed=10 + k)
         clouds.append(ContactCloud(c.points, c.normals, mesh.vertices, mesh.faces, c.viewpoint_origin,
                                    c.free_space if k % 2 == 0 else None, contact_offset=0.001 * k))
