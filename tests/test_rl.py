@@ -578,3 +578,34 @@ def test_a_recurrent_policy_trains_resumes_and_carries_its_memory(tmp_path):
     env.close()
     with pytest.raises(InputError, match="--demo-steps 0"):
         _train_module().main(["--out", str(tmp_path / "x"), "--rnn", "gru"])
+
+
+def test_a_policy_with_the_estimate_term_trains_resumes_and_refreshes_its_belief(tmp_path):
+    """--obs BFTRME: the E term's features travel in the checkpoint (the resumed update is
+    bit-identical), the checkpoint records the refresh interval, and PolicyExplorer refreshes
+    its own belief on that schedule; a checkpoint with E but no interval is refused."""
+    common = ["--worlds", "4", "--steps-per-env", "6", "--rewards", "TMB", "--objects", "box,cylinder",
+              "--demo-steps", "0", "--max-steps", "9", "--seed", "3", "--obs", "BFTRME", "--estimate-every", "3"]
+    whole, _half, resumed = _whole_half_resumed(tmp_path, common)
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name in whole[key]:
+            torch.testing.assert_close(resumed[key][name], whole[key][name], rtol=0, atol=0, msg=name)
+    info = whole["infos"]["warp_touch"]
+    assert info["estimate_every"] == 3 and info["resume"]["belief"]["features"][:, 0].any()  # estimates were made
+    torch.testing.assert_close(resumed["infos"]["warp_touch"]["resume"]["belief"]["features"], info["resume"]["belief"]["features"])
+    env = TouchEnv([load_object("box")], 2, seed=0)
+    env.reset()
+    explorer = PolicyExplorer(env, tmp_path / "whole" / "explorer.pt")
+    assert explorer.belief.every == 3
+    for step in range(1, 13):
+        env.step(explorer.act(), auto_reset=False)
+        if step == 11:
+            held = explorer.belief.features.clone()
+    explorer.logits()  # step 12: due
+    assert not torch.equal(explorer.belief.features, held) and np.all(explorer.belief.updated_at == 12)
+    env.close()
+    saved = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
+    del saved["infos"]["warp_touch"]["estimate_every"]
+    torch.save(saved, tmp_path / "no_interval.pt")
+    with pytest.raises(InputError, match="no estimate_every setting"):
+        PolicyExplorer(TouchEnv([load_object("box")], 1, seed=0), tmp_path / "no_interval.pt")

@@ -42,7 +42,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--iterations", type=int, default=100)
     p.add_argument("--steps-per-env", type=int, default=32, help="rollout length per PPO iteration")
     p.add_argument("--rewards", default="TMBP", help="reward variant: T plus any of M, B, P, D (D: the pose gain every C steps)")
-    p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M (and A, the last action, beyond the paper)")
+    p.add_argument("--obs", default="BFTRM", help="state terms: letters of B, F, T, R, M (and beyond the paper A, the last action, and E, "
+                        "features of the pose estimate)")
+    p.add_argument("--estimate-every", type=int_at_least(1), default=10, metavar="N",
+                   help="with the E state term: refresh the pose estimate's features every N steps (warp_touch.belief)")
     p.add_argument("--rnn", choices=("gru", "lstm"), default=None,
                    help="recurrent actor and critic (rsl-rl RNNModel, 64 units before the MLP); needs --demo-steps 0")
     p.add_argument("--pose-every", type=int, default=50, help="C: pose feedback (P) or pose gain (D) every C steps of an episode")
@@ -132,10 +135,11 @@ def main(argv=None) -> int:
     config = TouchConfig(max_steps=args.max_steps, exact_queries=args.exact_queries)
     env = TouchEnv(objects, args.worlds, config=config, seed=args.seed, device=args.device, holder=holder)
     try:
-        vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed, pose_config=FAST_POSE if args.pose_fast else None)
+        vec = ExplorerVecEnv(env, args.obs, reward, seed=args.seed, pose_config=FAST_POSE if args.pose_fast else None,
+                             estimate_every=args.estimate_every)
         cfg = train_config(num_steps_per_env=args.steps_per_env, rnn=args.rnn, save_interval=args.save_interval)
         device = str(wp.device_to_torch(env.device))
-        info = {"obs_terms": args.obs, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
+        info = {"obs_terms": args.obs, "estimate_every": args.estimate_every if "E" in args.obs else None, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
                 "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,
                 "pose_fast": args.pose_fast,
                 "holder": None if holder is None else {"mode": holder.mode, "policy": args.holder_policy},

@@ -4,7 +4,9 @@ extension, A (the last action).
 Each term maps a :class:`~warp_touch.env.TouchEnv` to a zero-copy torch view (``wp.to_torch``)
 of its state buffer, world-major (W, dim). A state representation is a string of term letters,
 so the paper's ablations are configs: ``"BFTRM"`` (full), ``"FTRM"`` (no boundary), ``"BFTR"``
-(no memory); ``"BFTRMA"`` adds the last action, a memory the paper's state does not have.
+(no memory); ``"BFTRMA"`` adds the last action, a memory the paper's state does not have, and
+``"BFTRME"`` features of the current pose estimate (``warp_touch.belief``; the one term with state
+of its own, passed to :func:`observe` as a ``Belief``).
 """
 
 from __future__ import annotations
@@ -48,6 +50,14 @@ def last_action(env: TouchEnv) -> torch.Tensor:
     return torch.nn.functional.one_hot(last + 1, NUM_ACTIONS + 1)[:, 1:].to(torch.float32)
 
 
+def estimate_features(env: TouchEnv, belief=None) -> torch.Tensor:
+    """E (W, 8): features of the current pose estimate (``warp_touch.belief``): valid, centre
+    (3) [m], spread [m], disputed (3) [m]. Needs the ``Belief`` that keeps them."""
+    if belief is None:
+        raise ValueError("the E term (features of the pose estimate) needs a warp_touch.belief.Belief")
+    return belief.features
+
+
 TERMS = {
     "B": boundary_distance,
     "F": finger_angles,
@@ -55,17 +65,19 @@ TERMS = {
     "R": hand_rotation,
     "M": local_contact_memory,
     "A": last_action,
+    "E": estimate_features,
 }
 
 
 def check_terms(terms: str) -> str:
     """``terms`` when it is a state representation (letters of ``TERMS``), else ``InputError``."""
     if not isinstance(terms, str) or not terms or set(terms) - set(TERMS):
-        raise InputError(f"observation terms {terms!r}: use letters of {''.join(TERMS)} (e.g. BFTRM, FTRM, BFTR, BFTRMA)")
+        raise InputError(f"observation terms {terms!r}: use letters of {''.join(TERMS)} (e.g. BFTRM, FTRM, BFTR, BFTRMA, BFTRME)")
     return terms
 
 
-def observe(env: TouchEnv, terms: str = "BFTRM") -> torch.Tensor:
+def observe(env: TouchEnv, terms: str = "BFTRM", belief=None) -> torch.Tensor:
     """The concatenated observation (W, D), terms in the order given; D, the sum of the terms'
-    widths, follows from the env's state buffers (38 for BFTRM)."""
-    return torch.cat([TERMS[t](env) for t in check_terms(terms)], dim=1)
+    widths, follows from the env's state buffers (38 for BFTRM, 46 for BFTRME). ``belief``: the
+    ``warp_touch.belief.Belief`` of the E term (refreshed by its owner before this call)."""
+    return torch.cat([estimate_features(env, belief) if t == "E" else TERMS[t](env) for t in check_terms(terms)], dim=1)

@@ -37,6 +37,7 @@ from rsl_rl.runners import OnPolicyRunner
 from tensordict import TensorDict
 from torch.distributions import Categorical
 
+from warp_touch.belief import Belief
 from warp_touch.env import NUM_ACTIONS, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.io import atomic_write, read_torch_file
@@ -131,12 +132,15 @@ class ExplorerVecEnv(VecEnv):
         reward: :class:`~warp_touch.rewards.RewardConfig` (variant "TMBP", "TMB", "TB", "TM", ...).
         seed: seeds the pose-feedback estimates.
         pose_config: ``warp_touch.pose.PoseConfig`` of the pose feedback (None: defaults).
+        estimate_every: with the E term, its features are refreshed at every this many steps of
+            an episode (``warp_touch.belief.Belief``).
     """
 
     def __init__(self, env: TouchEnv, obs_terms: str = "BFTRM", reward: RewardConfig | None = None, seed: int = 0,
-                 pose_config=None):
+                 pose_config=None, estimate_every: int = 10):
         self.env = env
         self.obs_terms = check_terms(obs_terms)
+        self.belief = Belief(env, estimate_every, seed) if "E" in obs_terms else None
         self.rewards = RewardManager(env, reward, seed=seed, pose_config=pose_config)
         self.num_envs = env.num_worlds
         self.num_actions = NUM_ACTIONS
@@ -150,7 +154,7 @@ class ExplorerVecEnv(VecEnv):
         self.episode_length_buf = wp.to_torch(env.state.step)
 
     def get_observations(self) -> TensorDict:
-        return TensorDict({OBS_GROUP: observe(self.env, self.obs_terms).clone()}, batch_size=[self.num_envs])
+        return TensorDict({OBS_GROUP: observe(self.env, self.obs_terms, self.belief).clone()}, batch_size=[self.num_envs])
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         """``actions``: (W, 12) one-hot (or scores: the argmax is taken) or (W,) action indices.
@@ -167,6 +171,9 @@ class ExplorerVecEnv(VecEnv):
         time_outs = done & (wp.to_torch(self.env.state.step) >= self.max_episode_length)
         self.env.reset_worlds(done)
         self.rewards.forget(done)
+        if self.belief is not None:  # the new episodes' worlds start from zeros
+            self.belief.forget(done)
+            self.belief.update()
         log["/perf/env_steps_per_s"] = self.num_envs / max(time.perf_counter() - start, 1e-9)
         self.step_log.append({"reward": float(reward.mean()), **log})
         return self.get_observations(), reward, done.long(), {"time_outs": time_outs, "log": log}
@@ -224,7 +231,7 @@ def training_state(vec: ExplorerVecEnv) -> dict:
     """What a resumed training needs beyond the models and the optimiser: every buffer of
     :func:`_env_arrays` (compressed ``.npz`` bytes as a uint8 tensor), with a holder its last
     grasps' report and its random generator's state, the reward's short memory and last pose
-    AUCs, and torch's CPU random state."""
+    AUCs, with the E term its features and refresh steps, and torch's CPU random state."""
     env = vec.env
     memory = vec.rewards.memory
     state = {"env_state": _pack({k: a.numpy() for k, a in _env_arrays(env).items()}),
@@ -234,6 +241,8 @@ def training_state(vec: ExplorerVecEnv) -> dict:
     if env.holder is not None:
         state["holder_report"] = _pack(env.holder_report)
         state["holder_rng"] = json.dumps(env.holder.rng.bit_generator.state)
+    if vec.belief is not None:
+        state["belief"] = {"features": vec.belief.features.clone(), "updated_at": torch.as_tensor(vec.belief.updated_at)}
     return state
 
 
@@ -259,6 +268,9 @@ def restore_training_state(vec: ExplorerVecEnv, state: dict) -> None:
     memory.action.copy_(state["memory"]["action"])
     memory.slot = int(state["memory"]["slot"])
     vec.rewards.last_auc.copy_(state["last_auc"])
+    if vec.belief is not None:
+        vec.belief.features.copy_(state["belief"]["features"])
+        vec.belief.updated_at[:] = state["belief"]["updated_at"].numpy()
     torch.set_rng_state(state["torch_rng"])
 
 
@@ -292,7 +304,7 @@ class ExplorerRunner(OnPolicyRunner):
         info = saved["infos"]["warp_touch"]
         if "resume" not in info or "critic_state_dict" not in saved or "optimizer_state_dict" not in saved:
             raise InputError(f"{path} holds no training state to resume from: pass a checkpoint written by train/train_explorer.py")
-        for key in ("obs_terms", "reward", "pose_fast", "objects", "num_worlds", "actor", "holder"):
+        for key in ("obs_terms", "estimate_every", "reward", "pose_fast", "objects", "num_worlds", "actor", "holder"):
             if info.get(key) != self.info.get(key):
                 raise InputError(f"{path} was trained with {key} {info.get(key)!r}, this run has {self.info.get(key)!r}: "
                                  "resume with the settings it was trained with")
@@ -418,8 +430,9 @@ def train_config(hidden_dims=(128, 128), num_steps_per_env: int = 32, learning_r
 
 
 def load_policy(path, device=None):
-    """(actor MLPModel in eval mode, obs_terms) from a checkpoint of ``train/train_explorer.py``;
-    InputError when the file is missing or not such a checkpoint."""
+    """(actor MLPModel in eval mode, obs_terms, estimate_every) from a checkpoint of
+    ``train/train_explorer.py`` (``estimate_every``: the E term's refresh interval, None without
+    E); InputError when the file is missing or not such a checkpoint."""
     saved = read_checkpoint(path)
     info = saved["infos"]["warp_touch"]
     state, obs_terms, actor_cfg = saved["actor_state_dict"], info.get("obs_terms"), info.get("actor")
@@ -430,6 +443,10 @@ def load_policy(path, device=None):
         check_terms(obs_terms)
     except InputError as e:
         raise InputError(f"{path}: {e}; pass a checkpoint of train/train_explorer.py") from None
+    estimate_every = info.get("estimate_every")
+    if "E" in obs_terms and not (isinstance(estimate_every, int) and estimate_every >= 1):
+        raise InputError(f"{path}: its state has the E term but no estimate_every setting: pass a checkpoint of "
+                         "train/train_explorer.py written by this version")
     actor_cfg = {k: v for k, v in actor_cfg.items() if k != "class_name"}
     # the observation width the actor was trained on
     dim = state["rnn.rnn.weight_ih_l0" if recurrent else "mlp.0.weight"].shape[1]
@@ -442,7 +459,7 @@ def load_policy(path, device=None):
         raise InputError(f"{path}: its actor does not match its settings ({first}): pass a checkpoint of "
                          "train/train_explorer.py written by this version") from None
     actor.eval()
-    return actor.to(wp.device_to_torch(wp.get_device(device))), obs_terms
+    return actor.to(wp.device_to_torch(wp.get_device(device))), obs_terms, estimate_every if "E" in obs_terms else None
 
 
 class PolicyExplorer:
@@ -455,19 +472,22 @@ class PolicyExplorer:
     blocked by the object, sees the same state again and the greedy policy repeats the move
     for the rest of the episode (``docs/train.md``). A recurrent policy (``--rnn gru``) carries
     its hidden state across steps, per world, and :meth:`reset` zeroes it for the worlds that
-    start anew."""
+    start anew; so does a policy with the E term for its ``Belief``, refreshed as in training."""
 
     def __init__(self, env: TouchEnv, checkpoint, seed: int = 0, greedy: bool = False):
         self.env = env
         self.greedy = greedy
-        self.actor, self.obs_terms = load_policy(checkpoint, env.device)
-        width, trained = observe(env, self.obs_terms).shape[1], observation_width(self.actor)
+        self.actor, self.obs_terms, every = load_policy(checkpoint, env.device)
+        self.belief = Belief(env, every, seed) if every is not None else None
+        width, trained = observe(env, self.obs_terms, self.belief).shape[1], observation_width(self.actor)
         if width != trained:
             raise InputError(f"{checkpoint}: its actor takes {trained} observations, the env's {self.obs_terms} terms give "
                              f"{width}: use a checkpoint trained with this hand and state terms")
         self.generator = torch.Generator(device=wp.device_to_torch(env.device)).manual_seed(seed)
 
     def reset(self, mask) -> None:
+        if self.belief is not None:
+            self.belief.forget(mask)
         if getattr(self.actor, "is_recurrent", False):
             with torch.inference_mode():  # the hidden state was made under inference mode
                 self.actor.reset(torch.as_tensor(np.asarray(mask, dtype=bool), device=self.generator.device))
@@ -475,8 +495,10 @@ class PolicyExplorer:
     def logits(self) -> torch.Tensor:
         """(W, 12) action logits of the current observations (a recurrent actor advances its
         hidden state: call once per step)."""
+        if self.belief is not None:
+            self.belief.update()
         with torch.inference_mode():
-            return actor_logits(self.actor, observe(self.env, self.obs_terms))
+            return actor_logits(self.actor, observe(self.env, self.obs_terms, self.belief))
 
     def act(self) -> torch.Tensor:
         logits = self.logits()
