@@ -364,6 +364,9 @@ def test_train_script_rejects_bad_variants(tmp_path):
         train.main(["--out", str(tmp_path / "x"), "--worlds", "0"])
     with pytest.raises(InputError, match="observation terms 'XYZ'"):
         train.main(["--out", str(tmp_path / "x"), "--obs", "XYZ"])
+    with pytest.raises(SystemExit) as stop:  # the parser's one line
+        train.main(["--out", str(tmp_path / "x"), "--obs", "BFTRME", "--estimate-every", "0"])
+    assert stop.value.code == 2
     (tmp_path / "file").write_text("")
     with pytest.raises(InputError, match="is a file"):
         train.main(["--out", str(tmp_path / "file"), "--iterations", "1"])
