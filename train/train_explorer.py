@@ -139,7 +139,8 @@ def main(argv=None) -> int:
                              estimate_every=args.estimate_every)
         cfg = train_config(num_steps_per_env=args.steps_per_env, rnn=args.rnn, save_interval=args.save_interval)
         device = str(wp.device_to_torch(env.device))
-        info = {"obs_terms": args.obs, "estimate_every": args.estimate_every if "E" in args.obs else None, "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
+        info = {"obs_terms": args.obs, "estimate_every": args.estimate_every if "E" in args.obs else None,
+                "actor": cfg["actor"], "reward": dataclasses.asdict(reward),
                 "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,
                 "pose_fast": args.pose_fast,
                 "holder": None if holder is None else {"mode": holder.mode, "policy": args.holder_policy},

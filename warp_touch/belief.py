@@ -30,6 +30,7 @@ from warp_touch.env import TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.metrics import sample_surface
 from warp_touch.pose import ContactCloud, estimate_batch
+from warp_touch.rewards import FAST_POSE
 
 WIDTH = 8
 """Floats of the E term per world."""
@@ -69,8 +70,6 @@ class Belief:
     def __init__(self, env: TouchEnv, every: int = 10, seed: int = 0):
         if every < 1:
             raise InputError(f"the estimate features' interval must be at least 1 step, got {every}")
-        from warp_touch.rewards import FAST_POSE  # rewards imports the observation terms
-
         self.env, self.every, self.seed, self.pose_config = env, every, seed, FAST_POSE
         W = env.num_worlds
         self.features = torch.zeros(W, WIDTH, device=wp.device_to_torch(env.device))
