@@ -607,6 +607,9 @@ def test_a_policy_with_the_estimate_term_trains_resumes_and_refreshes_its_belief
     explorer.logits()  # step 12: due
     assert not torch.equal(explorer.belief.features, held) and np.all(explorer.belief.updated_at == 12)
     env.close()
+    other = [*common[:-1], "4"]  # another refresh interval does not resume
+    with pytest.raises(InputError, match="trained with estimate_every 3"):
+        _train_module().main(["--out", str(tmp_path / "x"), "--iterations", "1", "--resume", str(tmp_path / "half" / "explorer.pt"), *other])
     saved = torch.load(tmp_path / "whole" / "explorer.pt", weights_only=True)
     del saved["infos"]["warp_touch"]["estimate_every"]
     torch.save(saved, tmp_path / "no_interval.pt")
