@@ -364,6 +364,8 @@ def test_train_script_rejects_bad_variants(tmp_path):
         train.main(["--out", str(tmp_path / "x"), "--worlds", "0"])
     with pytest.raises(InputError, match="observation terms 'XYZ'"):
         train.main(["--out", str(tmp_path / "x"), "--obs", "XYZ"])
+    with pytest.raises(InputError, match="2 of them would never be seen; pass --worlds 6 or more"):
+        train.main(["--out", str(tmp_path / "x"), "--worlds", "4"])  # the six primitives
     with pytest.raises(SystemExit) as stop:  # the parser's one line
         train.main(["--out", str(tmp_path / "x"), "--obs", "BFTRME", "--estimate-every", "0"])
     assert stop.value.code == 2
@@ -464,7 +466,8 @@ def test_a_run_started_from_a_checkpoint_takes_its_models_and_optimiser_under_an
     assert got["optimizer_state_dict"]["param_groups"][0]["lr"] == start["optimizer_state_dict"]["param_groups"][0]["lr"]
     assert got["infos"]["warp_touch"]["reward"]["terms"] == "TM" and got["infos"]["warp_touch"]["init"].endswith("explorer.pt")
     with pytest.raises(InputError, match="trained with obs_terms"):
-        train.main(["--out", str(tmp_path / "x"), "--obs", "BFTR", "--init", str(tmp_path / "tmb" / "explorer.pt"), *common])
+        train.main(["--out", str(tmp_path / "x"), "--obs", "BFTR", "--objects", "box", "--init",
+                    str(tmp_path / "tmb" / "explorer.pt"), *common])
     with pytest.raises(InputError, match="exclude each other"):
         train.main(["--out", str(tmp_path / "x"), "--init", str(tmp_path / "tmb" / "explorer.pt"),
                     "--resume", str(tmp_path / "tmb" / "explorer.pt"), *common])

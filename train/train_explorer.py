@@ -127,6 +127,10 @@ def main(argv=None) -> int:
         if ckpt is not None:
             read_checkpoint(ckpt)  # a missing or unreadable checkpoint fails before any work
     objects = training_objects(args.objects, args.random_primitives, args.seed, args.generated_shapes)
+    if len(objects) > args.worlds:  # world w holds object w % O for the whole training (TouchEnv)
+        raise InputError(f"{len(objects)} training objects for --worlds {args.worlds}: each world trains on one object "
+                         f"throughout, so {len(objects) - args.worlds} of them would never be seen; pass --worlds "
+                         f"{len(objects)} or more, or fewer objects")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} is a file: pass a folder for the checkpoints, logs and curve")
