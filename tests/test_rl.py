@@ -364,8 +364,8 @@ def test_train_script_rejects_bad_variants(tmp_path):
         train.main(["--out", str(tmp_path / "x"), "--worlds", "0"])
     with pytest.raises(InputError, match="observation terms 'XYZ'"):
         train.main(["--out", str(tmp_path / "x"), "--obs", "XYZ"])
-    with pytest.raises(InputError, match="2 of them would never be seen; pass --worlds 6 or more"):
-        train.main(["--out", str(tmp_path / "x"), "--worlds", "4"])  # the six primitives
+    with pytest.raises(InputError, match="with a holder: .* 2 would never be seen; pass --worlds 6 or more"):
+        train.main(["--out", str(tmp_path / "x"), "--worlds", "4", "--holder", "policy"])  # the six primitives
     with pytest.raises(SystemExit) as stop:  # the parser's one line
         train.main(["--out", str(tmp_path / "x"), "--obs", "BFTRME", "--estimate-every", "0"])
     assert stop.value.code == 2
@@ -618,3 +618,67 @@ def test_a_policy_with_the_estimate_term_trains_resumes_and_refreshes_its_belief
     torch.save(saved, tmp_path / "no_interval.pt")
     with pytest.raises(InputError, match="no estimate_every setting"):
         PolicyExplorer(TouchEnv([load_object("box")], 1, seed=0), tmp_path / "no_interval.pt")
+
+
+def test_a_world_given_another_object_touches_that_object_and_the_others_go_on():
+    """TouchEnv.assign_objects: the world's radius and workspace become those of an env built
+    for the new object, its contacts lie on the new object's surface (trimesh), and the other
+    world is untouched."""
+    import trimesh
+
+    objects = [load_object("box"), load_object("sphere"), load_object("flat_box")]
+    env = TouchEnv(objects, 2, seed=2)
+    env.reset()
+    grid = GridExplorer(env)
+    for _ in range(3):
+        env.step(grid.act(), auto_reset=False)
+    before = {k: getattr(env.state, k).numpy()[0].copy() for k in ("wrist", "object_pose", "finger_bend")}
+    env.assign_objects([1], [2])
+    env.reset_worlds(np.array([False, True]))
+    for k, v in before.items():
+        np.testing.assert_array_equal(getattr(env.state, k).numpy()[0], v)
+    alone = TouchEnv([objects[2]], 1, seed=2)
+    m, a = env.model, alone.model
+    assert m.object_index.numpy().tolist() == [0, 2]
+    for key in ("object_radius", "planes", "voxel_origin"):
+        np.testing.assert_array_equal(getattr(m, key).numpy()[1], getattr(a, key).numpy()[0])
+    grid.reset(np.array([False, True]))
+    for _ in range(15):
+        env.step(grid.act(), auto_reset=False)
+    points = env.contacts(1)["points"]
+    pose = env.object_pose_matrix(1)
+    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    dist = np.abs(trimesh.proximity.signed_distance(trimesh.Trimesh(objects[2].vertices, objects[2].faces), local))
+    assert len(points) > 8 and dist.max() < 0.002
+    with pytest.raises(InputError, match="as many world indices"):
+        env.assign_objects([0, 1], [3, 0])
+    env.set_object_poses(np.tile(np.eye(4), (2, 1, 1)))
+    with pytest.raises(InputError, match="fixed object poses"):
+        env.assign_objects([0], [1])
+    env.close()
+    alone.close()
+
+
+def test_more_objects_than_worlds_are_all_trained_on_and_resume_bit_identically(tmp_path):
+    """Five objects on two worlds: each new episode takes the next object of a seeded deck, so
+    every object is met; the worlds' objects and the deck travel in the checkpoint."""
+    common = ["--worlds", "2", "--steps-per-env", "6", "--rewards", "TMB", "--objects", "box,cylinder,sphere,disc,flat_box",
+              "--demo-steps", "0", "--max-steps", "3", "--seed", "3"]
+    whole, _half, resumed = _whole_half_resumed(tmp_path, common)
+    for key in ("actor_state_dict", "critic_state_dict"):
+        for name in whole[key]:
+            torch.testing.assert_close(resumed[key][name], whole[key][name], rtol=0, atol=0, msg=name)
+    for state in (whole, resumed):
+        assert "objects" in state["infos"]["warp_touch"]["resume"]
+    torch.testing.assert_close(resumed["infos"]["warp_touch"]["resume"]["objects"]["model"],
+                               whole["infos"]["warp_touch"]["resume"]["objects"]["model"])
+    env = TouchEnv([load_object(n) for n in ("box", "cylinder", "sphere", "disc", "flat_box")], 2, seed=0,
+                   config=TouchConfig(max_steps=3))
+    vec = ExplorerVecEnv(env, "BFTRM", RewardConfig(terms="TMB"), seed=0)
+    seen = set(env.model.object_index.numpy().tolist())
+    agent = RandomExplorer(env, seed=0)
+    for _ in range(40):
+        vec.step(torch.as_tensor(agent.act()))
+        seen |= set(env.model.object_index.numpy().tolist())
+    assert seen == {0, 1, 2, 3, 4}
+    env.close()

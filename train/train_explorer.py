@@ -127,10 +127,10 @@ def main(argv=None) -> int:
         if ckpt is not None:
             read_checkpoint(ckpt)  # a missing or unreadable checkpoint fails before any work
     objects = training_objects(args.objects, args.random_primitives, args.seed, args.generated_shapes)
-    if len(objects) > args.worlds:  # world w holds object w % O for the whole training (TouchEnv)
-        raise InputError(f"{len(objects)} training objects for --worlds {args.worlds}: each world trains on one object "
-                         f"throughout, so {len(objects) - args.worlds} of them would never be seen; pass --worlds "
-                         f"{len(objects)} or more, or fewer objects")
+    if len(objects) > args.worlds and holder is not None:  # the holder's worlds keep the objects they were built with
+        raise InputError(f"{len(objects)} training objects for --worlds {args.worlds} with a holder: each world would "
+                         f"train on one object throughout and {len(objects) - args.worlds} would never be seen; pass "
+                         f"--worlds {len(objects)} or more, or fewer objects")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} is a file: pass a folder for the checkpoints, logs and curve")
@@ -149,6 +149,8 @@ def main(argv=None) -> int:
                 "pose_fast": args.pose_fast,
                 "holder": None if holder is None else {"mode": holder.mode, "policy": args.holder_policy},
                 "seed": args.seed, "demo_steps": args.demo_steps, "clone_accuracy": None, "init": args.init}
+        if vec.deck_rng is not None:
+            print(f"{len(objects)} objects for {args.worlds} worlds: each new episode takes the next object of a shuffled deck")
         runner = ExplorerRunner(vec, cfg, info, log_dir=str(out), device=device)
         if args.resume is not None:
             done = runner.resume(args.resume)

@@ -269,6 +269,7 @@ class TouchEnv:
             raise InputError("exact_band must exceed contact_tol + converge_tol and move_margin")
         centroids = np.stack([o.centroid for o in objects])
         radii_o = np.array([np.linalg.norm(o.vertices - o.centroid, axis=1).max() for o in objects])
+        self._object_radii = radii_o.astype(np.float32)
         center = np.zeros((num_worlds, 3))
         radius = radii_o[object_index]
 
@@ -410,6 +411,30 @@ class TouchEnv:
         self._actions.fill_(touch_kernels.ACTION_SKIP)
         self._run(self._reset, self._actions)
         self._reset.zero_()
+
+    def assign_objects(self, worlds, objects) -> None:
+        """Give the worlds ``worlds`` (n,) the objects ``objects`` (n,) (indices into the env's
+        objects) from their next reset on: the object index, radius, workspace planes and memory
+        grid of those worlds follow the new object (the other worlds are left as they are). For
+        training on more objects than worlds; reset the worlds right after. InputError with a
+        holder (its worlds keep the objects they were built with) or fixed object poses."""
+        worlds = np.asarray(worlds, dtype=np.int64).reshape(-1)
+        objects = np.asarray(objects, dtype=np.int64).reshape(-1)
+        if worlds.shape != objects.shape or (len(worlds) and (worlds.min() < 0 or worlds.max() >= self.num_worlds
+                                                              or objects.min() < 0 or objects.max() >= len(self.model.objects))):
+            raise InputError(f"assign_objects takes as many world indices in [0, {self.num_worlds}) as object indices "
+                             f"in [0, {len(self.model.objects)})")
+        if self.holder is not None:
+            raise InputError("objects cannot change worlds with a holder: its own worlds keep the objects they were built with")
+        if self.model.fixed_pose.numpy()[worlds].any():
+            raise InputError("objects cannot change worlds with fixed object poses (set_object_poses): pass None first")
+        index = self.model.object_index.numpy()
+        index[worlds] = objects
+        self.model.object_index.assign(index)
+        radius = self.model.object_radius.numpy()
+        radius[worlds] = self._object_radii[objects]
+        self.model.object_radius.assign(radius)
+        self._place_workspaces(self.model.object_center.numpy().astype(np.float64))
 
     def touch_at(self, wrist_poses) -> None:
         """Place every wrist at ``wrist_poses`` ((W, 7) x y z qx qy qz qw, xyzw, world) and touch

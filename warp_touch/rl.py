@@ -134,6 +134,10 @@ class ExplorerVecEnv(VecEnv):
         pose_config: ``warp_touch.pose.PoseConfig`` of the pose feedback (None: defaults).
         estimate_every: with the E term, its features are refreshed at every this many steps of
             an episode (``warp_touch.belief.Belief``).
+
+    With more objects than worlds, each world that starts a new episode takes the next object
+    of a deck (shuffled permutations of all the objects, seeded; ``TouchEnv.assign_objects``),
+    so every object is trained on.
     """
 
     def __init__(self, env: TouchEnv, obs_terms: str = "BFTRM", reward: RewardConfig | None = None, seed: int = 0,
@@ -141,6 +145,9 @@ class ExplorerVecEnv(VecEnv):
         self.env = env
         self.obs_terms = check_terms(obs_terms)
         self.belief = Belief(env, estimate_every, seed) if "E" in obs_terms else None
+        self.deck_rng = np.random.default_rng([seed, 1]) if len(env.model.objects) > env.num_worlds else None
+        self.deck: list[int] = []
+        """The objects the next resets take, in order (refilled with a permutation of all)."""
         self.rewards = RewardManager(env, reward, seed=seed, pose_config=pose_config)
         self.num_envs = env.num_worlds
         self.num_actions = NUM_ACTIONS
@@ -169,6 +176,9 @@ class ExplorerVecEnv(VecEnv):
         if self.env.holder is not None:
             log["/holder/held"] = float(self.env.model.holder_geometry.active.numpy().mean())
         time_outs = done & (wp.to_torch(self.env.state.step) >= self.max_episode_length)
+        if self.deck_rng is not None and bool(done.any()):
+            worlds = np.flatnonzero(done.cpu().numpy())
+            self.env.assign_objects(worlds, self._next_objects(len(worlds)))
         self.env.reset_worlds(done)
         self.rewards.forget(done)
         if self.belief is not None:  # the new episodes' worlds start from zeros
@@ -177,6 +187,13 @@ class ExplorerVecEnv(VecEnv):
         log["/perf/env_steps_per_s"] = self.num_envs / max(time.perf_counter() - start, 1e-9)
         self.step_log.append({"reward": float(reward.mean()), **log})
         return self.get_observations(), reward, done.long(), {"time_outs": time_outs, "log": log}
+
+
+    def _next_objects(self, n: int) -> list[int]:
+        while len(self.deck) < n:
+            self.deck += [int(i) for i in self.deck_rng.permutation(len(self.env.model.objects))]
+        taken, self.deck = self.deck[:n], self.deck[n:]
+        return taken
 
 
 def dropped_log(env: TouchEnv) -> dict[str, float]:
@@ -227,11 +244,16 @@ def _unpack(packed: torch.Tensor) -> dict[str, np.ndarray]:
     return {k: saved[k] for k in saved.files}
 
 
+_DECK_MODEL = ("object_index", "object_radius", "planes", "voxel_origin")
+"""The model arrays that follow a world's object when objects outnumber worlds."""
+
+
 def training_state(vec: ExplorerVecEnv) -> dict:
     """What a resumed training needs beyond the models and the optimiser: every buffer of
     :func:`_env_arrays` (compressed ``.npz`` bytes as a uint8 tensor), with a holder its last
     grasps' report and its random generator's state, the reward's short memory and last pose
-    AUCs, with the E term its features and refresh steps, and torch's CPU random state."""
+    AUCs, with the E term its features and refresh steps, with more objects than worlds the
+    worlds' objects, workspaces and the object deck, and torch's CPU random state."""
     env = vec.env
     memory = vec.rewards.memory
     state = {"env_state": _pack({k: a.numpy() for k, a in _env_arrays(env).items()}),
@@ -243,7 +265,13 @@ def training_state(vec: ExplorerVecEnv) -> dict:
         state["holder_rng"] = json.dumps(env.holder.rng.bit_generator.state)
     if vec.belief is not None:
         state["belief"] = {"features": vec.belief.features.clone(), "updated_at": torch.as_tensor(vec.belief.updated_at)}
+    if vec.deck_rng is not None:
+        m = env.model
+        state["objects"] = {"model": _pack({k: getattr(m, k).numpy() for k in _DECK_MODEL}),
+                            "deck": torch.as_tensor(vec.deck, dtype=torch.int64),
+                            "rng": json.dumps(vec.deck_rng.bit_generator.state)}
     return state
+
 
 
 def restore_training_state(vec: ExplorerVecEnv, state: dict) -> None:
@@ -268,6 +296,11 @@ def restore_training_state(vec: ExplorerVecEnv, state: dict) -> None:
     memory.action.copy_(state["memory"]["action"])
     memory.slot = int(state["memory"]["slot"])
     vec.rewards.last_auc.copy_(state["last_auc"])
+    if vec.deck_rng is not None:
+        for k, a in _unpack(state["objects"]["model"]).items():
+            getattr(env.model, k).assign(a)
+        vec.deck = [int(i) for i in state["objects"]["deck"]]
+        vec.deck_rng.bit_generator.state = json.loads(state["objects"]["rng"])
     if vec.belief is not None:
         vec.belief.features.copy_(state["belief"]["features"])
         vec.belief.updated_at[:] = state["belief"]["updated_at"].numpy()
