@@ -29,8 +29,8 @@ from scipy.spatial.transform import Rotation
 from warp_touch.env import TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.metrics import sample_surface
-from warp_touch.pose import ContactCloud, estimate_batch
-from warp_touch.rewards import FAST_POSE
+from warp_touch.pose import estimate_batch
+from warp_touch.rewards import FAST_POSE, world_clouds
 
 WIDTH = 8
 """Floats of the E term per world."""
@@ -100,8 +100,8 @@ class Belief:
         step = env.state.step.numpy()
         object_index = env.model.object_index.numpy()
         wrist = env.state.wrist.numpy()
-        clouds = [self._cloud(int(w)) for w in worlds]
-        estimates = estimate_batch(clouds, seed=self.seed, device=env.device, config=self.pose_config, skip_invalid=True)
+        estimates = estimate_batch(world_clouds(env, worlds, holder_kinematics=True), seed=self.seed, device=env.device,
+                                   config=self.pose_config, skip_invalid=True)
         out = np.zeros((len(worlds), WIDTH), dtype=np.float32)
         for i, (w, est) in enumerate(zip(worlds, estimates)):
             if not isinstance(est, InputError):
@@ -109,20 +109,3 @@ class Belief:
         self.features[torch.as_tensor(worlds, device=self.features.device)] = torch.as_tensor(out, device=self.features.device)
         self.updated_at[worlds] = step[worlds]
         return worlds
-
-    def _cloud(self, w: int) -> ContactCloud:
-        """World ``w``'s contacts as the estimator takes them (with a holder: its known
-        kinematics applied, ``estimation_cloud``)."""
-        env = self.env
-        c = env.contacts(w)
-        points, normals = c["points"], c["normals"]
-        obj = env.model.objects[int(env.model.object_index.numpy()[w])]
-        if env.holder is not None and env.holder_report["stable"][w]:
-            from warp_touch.explore import holder_entries
-            from warp_touch.holder import estimation_cloud
-
-            held = holder_entries(env, obj, w)["arrays"]
-            points, normals, _keep, _added = estimation_cloud(points, normals, held, {}, True, env.device,
-                                                              hand=env.holder.hand)
-        return ContactCloud(points, normals, obj.vertices, obj.faces, viewpoint_origin=env.state.wrist_start.numpy()[w, :3],
-                            contact_offset=env.config.contact_offset)

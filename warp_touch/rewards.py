@@ -135,6 +135,30 @@ def repeated(memory: ShortMemory, wrist: torch.Tensor, action: torch.Tensor) -> 
     return (near & aligned & (memory.action == action[:, None])).any(dim=1)
 
 
+def world_clouds(env: TouchEnv, worlds, holder_kinematics: bool = False) -> list[ContactCloud]:
+    """The listed worlds' contacts as ``estimate_batch`` clouds: each world's object mesh, its
+    explorer's start position as the viewpoint and the env's contact offset. With
+    ``holder_kinematics``, a world whose holder holds its object drops the contacts on the
+    holder and adds the holder's own (``warp_touch.holder.estimation_cloud``, as ``estimate-pose``
+    does); otherwise every explorer contact goes in."""
+    object_index = env.model.object_index.numpy()
+    start = env.state.wrist_start.numpy()
+    clouds = []
+    for w in np.asarray(worlds, dtype=np.int64):
+        contacts = env.contacts(int(w))
+        points, normals = contacts["points"], contacts["normals"]
+        obj = env.model.objects[object_index[w]]
+        if holder_kinematics and env.holder is not None and env.holder_report["stable"][w]:
+            from warp_touch.explore import holder_entries  # the holder's modules load only where a holder holds
+            from warp_touch.holder import estimation_cloud
+
+            held = holder_entries(env, obj, int(w))["arrays"]
+            points, normals, _keep, _added = estimation_cloud(points, normals, held, {}, True, env.device, hand=env.holder.hand)
+        clouds.append(ContactCloud(points, normals, obj.vertices, obj.faces, viewpoint_origin=start[w, :3],
+                                   contact_offset=env.config.contact_offset))
+    return clouds
+
+
 def pose_feedback(env: TouchEnv, worlds: np.ndarray, model_points: list[np.ndarray], seed: int = 0, pose_config=None) -> torch.Tensor:
     """R_P (W,) float32: AUC of ADD-S of the pose estimated from each listed world's contacts
     (``worlds``, indices), against the world's true object pose; 0 for the other worlds and for
@@ -142,14 +166,8 @@ def pose_feedback(env: TouchEnv, worlds: np.ndarray, model_points: list[np.ndarr
     All listed worlds are estimated in one ``estimate_batch`` call."""
     reward = torch.zeros(env.num_worlds)
     object_index = env.model.object_index.numpy()
-    start = env.state.wrist_start.numpy()
-    clouds = []
-    for w in worlds:
-        contacts = env.contacts(int(w))
-        obj = env.model.objects[object_index[w]]
-        clouds.append(ContactCloud(contacts["points"], contacts["normals"], obj.vertices, obj.faces,
-                                   viewpoint_origin=start[w, :3], contact_offset=env.config.contact_offset))
-    estimates = estimate_batch(clouds, seed=seed, device=env.device, config=pose_config, skip_invalid=True)
+    estimates = estimate_batch(world_clouds(env, worlds), seed=seed, device=env.device, config=pose_config,
+                               skip_invalid=True)
     for w, est in zip(worlds, estimates):
         if not isinstance(est, InputError):
             reward[w] = auc_add_s([add_s(est.pose, env.object_pose_matrix(int(w)), model_points[object_index[w]])])
