@@ -253,3 +253,63 @@ def test_budget_seeds_gives_each_arm_the_mean_and_spread_over_its_seeds(tmp_path
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and fragment in err[0]
     assert script.main([f"x{a}"]) == 2 and "write NAME=" in capsys.readouterr().err
+
+
+def _script(name: str):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_information_criterion_is_the_contacts_sensitivity_to_a_rigid_motion():
+    """scripts/oracle_explorer_bound.py's ``information_logdet`` against finite differences: each
+    contact's J is the change of its signed distance to its own tangent plane when the object
+    (and the plane with it) moves by a small translation or rotation about the centre, the
+    rotation in radians times the radius; and a closed form: contacts at the six face centres of
+    a cube constrain the translation twice per axis and no rotation."""
+    bound = _script("oracle_explorer_bound")
+    rng = np.random.default_rng(3)
+    points, center, radius, prior = rng.normal(size=(9, 3)) * 0.05, np.array([0.01, -0.02, 0.03]), 0.07, 0.01
+    normals = rng.normal(size=(9, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    h, J = 1e-6, np.zeros((9, 6))
+    for j in range(6):
+        step = np.zeros(6)
+        step[j] = h
+        if j < 3:
+            moved_p, moved_n = points + step[:3], normals
+        else:
+            axis = np.eye(3)[j - 3]
+            angle = h / radius
+            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+            R = np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+            moved_p, moved_n = (points - center) @ R.T + center, normals @ R.T
+        # the contact stays where it was sensed; the surface moved: its signed distance to the moved plane
+        J[:, j] = -np.einsum("ij,ij->i", points - moved_p, moved_n) / h
+    expected = np.linalg.slogdet(J.T @ J + prior * np.eye(6))[1]
+    assert bound.information_logdet(points, normals, center, radius, prior) == pytest.approx(expected, rel=1e-5)
+    faces = np.concatenate([np.eye(3), -np.eye(3)])
+    assert bound.information_logdet(center + 0.02 * faces, faces, center, radius, prior) == pytest.approx(
+        3 * np.log(2 + prior) + 3 * np.log(prior))
+
+
+def test_the_bound_script_runs_the_trials_evaluate_runs_and_its_oracle_predicts_them():
+    """The script's own loop gives ``explore_budgets``' runs for the grid search (same contacts,
+    wrist poses and free space), and the oracle's predicted ADD-S of the action it took (its
+    planning world at the true pose) is what ``evaluate`` then scores for the run, to float
+    detail of the sweep (within 1 mm)."""
+    bound = _script("oracle_explorer_bound")
+    obj = load_object("box")
+    runs, predicted = bound.run_trial(obj, "grid", [2, 5], seed=4)
+    for run, ref in zip(runs, explore_budgets(obj, "grid", [2, 5], seed=4, progress=False)):
+        for name in ("points", "normals", "wrist_poses", "free_space", "viewpoint_origin", "object_pose"):
+            np.testing.assert_array_equal(getattr(run, name), getattr(ref, name), err_msg=name)
+    assert np.isnan(predicted).all()
+    runs, predicted = bound.run_trial(obj, "oracle", [3, 4], seed=4)
+    scored = [r["add_s_m"] for r in bound.evaluate_runs(runs, obj, seed=4)]
+    assert np.isfinite(predicted).all() and all(s is not None for s in scored)
+    np.testing.assert_allclose(scored, predicted, atol=1e-3)

@@ -682,3 +682,49 @@ def test_more_objects_than_worlds_are_all_trained_on_and_resume_bit_identically(
         seen |= set(env.model.object_index.numpy().tolist())
     assert seen == {0, 1, 2, 3, 4}
     env.close()
+
+
+def test_dagger_states_are_driven_by_the_actor_and_labelled_by_the_explorer():
+    """collect_demonstrations with an actor: the worlds take the actor's sampled actions (an actor
+    that all but always picks one action moves the worlds as that action does) and every state
+    is labelled with the explorer's action there (a grid search kept along the same trajectory
+    in a second env of the same seed)."""
+    from warp_touch.explorers import UP
+
+    envs = [TouchEnv([load_object("box"), load_object("cylinder")], 2, seed=4) for _ in range(2)]
+    vecs = [ExplorerVecEnv(env, "BFTRM", RewardConfig(terms="TB")) for env in envs]
+    obs = vecs[0].get_observations()["policy"]
+    cfg = {k: v for k, v in train_config()["actor"].items() if k != "class_name"}
+    actor = MLPModel(TensorDict({"policy": obs[:1]}, batch_size=[1]), {"actor": ["policy"]}, "actor", 12, **cfg)
+    with torch.no_grad():
+        actor.mlp[-1].weight.zero_()
+        actor.mlp[-1].bias.fill_(-50.0)
+        actor.mlp[-1].bias[UP] = 50.0
+    observations, labels = collect_demonstrations(vecs[0], GridExplorer(envs[0]), 3, actor=actor, seed=1)
+    grid, expected = GridExplorer(envs[1]), []
+    for _ in range(3):
+        expected.append(torch.as_tensor(grid.act(), dtype=torch.int64))
+        _obs, _r, done, _x = vecs[1].step(torch.full((2,), UP))
+        grid.reset(done.bool().numpy())
+    torch.testing.assert_close(labels, torch.cat(expected))
+    np.testing.assert_array_equal(envs[0].state.wrist.numpy(), envs[1].state.wrist.numpy())
+    assert observations.shape == (6, obs.shape[1])
+    for env in envs:
+        env.close()
+
+
+def test_a_warm_start_from_the_teacher_with_dagger_rounds_trains(tmp_path, capsys):
+    """--demo-explorer teacher --dagger-rounds K: the warm start clones the information teacher,
+    then K rounds of the policy's own states labelled by it; the checkpoint records both;
+    DAgger rounds without a warm start are refused."""
+    train = _train_module()
+    out = tmp_path / "run"
+    assert train.main(["--out", str(out), "--worlds", "2", "--iterations", "1", "--steps-per-env", "2",
+                       "--rewards", "TMB", "--objects", "box,cylinder", "--demo-steps", "3", "--demo-explorer", "teacher",
+                       "--dagger-rounds", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "cloned 6 teacher actions" in printed and "DAgger round 2" in printed and "18 cloned" in printed
+    info = torch.load(out / "explorer.pt", weights_only=True)["infos"]["warp_touch"]
+    assert info["demo_explorer"] == "teacher" and info["dagger_rounds"] == 2
+    with pytest.raises(InputError, match="--dagger-rounds follow the warm start"):
+        train.main(["--out", str(tmp_path / "x"), "--demo-steps", "0", "--dagger-rounds", "1"])

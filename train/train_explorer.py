@@ -56,6 +56,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="exact mesh queries near the surface in the simulator (default: the grid alone, faster; docs/sim.md)")
     p.add_argument("--demo-steps", type=int, default=64,
                    help="warm start: steps of grid-search demonstrations per world to clone before PPO (0: none)")
+    p.add_argument("--demo-explorer", choices=("grid", "teacher"), default="grid",
+                   help="who demonstrates the warm start: the grid search, or the privileged information teacher "
+                        "(warp_touch.teacher: the action that constrains the true pose the most)")
+    p.add_argument("--dagger-rounds", type=int_at_least(0), default=0, metavar="K",
+                   help="after the warm start, K rounds of --demo-steps steps driven by the policy and labelled by the "
+                        "--demo-explorer, each cloned with all the labelled states so far (DAgger)")
     p.add_argument("--alpha", type=float, default=RewardConfig.alpha, help="touch reward per touching finger")
     p.add_argument("--beta", type=float, default=RewardConfig.beta, help="weight of the curiosity bonus")
     p.add_argument("--gamma", type=float, default=RewardConfig.gamma, help="weight of the pose feedback")
@@ -112,10 +118,13 @@ def main(argv=None) -> int:
     from warp_touch.env import TouchConfig, TouchEnv
     from warp_touch.explore import holder_config
     from warp_touch.explorers import GridExplorer
+    from warp_touch.teacher import InformationTeacher
     from warp_touch.rl import ExplorerRunner, ExplorerVecEnv, behaviour_clone, collect_demonstrations, read_checkpoint, train_config
 
     if args.worlds < 1 or args.iterations < 1 or args.steps_per_env < 2 or args.demo_steps < 0:
         raise InputError("--worlds and --iterations must be at least 1, --steps-per-env at least 2, --demo-steps at least 0")
+    if args.dagger_rounds and not args.demo_steps:
+        raise InputError("--dagger-rounds follow the warm start: pass --demo-steps above 0")
     if args.rnn and args.demo_steps:
         raise InputError("--rnn trains from scratch: pass --demo-steps 0 (the warm start clones a memoryless actor)")
     reward = RewardConfig(terms=args.rewards, pose_every=args.pose_every, alpha=args.alpha, beta=args.beta, gamma=args.gamma)
@@ -148,7 +157,9 @@ def main(argv=None) -> int:
                 "touch": dataclasses.asdict(env.config), "objects": [o.name for o in objects], "num_worlds": args.worlds,
                 "pose_fast": args.pose_fast,
                 "holder": None if holder is None else {"mode": holder.mode, "policy": args.holder_policy},
-                "seed": args.seed, "demo_steps": args.demo_steps, "clone_accuracy": None, "init": args.init}
+                "seed": args.seed, "demo_steps": args.demo_steps, "demo_explorer": args.demo_explorer,
+                "dagger_rounds": args.dagger_rounds,
+                "clone_accuracy": None, "init": args.init}
         if vec.deck_rng is not None:
             print(f"{len(objects)} objects for {args.worlds} worlds: each new episode takes the next object of a shuffled deck")
         runner = ExplorerRunner(vec, cfg, info, log_dir=str(out), device=device)
@@ -159,9 +170,20 @@ def main(argv=None) -> int:
             runner.init_from(args.init)
             print(f"started from the models and optimiser of {args.init}")
         elif args.demo_steps:
-            obs, actions = collect_demonstrations(vec, GridExplorer(env), args.demo_steps)
+            demonstrator = GridExplorer(env) if args.demo_explorer == "grid" else InformationTeacher(env)
+            t = time.perf_counter()
+            obs, actions = collect_demonstrations(vec, demonstrator, args.demo_steps)
             info["clone_accuracy"] = behaviour_clone(runner.alg.actor, obs, actions, seed=args.seed)
-            print(f"warm start: cloned {len(actions)} grid-search actions, {100 * info['clone_accuracy']:.0f} % reproduced")
+            print(f"warm start: cloned {len(actions)} {args.demo_explorer} actions ({time.perf_counter() - t:.0f} s), "
+                  f"{100 * info['clone_accuracy']:.0f} % reproduced")
+            for k in range(1, args.dagger_rounds + 1):
+                t = time.perf_counter()
+                more_obs, more_actions = collect_demonstrations(vec, demonstrator, args.demo_steps, actor=runner.alg.actor,
+                                                                seed=args.seed + k)
+                obs, actions = torch.cat([obs, more_obs]), torch.cat([actions, more_actions])
+                info["clone_accuracy"] = behaviour_clone(runner.alg.actor, obs, actions, seed=args.seed + k)
+                print(f"DAgger round {k}: the policy drove, {len(more_actions)} states labelled "
+                      f"({time.perf_counter() - t:.0f} s), {len(actions)} cloned, {100 * info['clone_accuracy']:.0f} % reproduced")
             vec.step_log.clear()
         start = time.perf_counter()
         runner.learn(args.iterations)

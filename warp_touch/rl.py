@@ -396,17 +396,28 @@ def read_checkpoint(path) -> dict:
     return saved
 
 
-def collect_demonstrations(vec: ExplorerVecEnv, explorer, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Drive the VecEnv's worlds with a scripted ``explorer`` (e.g. ``GridExplorer`` on
-    ``vec.env``) for ``steps`` steps, episodes resetting as in training. Returns the observations
-    (steps * W, D) and the explorer's actions (steps * W,) int64 taken on them."""
+def collect_demonstrations(vec: ExplorerVecEnv, explorer, steps: int, actor: MLPModel | None = None,
+                           seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drive the VecEnv's worlds for ``steps`` steps, episodes resetting as in training, and
+    label every state with a scripted ``explorer``'s action (e.g. ``GridExplorer`` or
+    ``warp_touch.teacher.InformationTeacher`` on ``vec.env``). The worlds take the explorer's
+    actions, or with ``actor`` the actor's, sampled from its distribution as ``PolicyExplorer``
+    does (seeded by ``seed``): DAgger's states, the ones the policy visits, labelled by the
+    explorer. Returns the observations (steps * W, D) and the explorer's actions (steps * W,)
+    int64 on them."""
     observations, actions = [], []
+    generator = torch.Generator(device=vec.device).manual_seed(seed)
     obs = vec.get_observations()[OBS_GROUP]
     for _ in range(steps):
-        action = torch.as_tensor(explorer.act(), dtype=torch.int64, device=vec.device)
+        label = torch.as_tensor(explorer.act(), dtype=torch.int64, device=vec.device)
         observations.append(obs)
-        actions.append(action)
-        obs_next, _reward, done, _extras = vec.step(action)
+        actions.append(label)
+        taken = label
+        if actor is not None:
+            with torch.inference_mode():
+                logits = actor_logits(actor, obs)
+            taken = torch.multinomial(torch.softmax(logits, dim=-1), 1, generator=generator)[:, 0]
+        obs_next, _reward, done, _extras = vec.step(taken)
         explorer.reset(done.bool().cpu().numpy())
         obs = obs_next[OBS_GROUP]
     return torch.cat(observations), torch.cat(actions)
