@@ -8,7 +8,7 @@ grid search's first among equals). Privileged and greedy (one step ahead): a ref
 the explorers, not an explorer a robot could run.
 
 Usage: python scripts/oracle_explorer_bound.py --mesh M.obj [--mesh ...] [--trials 4] [--steps 5,10,15]
-                                               [--seed 0] [--explorers oracle,grid] [--json OUT.json]
+                                               [--seed 0] [--explorers oracle,grid] [--json OUT.json] [--ranked]
 
 Each trial is the run ``warp-touch evaluate`` makes for its (object, trial): the same env, seed
 and object pose (``explore_budgets``' one-world loop, repeated here so that the oracle can see
@@ -194,6 +194,22 @@ def run_trial(obj, explorer: str, budgets: list[int], seed: int) -> tuple[list[R
     return runs, predicted
 
 
+def print_ranked(runs: list[RunData], obj, seed: int, explorer: str, trial: int) -> None:
+    """For each run whose estimate (``evaluate``'s: the same estimator and seed) is more than 5 mm
+    off, the ADD-S [mm] and score of every ranked hypothesis, best first."""
+    model_points = metrics.sample_model_points(obj.vertices, obj.faces)
+    for run in runs:
+        if len(run.points) < MIN_POINTS:
+            continue
+        est = estimate(run.points, run.normals, obj.vertices, obj.faces, viewpoint_origin=run.viewpoint_origin,
+                       free_space=run.free_space, seed=seed, contact_offset=run.contact_offset)
+        add_s = [1000 * metrics.add_s(pose, run.object_pose, model_points) for pose, _ in est.ranked]
+        if add_s[0] > 5.0:
+            ranked = ", ".join(f"{d:.1f} ({score:.2f})" for d, (_, score) in zip(add_s, est.ranked))
+            print(f"{explorer} {obj.name} trial {trial} at {run.meta['steps']} steps, {len(run.points)} contacts: "
+                  f"ranked ADD-S [mm] (score) {ranked}", file=sys.stderr, flush=True)
+
+
 def _mm(d) -> str:
     return "none" if d is None else f"{1000 * d:.1f} mm"
 
@@ -206,6 +222,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--explorers", default="oracle,grid")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--ranked", action="store_true",
+                    help="print, for every estimate more than 5 mm off, each ranked hypothesis's ADD-S and score")
     args = ap.parse_args()
     budgets = parse_budgets(args.steps)
     rows = []
@@ -217,6 +235,8 @@ def main() -> None:
                 seed = args.seed + trial
                 runs, predicted = run_trial(obj, explorer, budgets, seed)
                 scored = evaluate_runs(runs, obj, seed=seed)
+                if args.ranked:
+                    print_ranked(runs, obj, seed, explorer, trial)
                 for budget, row, pred in zip(budgets, scored, predicted):
                     row.update(explorer=explorer, trial=trial, budget=budget, predicted_add_s_m=pred)
                     rows.append(row)
