@@ -36,7 +36,7 @@ from warp_touch.objects import load_object
 from warp_touch.errors import InputError
 from warp_touch.pose import ContactCloud, estimate, estimate_batch
 from warp_touch.pose.estimator import MIN_POINTS
-from warp_touch.teacher import InformationTeacher, information_logdet
+from warp_touch.teacher import InformationTeacher, information_logdet, object_radius
 
 
 class OracleExplorer:
@@ -56,7 +56,7 @@ class OracleExplorer:
         obj = env.model.objects[0]
         self.obj = obj
         self.model_points = metrics.sample_model_points(obj.vertices, obj.faces)
-        self.radius = float(np.linalg.norm(obj.vertices - obj.vertices.mean(0), axis=1).max())
+        self.radius = object_radius(obj)
         config = dataclasses.replace(env.config, max_steps=2**30, threads=1)
         self.plan = TouchEnv([obj], NUM_ACTIONS * self.K, config=config, seed=seed, device=env.device, hand=env.model.hand)
         self.predicted = None  # the chosen action's predicted ADD-S [m] (inf: no estimate; NaN: not predicted)

@@ -10,12 +10,7 @@ from warp_touch.env import TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.holder import HolderConfig
 from warp_touch.objects import load_object
-from warp_touch.teacher import InformationTeacher, information_logdet
-
-
-def _radius(obj) -> float:
-    v = np.asarray(obj.vertices, dtype=np.float64)
-    return float(np.linalg.norm(v - v.mean(axis=0), axis=1).max())
+from warp_touch.teacher import InformationTeacher, information_logdet, object_radius
 
 
 def test_the_teacher_predicts_the_move_it_takes_and_takes_the_most_informative_one():
@@ -35,7 +30,7 @@ def test_the_teacher_predicts_the_move_it_takes_and_takes_the_most_informative_o
             c = env.contacts(w)
             obj = objects[int(env.model.object_index.numpy()[w])]
             # the information of the contacts the env now holds is what the teacher predicted for its action
-            real = information_logdet(c["points"], c["normals"], env.object_pose_matrix(w)[:3, 3], _radius(obj))
+            real = information_logdet(c["points"], c["normals"], env.object_pose_matrix(w)[:3, 3], object_radius(obj))
             assert real == pytest.approx(teacher.value[w, action[w]], abs=1e-3), (w, action[w])
     env.close()
 

@@ -64,7 +64,7 @@ class InformationTeacher:
         self.grid = GridExplorer(env)
         W = env.num_worlds
         self._objects = env.model.object_index.numpy().copy()
-        self.radius = np.array([_radius(env.model.objects[i]) for i in self._objects])
+        self.radius = np.array([object_radius(env.model.objects[i]) for i in self._objects])
         config = dataclasses.replace(env.config, max_steps=2**30, threads=1)
         # planning world w * 12 + a: world w's object, action a
         self.plan = TouchEnv(env.model.objects, W * NUM_ACTIONS, config=config, seed=0, device=env.device,
@@ -104,7 +104,7 @@ class InformationTeacher:
         return action.astype(np.int32)
 
 
-def _radius(obj) -> float:
-    """[m] the largest distance of the object's vertices from their mean."""
+def object_radius(obj) -> float:
+    """[m] the largest distance of the object's vertices from their mean: the teacher's ``r``."""
     v = np.asarray(obj.vertices, dtype=np.float64)
     return float(np.linalg.norm(v - v.mean(axis=0), axis=1).max())
