@@ -31,6 +31,27 @@ INFORMATION_PRIOR = 1e-2
 """The information's prior (a contact's worth of information is about 1 per direction)."""
 
 
+def information_matrix(points: np.ndarray, normals: np.ndarray, valid: np.ndarray, center: np.ndarray,
+                       radius: np.ndarray) -> np.ndarray:
+    """The contacts' point-to-plane information about the object's pose, batched.
+
+    Args:
+        points: (..., N, 3) contact points [m], world frame.
+        normals: (..., N, 3) their unit surface normals.
+        valid: (..., N) bool, the contacts that count.
+        center: (..., 3) the object's centre [m], about which rotations are taken.
+        radius: (...) [m] the length that turns a rotation [rad] into a displacement.
+
+    Returns:
+        (..., 6, 6) ``sum_i J_i J_i^T`` over the valid contacts, J_i = [n_i, (p_i - c) x n_i / radius].
+    """
+    points, normals = np.asarray(points, dtype=np.float64), np.asarray(normals, dtype=np.float64)
+    center, radius = np.asarray(center, dtype=np.float64), np.asarray(radius, dtype=np.float64)
+    J = np.concatenate([normals, np.cross(points - center[..., None, :], normals) / radius[..., None, None]], axis=-1)
+    J = J * np.asarray(valid)[..., None]
+    return np.einsum("...ni,...nj->...ij", J, J)
+
+
 def information_logdet(points: np.ndarray, normals: np.ndarray, center: np.ndarray, radius: float,
                        prior: float = INFORMATION_PRIOR) -> float:
     """log det of the contacts' point-to-plane information about the object's pose.
@@ -44,18 +65,19 @@ def information_logdet(points: np.ndarray, normals: np.ndarray, center: np.ndarr
             ``log prior`` rather than minus infinity.
 
     Returns:
-        ``log det(sum_i J_i J_i^T + prior I)``, J_i = [n_i, (p_i - c) x n_i / radius] (6,).
+        ``log det(sum_i J_i J_i^T + prior I)``, J_i = [n_i, (p_i - c) x n_i / radius] (6,)
+        (``information_matrix``).
     """
-    J = np.concatenate([normals, np.cross(points - center, normals) / radius], axis=1)
-    return float(np.linalg.slogdet(J.T @ J + prior * np.eye(6))[1])
+    info = information_matrix(points, normals, np.ones(len(points), bool), center, radius)
+    return float(np.linalg.slogdet(info + prior * np.eye(6))[1])
 
 
 class InformationTeacher:
     """The privileged teacher of the module docstring, for every world of ``env`` (no holder; the
     worlds keep their objects: an env whose worlds change objects is refused).
 
-    After each ``act``, ``value`` (W, 12) holds each action's ``information_logdet`` and
-    ``taught`` (W,) marks the worlds whose action was chosen by it (the others: the grid's)."""
+    After each ``act``, ``value`` (W, 12) holds each action's ``information_logdet`` (batched,
+    ``information_matrix``) and ``taught`` (W,) marks the worlds whose action was chosen by it (the others: the grid's)."""
 
     def __init__(self, env: TouchEnv, prior: float = INFORMATION_PRIOR):
         if env.holder is not None:
@@ -87,15 +109,18 @@ class InformationTeacher:
         plan.touch_at(np.repeat(env.state.wrist.numpy(), NUM_ACTIONS, axis=0))
         before = plan.state.contacts.count.numpy().copy()
         plan.step(np.tile(np.arange(NUM_ACTIONS, dtype=np.int32), W), auto_reset=False)
-        c = plan.state.contacts
-        after, point, normal = c.count.numpy(), c.point.numpy(), c.normal.numpy()
-        for w in range(W):
-            now = env.contacts(w)
-            for a in range(NUM_ACTIONS):
-                i = w * NUM_ACTIONS + a
-                self.value[w, a] = information_logdet(np.concatenate([now["points"], point[i, before[i]:after[i]]]),
-                                                      np.concatenate([now["normals"], normal[i, before[i]:after[i]]]),
-                                                      poses[w, :3, 3], self.radius[w], self.prior)
+        # the information of each world's contacts so far, plus each planned move's new ones
+        # (the buffers' first columns only: the planned worlds hold this step's contacts alone)
+        now, planned = env.state.contacts, plan.state.contacts
+        count, after = now.count.numpy(), planned.count.numpy()
+        n, m = max(int(count.max()), 1), max(int(after.max()), 1)
+        current = information_matrix(now.point.numpy()[:, :n], now.normal.numpy()[:, :n], np.arange(n) < count[:, None],
+                                     poses[:, :3, 3], self.radius)
+        column = np.arange(m)
+        new = information_matrix(planned.point.numpy()[:, :m], planned.normal.numpy()[:, :m],
+                                 (column >= before[:, None]) & (column < after[:, None]),
+                                 np.repeat(poses[:, :3, 3], NUM_ACTIONS, axis=0), np.repeat(self.radius, NUM_ACTIONS))
+        self.value = np.linalg.slogdet(current[:, None] + new.reshape(W, NUM_ACTIONS, 6, 6) + self.prior * np.eye(6))[1]
         self.taught = self.value.max(axis=1) > self.value.min(axis=1)
         action = np.where(self.taught, self.value.argmax(axis=1), grid_action)
         # the grid search goes on from the move actually taken
