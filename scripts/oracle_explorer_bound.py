@@ -10,11 +10,11 @@ the explorers, not an explorer a robot could run.
 Usage: python scripts/oracle_explorer_bound.py --mesh M.obj [--mesh ...] [--trials 4] [--steps 5,10,15]
                                                [--seed 0] [--explorers oracle,grid] [--json OUT.json] [--ranked]
 
-Each trial is the run ``warp-touch evaluate`` makes for its (object, trial): the same env, seed
-and object pose (``explore_budgets``' one-world loop, repeated here so that the oracle can see
-the env), scored by ``evaluate.evaluate_runs`` at each budget and summarised by
-``evaluate.summarise``. ``--explorers grid`` through this loop gives ``evaluate``'s grid rows
-(a check of the loop). Prints per trial the ADD-S at each budget and the summary table.
+Each trial is the run ``warp-touch evaluate`` makes for its (object, trial): ``explore_budgets``
+with the same seed (so the same object pose), the script's explorers passed to it as
+factories, scored by ``evaluate.evaluate_runs`` at each budget and summarised by
+``evaluate.summarise``. ``--explorers grid`` gives ``evaluate``'s grid rows. Prints per trial
+the ADD-S at each budget and the summary table.
 """
 
 import argparse
@@ -27,9 +27,9 @@ import time
 import numpy as np
 
 from warp_touch import metrics
-from warp_touch.env import NUM_ACTIONS, TouchConfig, TouchEnv
+from warp_touch.env import NUM_ACTIONS, TouchEnv
 from warp_touch.evaluate import evaluate_runs, summarise, touch_budgets
-from warp_touch.explore import FreeSpaceRecord, hand_points, hand_surface_points, parse_budgets
+from warp_touch.explore import FreeSpaceRecord, explore_budgets, hand_points, parse_budgets
 from warp_touch.explorers import GridExplorer
 from warp_touch.io import RunData
 from warp_touch.objects import load_object
@@ -46,11 +46,16 @@ class OracleExplorer:
     "information" (the candidates' contacts' ``information_logdet``, no estimate per candidate);
     ``pose``: where the planning worlds hold the object, "true" (privileged) or "estimate" (the
     run's own estimate of its contacts so far, as a robot could; the grid search moves until one
-    is possible)."""
+    is possible).
 
-    def __init__(self, env: TouchEnv, free: FreeSpaceRecord, seed: int, criterion: str = "add_s", pose: str = "true",
-                 hypotheses: int = 8):
-        self.env, self.free, self.seed, self.criterion, self.pose = env, free, seed, criterion, pose
+    It keeps the run's free space as ``explore_budgets`` records it (the hand's surface at the
+    start and after every move), and ``history`` holds the chosen action's predicted ADD-S [m]
+    per step (inf: no estimate; NaN: not predicted)."""
+
+    def __init__(self, env: TouchEnv, seed: int, criterion: str = "add_s", pose: str = "true", hypotheses: int = 8):
+        self.env, self.seed, self.criterion, self.pose = env, seed, criterion, pose
+        self.free = FreeSpaceRecord()
+        self.history: list[float] = []
         self.K = hypotheses if pose == "hypotheses" else 1
         self.grid = GridExplorer(env)
         obj = env.model.objects[0]
@@ -59,7 +64,6 @@ class OracleExplorer:
         self.radius = object_radius(obj)
         config = dataclasses.replace(env.config, max_steps=2**30, threads=1)
         self.plan = TouchEnv([obj], NUM_ACTIONS * self.K, config=config, seed=seed, device=env.device, hand=env.model.hand)
-        self.predicted = None  # the chosen action's predicted ADD-S [m] (inf: no estimate; NaN: not predicted)
 
     def _planning_poses(self, now: dict):
         """(K, 4, 4) poses the planning worlds hold the object at and their (K,) weights, or None
@@ -85,11 +89,17 @@ class OracleExplorer:
         return np.concatenate([poses, np.repeat(poses[-1:], pad, axis=0)]), np.concatenate([weights, np.zeros(pad)])
 
     def act(self) -> np.ndarray:
+        self.free.add(hand_points(self.env)[0])  # where the hand is now (the start, or after the last move)
+        self.predicted = float("nan")
+        action = self._choose()
+        self.history.append(self.predicted)
+        return action
+
+    def _choose(self) -> np.ndarray:
         grid_action = int(self.grid.act()[0])
         env, plan, K = self.env, self.plan, self.K
         now = env.contacts(0)
         planning = self._planning_poses(now)
-        self.predicted = float("nan")
         if planning is None:
             return np.array([grid_action], dtype=np.int32)
         poses, weights = planning
@@ -158,40 +168,28 @@ EXPLORERS = {"oracle": ("add_s", "true"), "information": ("information", "estima
 criterion "information" at the true pose): (criterion, planning pose)."""
 
 
+def _make(explorer: str, seed: int, env: TouchEnv):
+    """The script's explorer ``explorer`` on ``env`` (``explore_budgets``' factory)."""
+    if explorer == "teacher":
+        return InformationTeacher(env)
+    if explorer in EXPLORERS:
+        return OracleExplorer(env, seed, *EXPLORERS[explorer])
+    return GridExplorer(env)
+
+
 def run_trial(obj, explorer: str, budgets: list[int], seed: int) -> tuple[list[RunData], list[float]]:
     """``explore_budgets(obj, explorer, budgets, seed)``'s runs (no holder) and the oracle's
-    predicted ADD-S at each budget (NaN for the grid)."""
-    steps = budgets[-1]
-    config = TouchConfig()
-    config = dataclasses.replace(config, max_steps=max(config.max_steps, steps))
-    env = TouchEnv([obj], 1, config=config, seed=seed)
-    env.reset()
-    wrists = np.empty((steps + 1, 7), dtype=np.float32)
-    bends = np.empty((steps + 1, 5), dtype=np.float32)
-    wrists[0], bends[0] = env.state.wrist.numpy()[0], env.state.finger_bend.numpy()[0]
-    free = FreeSpaceRecord()
-    free.add(hand_surface_points(env.model.hand, wrists[0], bends[0]))
-    if explorer == "teacher":
-        agent = InformationTeacher(env)
-    elif explorer in EXPLORERS:
-        agent = OracleExplorer(env, free, seed, *EXPLORERS[explorer])
-    else:
-        agent = GridExplorer(env)
-    runs, predicted = [], []
-    for step in range(1, steps + 1):
-        env.step(agent.act(), auto_reset=False)
-        wrists[step], bends[step] = env.state.wrist.numpy()[0], env.state.finger_bend.numpy()[0]
-        free.add(hand_surface_points(env.model.hand, wrists[step], bends[step]))
-        if step not in budgets:
-            continue
-        c = env.contacts(0)
-        runs.append(RunData(points=c["points"], normals=c["normals"], step=c["step"], finger=c["finger"], region=c["region"],
-                            wrist_poses=wrists[: step + 1].copy(), viewpoint_origin=env.state.wrist_start.numpy()[0][:3].astype(np.float32),
-                            object_pose=env.object_pose_matrix(0), mesh=obj.source, free_space=free.select(c["points"]),
-                            contact_offset=config.contact_offset, meta={"steps": step}))
-        predicted.append(getattr(agent, "predicted", float("nan")))
-    env.close()
-    return runs, predicted
+    predicted ADD-S at each budget (NaN for the others)."""
+    agents = []
+
+    def factory(env):
+        agents.append(_make(explorer, seed, env))
+        return agents[-1]
+
+    factory.__name__ = explorer
+    runs = explore_budgets(obj, factory, budgets, seed, progress=False)
+    history = getattr(agents[0], "history", None)
+    return runs, [history[b - 1] if history else float("nan") for b in budgets]
 
 
 def print_ranked(runs: list[RunData], obj, seed: int, explorer: str, trial: int) -> None:

@@ -172,7 +172,7 @@ def explore(
 
 def explore_budgets(
     obj: ObjectMesh,
-    explorer: str,
+    explorer,
     budgets: list[int],
     seed: int = 0,
     object_pose: np.ndarray | None = None,
@@ -188,7 +188,8 @@ def explore_budgets(
     the run of ``budgets[i]`` steps holds the contacts, wrist poses and free space recorded up to
     and including that step (contacts of step 0 come from the approach), exactly what ``explore``
     returns for ``steps=budgets[i]`` with the same arguments. ``budgets``: increasing positive
-    integers (``check_budgets``)."""
+    integers (``check_budgets``). ``explorer``: a name, or a factory ``explorer(env)`` of one's own
+    (``explorers.make_explorer``; the run's meta records its ``__name__``)."""
     budgets = check_budgets(budgets)
     if explorer == "policy":
         policy = explorer_policy(policy)
@@ -231,7 +232,7 @@ def explore_budgets(
             meta = {
                 "version": __version__,
                 "seed": seed,
-                "explorer": explorer,
+                "explorer": explorer if isinstance(explorer, str) else getattr(explorer, "__name__", "custom"),
                 "policy": None if policy is None else str(policy),
                 "object": obj.name,
                 "steps": step,

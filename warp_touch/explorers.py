@@ -148,10 +148,13 @@ def explorer_policy(policy=None):
     return SHIPPED_POLICY
 
 
-def make_explorer(name: str, env: TouchEnv, seed: int = 0, policy=None):
+def make_explorer(name, env: TouchEnv, seed: int = 0, policy=None):
     """An explorer by name: "grid", "random", "nbt" (next-best-touch, ``warp_touch.nbt``), or
     "policy" (a checkpoint ``policy`` of ``train/train_explorer.py``, None for the shipped one,
-    run by ``warp_touch.rl.PolicyExplorer``)."""
+    run by ``warp_touch.rl.PolicyExplorer``); or, for an explorer of one's own, a callable
+    ``name(env)`` that returns it."""
+    if callable(name):
+        return name(env)
     if name == "nbt":
         from warp_touch.nbt import NextBestTouchExplorer  # the estimator loads only for next-best-touch
 
