@@ -590,6 +590,22 @@ def test_the_naive_baseline_takes_no_action_and_steps_are_reported(held):
     env.close()
 
 
+def test_the_random_baseline_takes_the_seeded_uniform_draws():
+    """Mode "random" takes, at every state in which it acts, the next draws of the Holder's
+    generator (``default_rng([seed, 2])``, uniform over the 12 actions), so a policy's gain over
+    it is what its observation told it; its steps count like a policy's."""
+    env = TouchEnv(_objects(), WORLDS, TouchConfig(), seed=11, device="cpu", holder=HolderConfig(mode="random", max_poses=2))
+    env.holder.trace = []
+    env.reset()
+    draws = np.random.default_rng([11, 2])
+    taken = [actions for _worlds, _starts, _obs, actions in env.holder.trace]
+    assert sum(map(len, taken)) == env.holder_report["steps"].sum() > 0
+    for actions in taken:
+        np.testing.assert_array_equal(actions, draws.integers(0, 12, len(actions)))
+    assert len(np.unique(np.concatenate(taken))) > 6
+    env.close()
+
+
 def test_next_best_touch_plans_and_estimates_with_the_holder(held, monkeypatch):
     """Next-best-touch around the holder: every planning world holds its env world's holder links
     at the same place in the world under every hypothesis (link centres mapped to the world by

@@ -11,7 +11,7 @@ explorer first touches (the holder leaves the explorer's reset unchanged).
 
 Parts (1, 2 and 4 per object and over "ALL", "YCB" and "PRIMITIVES"):
 
-1. Per holder set-up (``--holders``: expert, naive, bc, dagger): stable-grasp rate, mean
+1. Per holder set-up (``--holders``: expert, naive, random, bc, dagger): stable-grasp rate, mean
    Ferrari-Canny epsilon of the stable attempts, mean holder steps to the stable grasp
    (``holder_report["steps"]``, holder actions) and that mean's ratio to the expert's; the
    holding adjustment's wall time (``adjust_s``, apart from everything else).
@@ -44,10 +44,10 @@ from warp_touch.env import TouchConfig, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.metrics import sample_surface, summary_table, transform_points
 
-HOLDERS = ("expert", "naive", "bc", "dagger")
+HOLDERS = ("expert", "naive", "random", "bc", "dagger")
 """The known holder set-ups (``--holders`` picks and orders them): the scripted expert, the naive baseline (close along
-the palm normal, no adjustment), the behaviour-cloned policy (``--bc``) and the DAgger policy
-(``--dagger``, else the shipped one)."""
+the palm normal, no adjustment), the random baseline (uniformly random actions: what a chooser that knows nothing
+gets), the behaviour-cloned policy (``--bc``) and the DAgger policy (``--dagger``, else the shipped one)."""
 SURFACE_SAMPLES = 2000
 """Object surface samples per attempt for the covered share."""
 COVER_FAR = 0.005
@@ -73,13 +73,14 @@ def cover_distances(config: TouchConfig) -> dict[str, float]:
 
 def holder_setups(names: list[str], bc=None, dagger=None) -> list[tuple[str, object]]:
     """(label, ``HolderConfig``) of each named set-up, one attempt per object pose (``max_poses=1``):
-    "expert" the scripted expert (``HolderConfig``'s default mode), "naive", "bc" (the policy of
+    "expert" the scripted expert (``HolderConfig``'s default mode), "naive", "random", "bc" (the policy of
     checkpoint ``bc``), "dagger" (the policy of checkpoint ``dagger``, None: the shipped one)."""
     from warp_touch.holder import HolderConfig
 
     make = {
         "expert": lambda: HolderConfig(max_poses=1),
         "naive": lambda: HolderConfig(mode="naive", max_poses=1),
+        "random": lambda: HolderConfig(mode="random", max_poses=1),
         "bc": lambda: HolderConfig(mode="policy", policy=str(bc), max_poses=1),
         "dagger": lambda: HolderConfig(mode="policy", policy=None if dagger is None else str(dagger), max_poses=1),
     }
@@ -95,7 +96,7 @@ def check_setups(obj, setups, device=None) -> None:
 
 
 def parse_holders(text: str | None, bc=None, dagger=None) -> list[str]:
-    """The set-ups of ``--holders`` ("expert,naive"; None: expert, naive, dagger, and bc when a
+    """The set-ups of ``--holders`` ("expert,naive"; None: expert, naive, random, dagger, and bc when a
     ``bc`` checkpoint is given); InputError for an unknown or repeated name, "bc" without a
     checkpoint, a ``bc`` or ``dagger`` checkpoint whose set-up is left out, or a checkpoint that is
     no file."""

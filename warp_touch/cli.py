@@ -170,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--ycb-dir", metavar="DIR", help="YCB folder of the development meshes (default: $WARP_TOUCH_YCB, "
                                                     "else ../shared/assets/ycb_dev)")
     b.add_argument("--holders", default=None, metavar="NAMES",
-                   help="comma-separated holder set-ups from expert, naive, bc, dagger (default: expert,naive,dagger, "
+                   help="comma-separated holder set-ups from expert, naive, random, bc, dagger (default: expert,naive,random,dagger, "
                         "and bc with --bc); the first is the one the speed and exploration parts use")
     b.add_argument("--bc", metavar="CKPT", help="the behaviour-cloning holder policy checkpoint (train/train_holder.py)")
     b.add_argument("--dagger", metavar="CKPT", help="the DAgger holder policy checkpoint (default: the shipped policy)")

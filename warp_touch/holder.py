@@ -22,6 +22,8 @@ of both hands' contacts (``warp_touch.grasp``) is > 0 (force closure) and the tw
   (``grasp.grasp_distance``; outcomes that break the hands' clearance are excluded unless all
   do). It can label any state, so it records demonstrations and relabels DAgger's states.
 - ``"naive"``, the baseline: closes along its palm normal from each start and never adjusts.
+- ``"random"``, the baseline of a chooser that knows nothing: each action uniformly at random
+  (the Holder's seeded generator), so a policy's gain over it is what its observation told it.
 - ``"policy"``, the imitation-trained MLP (``warp_touch.holder_policy``) on the holder's own
   observation (``holder_observation``: F, R, T and the last action A, 44 floats).
 
@@ -56,7 +58,7 @@ NUM_HOLDER_TOUCH = touch_kernels.NUM_FINGERS * touch_kernels.NUM_REGIONS + NUM_P
 NUM_HOLDER_ACTIONS = int(touch_kernels.NUM_ACTIONS)
 SLOTS = 1 + NUM_HOLDER_ACTIONS
 """Holder worlds per env world: the holder itself, then the expert's lookahead of each action."""
-MODES = ("scripted", "naive", "policy")
+MODES = ("scripted", "naive", "random", "policy")
 EXPLORER_APPROACHES = 3
 """Approaches of the explorer per object pose until it touches; a pose at which none touched
 fails without a holder start."""
@@ -68,7 +70,8 @@ class HolderConfig:
 
     mode: str = "scripted"
     """Who picks the holder's actions: "scripted" (the expert's one-step lookahead), "naive"
-    (close along the palm normal, no adjustment) or "policy" (the imitation-trained policy)."""
+    (close along the palm normal, no adjustment), "random" (uniformly random actions, seeded) or
+    "policy" (the imitation-trained policy)."""
     policy: object = None
     """With mode "policy": a policy file (``train/train_holder.py``), None for the shipped one,
     or a ``warp_touch.holder_policy.HolderPolicy`` (training passes its current network)."""
@@ -176,8 +179,8 @@ class Holder:
         self.trace = None
         self._trees: dict[int, cKDTree] | None = None  # inside grasp: the explorers' trees
         self.rng = np.random.default_rng([seed, 2])
-        """The generator of DAgger's mixing draws (``expert_share``) and the policy's samples
-        (``temperature``)."""
+        """The generator of DAgger's mixing draws (``expert_share``), the policy's samples
+        (``temperature``) and the random chooser's actions."""
         self.hand = HandModel.build("left", device=dev, thumb_rotator=config.thumb_rotator)
         self.data = touch_kernels.hand_data(self.hand, dev)
         self._axes = self.data.axes.numpy().astype(np.float64)
@@ -385,7 +388,12 @@ class Holder:
             self.record.append((obs, expert, score))
         if self.config.mode == "scripted":
             return expert
-        action = self.policy.act(obs) if self.temperature <= 0.0 else self.policy.sample(obs, self.temperature, self.rng)
+        if self.config.mode == "random":
+            action = self.rng.integers(0, NUM_HOLDER_ACTIONS, len(worlds))
+        elif self.temperature <= 0.0:
+            action = self.policy.act(obs)
+        else:
+            action = self.policy.sample(obs, self.temperature, self.rng)
         if self.expert_share > 0.0:
             take = self.rng.random(len(worlds)) < self.expert_share
             action[take] = expert[take]
