@@ -140,8 +140,7 @@ class OracleExplorer:
             action = grid_action if grid_action in most else int(most[0])
         if self.criterion == "add_s":
             self.predicted = float(-value[action])
-        self.grid.last[:] = action  # the grid search goes on from the move actually taken
-        self.grid.retry[:] = -1
+        self.grid.follow(np.array([action]), np.ones(1, bool))
         return np.array([action], dtype=np.int32)
 
 

@@ -87,6 +87,13 @@ class GridExplorer:
         self.retries[mask] = 0
         self.turned[mask] = False
 
+    def follow(self, action: np.ndarray, mask: np.ndarray) -> None:
+        """Go on from ``action`` (W,) in the worlds of ``mask`` (W,) bool, whose move another
+        chooser took instead of the grid's own (next-best-touch, the teacher): the sweep continues
+        from the move actually taken, with no back-off pending."""
+        self.last = np.where(mask, action, self.last)
+        self.retry = np.where(mask, -1, self.retry)
+
     def act(self) -> np.ndarray:
         s = self.env.state
         touch = s.touch.numpy().reshape(-1, NUM_FINGERS, NUM_REGIONS).any(axis=2)

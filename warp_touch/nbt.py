@@ -190,7 +190,5 @@ class NextBestTouchExplorer:
                 if gain.max() > self.min_gain:
                     action[w] = int(np.argmax(gain))
                     self.planned[w] = True
-        # the grid search goes on from the move actually taken
-        self.grid.last = np.where(self.planned, action, self.grid.last)
-        self.grid.retry = np.where(self.planned, -1, self.grid.retry)
+        self.grid.follow(action, self.planned)
         return action.astype(np.int32)

@@ -118,6 +118,12 @@ def actor_logits(actor: MLPModel, observations: torch.Tensor) -> torch.Tensor:
     return actor.mlp(latent)
 
 
+def sample_actions(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """(N,) int64 actions drawn from the categorical distributions of (N, 12) ``logits`` with the
+    seeded ``generator``."""
+    return torch.multinomial(torch.softmax(logits, dim=-1), 1, generator=generator)[:, 0]
+
+
 def observation_width(actor: MLPModel) -> int:
     """The observation width D an actor (MLP or recurrent) takes."""
     return actor.rnn.rnn.input_size if getattr(actor, "is_recurrent", False) else actor.mlp[0].in_features
@@ -416,7 +422,7 @@ def collect_demonstrations(vec: ExplorerVecEnv, explorer, steps: int, actor: MLP
         if actor is not None:
             with torch.inference_mode():
                 logits = actor_logits(actor, obs)
-            taken = torch.multinomial(torch.softmax(logits, dim=-1), 1, generator=generator)[:, 0]
+            taken = sample_actions(logits, generator)
         obs_next, _reward, done, _extras = vec.step(taken)
         explorer.reset(done.bool().cpu().numpy())
         obs = obs_next[OBS_GROUP]
@@ -548,4 +554,4 @@ class PolicyExplorer:
         logits = self.logits()
         if self.greedy:
             return logits.argmax(dim=-1).to(torch.int32)
-        return torch.multinomial(torch.softmax(logits, dim=-1), 1, generator=self.generator)[:, 0].to(torch.int32)
+        return sample_actions(logits, self.generator).to(torch.int32)

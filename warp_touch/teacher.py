@@ -26,6 +26,7 @@ import numpy as np
 from warp_touch.env import NUM_ACTIONS, TouchEnv
 from warp_touch.errors import InputError
 from warp_touch.explorers import GridExplorer
+from warp_touch.transforms import transform_to_matrix
 
 INFORMATION_PRIOR = 1e-2
 """The information's prior (a contact's worth of information is about 1 per direction)."""
@@ -103,7 +104,7 @@ class InformationTeacher:
         if not np.array_equal(env.model.object_index.numpy(), self._objects):
             raise InputError("the information teacher's worlds changed objects: train with as many worlds as objects or more")
         grid_action = self.grid.act()
-        poses = np.stack([env.object_pose_matrix(w) for w in range(W)])
+        poses = transform_to_matrix(env.state.object_pose.numpy())
         plan.set_object_poses(np.repeat(poses, NUM_ACTIONS, axis=0))
         plan.state.contacts.count.zero_()  # only this step's planned contacts
         plan.touch_at(np.repeat(env.state.wrist.numpy(), NUM_ACTIONS, axis=0))
@@ -123,9 +124,7 @@ class InformationTeacher:
         self.value = np.linalg.slogdet(current[:, None] + new.reshape(W, NUM_ACTIONS, 6, 6) + self.prior * np.eye(6))[1]
         self.taught = self.value.max(axis=1) > self.value.min(axis=1)
         action = np.where(self.taught, self.value.argmax(axis=1), grid_action)
-        # the grid search goes on from the move actually taken
-        self.grid.last = np.where(self.taught, action, self.grid.last)
-        self.grid.retry = np.where(self.taught, -1, self.grid.retry)
+        self.grid.follow(action, self.taught)
         return action.astype(np.int32)
 
 
